@@ -1,0 +1,237 @@
+"""Named experiment configurations as frozen dataclasses, overridable with `key=value` strings."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+import jax
+
+
+def _static_dataclass(cls):
+    """Frozen dataclass registered as a pytree whose fields are all static metadata."""
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(cls, data_fields=[], meta_fields=names)
+
+
+@_static_dataclass
+class ModelConfig:
+    """BiRAE hyperparameters: the only config the model sees.
+
+    The output size follows `DataConfig.output_kind` (45 for exp maps of 15 joints).
+    """
+
+    input_dim: int = 30  # 5 sensors x paper6
+    output_dim: int = 45  # 15 joints x exp map (radians)
+    aux_dim: int = 0  # > 0 adds an auxiliary head (pitchroll3+rate: 15 rate components)
+    dense: int = 512
+    hidden: int = 512  # LSTM units per direction
+    num_layers: int = 2
+    dropout: float = 0.2
+    sigma_floor: float = 1e-3  # radians; sigma = softplus(raw) + floor keeps the NLL bounded
+    matmul_dtype: str = "float32"  # "bfloat16": bf16 matmuls with float32 accumulation
+
+
+@_static_dataclass
+class AugmentConfig:
+    """Sensor and motion augmentation (all off = the paper's clean phase). Degrees and seconds."""
+
+    noise_deg: float = 0.0  # Gaussian orientation noise, std per axis
+    impulse_prob: float = 0.0  # probability per frame and sensor of an impulse spike
+    impulse_deg: float = 0.0  # spike magnitude (std, degrees)
+    drift_deg_per_s: float = 0.0  # std of the random gyro bias about the vertical axis
+    mounting_deg: float = 0.0  # std of a fixed per-sequence sensor-to-segment misalignment
+    mirror_prob: float = 0.0  # left-right mirroring of whole motions
+    heading: bool = False  # random whole-body heading
+    time_warp: float = 0.0  # max relative speed change, e.g. 0.2 = 0.8x..1.2x
+
+
+@_static_dataclass
+class DataConfig:
+    input_kind: str = "paper6"  # paper6 | zhou6 | pitchroll3 | rotmat9
+    output_kind: str = "expmap"  # expmap | zhou6 | rotmat9
+    use_rate: bool = False  # append root-frame angular rates (pitchroll3+rate)
+    use_acc: bool = False  # append root-frame accelerations (dip9acc)
+    fps: float = 60.0
+    window: int = 300  # training subsequence length (frames)
+    min_length: int = 0  # drop subsequences shorter than this (paper: 200); 0 = pad and mask
+    augment: AugmentConfig = AugmentConfig()
+
+
+@_static_dataclass
+class TrainConfig:
+    batch_size: int = 16
+    learning_rate: float = 1e-3
+    decay_rate: float = 0.9
+    decay_steps: int = 5000
+    clip_norm: float = 1.0
+    max_epochs: int = 2000
+    max_steps: int = 0  # 0 = no limit
+    max_minutes: float = 0.0  # wall-clock budget, 0 = no limit
+    patience: int = 20  # early stopping, in evaluations without improvement
+    eval_every: int = 0  # steps between evaluations; 0 = once per epoch
+    aux_weight: float = 1.0  # weight of the auxiliary rate-reconstruction loss
+    seed: int = 0
+
+
+@_static_dataclass
+class Config:
+    name: str = "paper6"
+    model: ModelConfig = ModelConfig()
+    data: DataConfig = DataConfig()
+    train: TrainConfig = TrainConfig()
+
+
+ENCODING_DIMS = {"paper6": 6, "zhou6": 6, "pitchroll3": 3, "rotmat9": 9}
+OUTPUT_DIMS = {"expmap": 3, "zhou6": 6, "rotmat9": 9}
+NUM_INPUT_SENSORS = 5  # six sensors, root-relative (eq. 1) leaves five
+NUM_OUTPUT_JOINTS = 15
+
+
+def input_dim(data: DataConfig) -> int:
+    """Model input size per frame for a data config."""
+    d = NUM_INPUT_SENSORS * ENCODING_DIMS[data.input_kind]
+    if data.use_rate:
+        d += NUM_INPUT_SENSORS * 3
+    if data.use_acc:
+        d += 6 * 3  # five root-relative sensor accelerations plus the root's own, as in DIP
+    return d
+
+
+def _with_dims(cfg: Config) -> Config:
+    """Fills the model's input/output/aux sizes from the data config."""
+    model = dataclasses.replace(
+        cfg.model,
+        input_dim=input_dim(cfg.data),
+        output_dim=NUM_OUTPUT_JOINTS * OUTPUT_DIMS[cfg.data.output_kind],
+        aux_dim=NUM_INPUT_SENSORS * 3 if cfg.data.use_rate else 0,
+    )
+    return dataclasses.replace(cfg, model=model)
+
+
+def _paper6() -> Config:
+    return Config(name="paper6")
+
+
+def _zhou6() -> Config:
+    return Config(name="zhou6", data=DataConfig(input_kind="zhou6", output_kind="zhou6"))
+
+
+def _pitchroll3() -> Config:
+    return Config(name="pitchroll3", data=DataConfig(input_kind="pitchroll3"))
+
+
+def _pitchroll3_rate() -> Config:
+    return Config(name="pitchroll3_rate", data=DataConfig(input_kind="pitchroll3", use_rate=True))
+
+
+def _dip9acc() -> Config:
+    return Config(
+        name="dip9acc", data=DataConfig(input_kind="rotmat9", output_kind="rotmat9", use_acc=True)
+    )
+
+
+def _tiny() -> Config:
+    """CI and tests only: a few seconds of training on CPU."""
+    return Config(
+        name="tiny",
+        model=ModelConfig(dense=32, hidden=16),
+        data=DataConfig(window=60),
+        train=TrainConfig(batch_size=4, max_epochs=2, max_steps=12, eval_every=6, patience=5),
+    )
+
+
+_CONFIGS = {
+    "paper6": _paper6,
+    "zhou6": _zhou6,
+    "pitchroll3": _pitchroll3,
+    "pitchroll3_rate": _pitchroll3_rate,
+    "dip9acc": _dip9acc,
+    "tiny": _tiny,
+}
+
+CONFIG_NAMES = tuple(_CONFIGS)
+
+
+def get_config(name: str, overrides: tuple[str, ...] | list[str] = ()) -> Config:
+    """Returns the named config with `section.field=value` overrides applied.
+
+    Model sizes that follow from the data config (input/output/aux dims) are filled in last.
+
+    Raises:
+      ValueError: unknown config name, unknown key, or a value of the wrong type.
+    """
+    if name not in _CONFIGS:
+        raise ValueError(f"unknown config {name!r}; choose one of {', '.join(CONFIG_NAMES)}")
+    cfg = _CONFIGS[name]()
+    cfg = apply_overrides(cfg, overrides)
+    return _with_dims(cfg)
+
+
+def _parse_value(text: str, current: Any, key: str):
+    if isinstance(current, bool):
+        low = text.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"--set {key}: expected a boolean, got {text!r}")
+    for typ in (int, float, str):
+        if isinstance(current, typ):
+            try:
+                return typ(text)
+            except ValueError:
+                raise ValueError(
+                    f"--set {key}: expected {typ.__name__}, got {text!r}"
+                ) from None
+    raise ValueError(f"--set {key}: cannot override a field of type {type(current).__name__}")
+
+
+def _replace_path(obj, path: list[str], text: str, key: str):
+    field_names = {f.name for f in dataclasses.fields(obj)}
+    head = path[0]
+    if head not in field_names:
+        raise ValueError(
+            f"--set {key}: unknown key {head!r} in {type(obj).__name__}; "
+            f"valid keys: {', '.join(sorted(field_names))}"
+        )
+    current = getattr(obj, head)
+    if len(path) == 1:
+        if dataclasses.is_dataclass(current):
+            raise ValueError(f"--set {key}: {head!r} is a section; name one of its fields")
+        return dataclasses.replace(obj, **{head: _parse_value(text, current, key)})
+    if not dataclasses.is_dataclass(current):
+        raise ValueError(f"--set {key}: {head!r} is not a section")
+    return dataclasses.replace(obj, **{head: _replace_path(current, path[1:], text, key)})
+
+
+def apply_overrides(cfg: Config, overrides) -> Config:
+    """Applies `a.b=value` strings to a config; unknown keys fail."""
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected key=value, e.g. model.hidden=256")
+        key, text = item.split("=", 1)
+        cfg = _replace_path(cfg, key.strip().split("."), text, key)
+    return cfg
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict) -> Config:
+    """Inverse of `to_dict` (used to restore the config stored with a checkpoint)."""
+    data = dict(d["data"])
+    data["augment"] = AugmentConfig(**data["augment"])
+    return Config(
+        name=d["name"],
+        model=ModelConfig(**d["model"]),
+        data=DataConfig(**data),
+        train=TrainConfig(**d["train"]),
+    )
+
+
+def to_json(cfg: Config) -> str:
+    return json.dumps(to_dict(cfg), indent=2, sort_keys=True)

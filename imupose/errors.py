@@ -1,0 +1,5 @@
+"""The one exception type the CLI turns into a one-line message and exit status 2."""
+
+
+class InputError(ValueError):
+    """A problem with user input (file, argument, shape); the message names it and the problem."""

@@ -1,0 +1,1 @@
+"""Readers for motion-capture and IMU file formats."""
