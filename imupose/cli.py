@@ -66,9 +66,11 @@ def _cmd_info(a):
 
 
 def _cmd_train(a):
-    from imupose import configs, train
+    from imupose import configs
 
-    cfg = configs.get_config(a.config, a.set)
+    cfg = configs.get_config(a.config, a.set)  # validate overrides before the heavy imports
+    from imupose import train
+
     result = train.run_training(cfg, workdir=a.workdir, data=a.data, init_from=a.init_from)
     print(f"training finished: best step {result['best_step']}, val loss {result['best_val_loss']:.4f}; "
           f"checkpoints in {result['workdir']}")
