@@ -1,0 +1,247 @@
+"""Inference with uncertainty: vmapped MC dropout, eq. 7-8 reductions, offline and sliding-window modes."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imupose import configs
+
+# apply_fn(params, x (B, T, D), *, deterministic, key=None, mask=None) -> object with .mean, .sigma
+ApplyFn = Callable[..., Any]
+
+
+class Prediction(NamedTuple):
+    """Per-frame Gaussian pose prediction combined over MC samples.
+
+    mean: (..., O) MC mean of the predicted targets (eq. 7's (1/M) sum_i mu_i).
+    sigma: (..., O) total std (eq. 8) times `sigma_scale`: the calibrated uncertainty.
+    sigma_epistemic: (..., O) MC-dropout spread (eq. 7) times `sigma_scale`.
+    sigma_aleatoric: (..., O) root-mean-square sigma head (eq. 8) times `sigma_scale`.
+    sigma_unscaled: (..., O) total std before sigma-scaling.
+    sigma_scale: the scalar applied (1.0 when none was fitted).
+
+    sigma^2 = sigma_epistemic^2 + sigma_aleatoric^2 holds before and after scaling.
+    """
+
+    mean: jax.Array
+    sigma: jax.Array
+    sigma_epistemic: jax.Array
+    sigma_aleatoric: jax.Array
+    sigma_unscaled: jax.Array
+    sigma_scale: float
+
+
+def _sample(apply_fn, params, x, key, num_samples, mask):
+    if num_samples == 1:
+        # M = 1: dropout off, the aleatoric-only prediction.
+        out = apply_fn(params, x, deterministic=True, mask=mask)
+        return out.mean[None], out.sigma[None]
+
+    def one(k):
+        out = apply_fn(params, x, deterministic=False, key=k, mask=mask)
+        return out.mean, out.sigma
+
+    return jax.vmap(one)(jax.random.split(key, num_samples))
+
+
+@functools.partial(jax.jit, static_argnames=("apply_fn", "num_samples"))
+def mc_dropout_sample(
+    apply_fn: ApplyFn, params, x: jax.Array, key: jax.Array | None, *, num_samples: int, mask=None
+) -> tuple[jax.Array, jax.Array]:
+    """M stochastic forward passes as one vmap over dropout keys (MC dropout).
+
+    Args:
+      apply_fn: `apply_fn(params, x, *, deterministic, key=None, mask=None)` returning `.mean` and
+        `.sigma` (e.g. `model_apply_fn(config)`); static, so pass the same object to avoid retracing.
+      params: model parameters.
+      x: (B, T, D) inputs.
+      key: dropout key, split into `num_samples` keys; unused (may be None) when num_samples == 1.
+      num_samples: M (static). M = 1 runs one deterministic pass (dropout off).
+      mask: (B, T) valid-frame mask, or None.
+
+    Returns:
+      means (M, B, T, O) and sigmas (M, B, T, O); the sample axis leads.
+
+    References:
+      Gal & Ghahramani 2016; Butt et al. 2021, sec. "Uncertainty", eq. 7-8.
+    """
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    if num_samples > 1 and key is None:
+        raise ValueError("mc_dropout_sample: num_samples > 1 needs a dropout `key`")
+    return _sample(apply_fn, params, x, key, num_samples, mask)
+
+
+def mc_mean(means: jax.Array) -> jax.Array:
+    """(1/M) sum_i mu_i over the leading sample axis."""
+    return jnp.mean(means, axis=0)
+
+
+def epistemic_variance(means: jax.Array) -> jax.Array:
+    """Eq. 7: (1/M) sum_i mu_i^2 - ((1/M) sum_i mu_i)^2, computed in the centred (stable) form."""
+    return jnp.mean(jnp.square(means - mc_mean(means)[None]), axis=0)
+
+
+def aleatoric_variance(sigmas: jax.Array) -> jax.Array:
+    """Eq. 8's aleatoric term (1/M) sum_i sigma_i^2."""
+    return jnp.mean(jnp.square(sigmas), axis=0)
+
+
+def combine_mc(means: jax.Array, sigmas: jax.Array):
+    """Combines MC samples into one Gaussian per component (eq. 7-8).
+
+    Args:
+      means, sigmas: (M, ...) per-sample means and sigma-head outputs.
+
+    Returns:
+      (mean, sigma_total, sigma_epistemic, sigma_aleatoric), each (...), with
+      sigma_total^2 = sigma_epistemic^2 + sigma_aleatoric^2.
+    """
+    chex.assert_equal_shape([means, sigmas])
+    var_e = epistemic_variance(means)
+    var_a = aleatoric_variance(sigmas)
+    return mc_mean(means), jnp.sqrt(var_e + var_a), jnp.sqrt(var_e), jnp.sqrt(var_a)
+
+
+@functools.lru_cache(maxsize=None)
+def model_apply_fn(config: configs.ModelConfig) -> ApplyFn:
+    """`model.apply` with the config bound; cached so equal configs give the same (static) object."""
+    from imupose import model
+
+    return functools.partial(model.apply, config=config)
+
+
+def _resolve(model) -> tuple[ApplyFn, int | None, Any, float]:
+    """(apply_fn, input dim or None, params, stored sigma scale) of a model argument.
+
+    Accepts a LoadedModel, a (Config or ModelConfig, params) pair, or an (apply_fn, params)
+    pair (tests, custom models; no input-size check).
+    """
+    if hasattr(model, "params") and hasattr(model, "config"):
+        cfg, params, meta = model.config, model.params, getattr(model, "meta", None) or {}
+    else:
+        (cfg, params), meta = model, {}
+    scale = float(meta.get("sigma_scale") or 1.0)
+    if callable(cfg) and not hasattr(cfg, "input_dim") and not hasattr(cfg, "model"):
+        return cfg, None, params, scale
+    cfg = getattr(cfg, "model", cfg)
+    return model_apply_fn(cfg), cfg.input_dim, params, scale
+
+
+def _prediction(means, sigmas, scale: float) -> Prediction:
+    mean, total, epi, ale = combine_mc(means, sigmas)
+    return Prediction(mean, scale * total, scale * epi, scale * ale, total, scale)
+
+
+def _check_key(key, num_samples: int) -> None:
+    if num_samples < 1:
+        raise ValueError(f"--mc-samples must be >= 1, got {num_samples}")
+    if num_samples > 1 and key is None:
+        raise ValueError("MC dropout with num_samples > 1 needs a `key`")
+
+
+def predict_offline(
+    model, x, mask=None, *, key: jax.Array | None = None, num_samples: int = 20,
+    sigma_scale: float | None = None,
+) -> Prediction:
+    """Offline mode: whole (padded, masked) sequences in one batched MC-dropout call.
+
+    Args:
+      model: a `checkpoint.LoadedModel` (its meta["sigma_scale"] is applied), a (config, params)
+        pair (config a `Config` or `ModelConfig`), or an (apply_fn, params) pair.
+      x: (B, T, D) inputs; mask: (B, T) valid frames (padding at the end of rows), or None.
+      key: dropout key (needed when num_samples > 1).
+      num_samples: MC passes M; 1 = dropout off, aleatoric only.
+      sigma_scale: overrides the stored scale (1.0 = unscaled).
+
+    Returns:
+      `Prediction` of (B, T, O) arrays.
+    """
+    apply_fn, dim, params, stored = _resolve(model)
+    _check_key(key, num_samples)
+    x = jnp.asarray(x, jnp.float32)
+    if x.ndim != 3 or x.shape[-1] != (dim or x.shape[-1]):
+        raise ValueError(f"expected inputs of shape (batch, time, {dim or 'D'}), got {x.shape}")
+    if mask is not None:
+        mask = jnp.asarray(mask, jnp.float32)
+    means, sigmas = mc_dropout_sample(apply_fn, params, x, key, num_samples=num_samples, mask=mask)
+    return _prediction(means, sigmas, stored if sigma_scale is None else float(sigma_scale))
+
+
+def window_indices(num_frames: int, past: int, future: int):
+    """Left-aligned sliding windows [t - past, t + future], clipped to the sequence.
+
+    Args:
+      num_frames: T; past, future: window sizes (>= 0).
+
+    Returns:
+      idx (T, L) int frame indices (padding repeats the last frame), valid (T, L) bool, and
+      pos (T,) the position of frame t inside its window; L = min(past + future + 1, T).
+    """
+    if past < 0 or future < 0:
+        raise ValueError(f"window sizes must be >= 0, got past={past}, future={future}")
+    L = min(past + future + 1, num_frames)
+    t = np.arange(num_frames)
+    start = np.maximum(t - past, 0)
+    end = np.minimum(t + future, num_frames - 1)
+    idx = start[:, None] + np.arange(L)[None, :]
+    valid = idx <= end[:, None]
+    return np.minimum(idx, num_frames - 1), valid, t - start
+
+
+@functools.partial(jax.jit, static_argnames=("apply_fn", "num_samples"))
+def _online_chunk(apply_fn, params, xw, mw, pos, key, *, num_samples):
+    means, sigmas = _sample(apply_fn, params, xw, key, num_samples, mw)  # (M, C, L, O)
+    rows = jnp.arange(xw.shape[0])
+    return means[:, rows, pos], sigmas[:, rows, pos]  # (M, C, O)
+
+
+def predict_online(
+    model, x, *, key: jax.Array | None = None, num_samples: int = 20, past: int = 130,
+    future: int = 30, chunk: int = 64, sigma_scale: float | None = None,
+) -> Prediction:
+    """Online mode: frame t from the window [t - past, t + future] (clipped at the edges).
+
+    Windows are gathered on the host, batched `chunk` at a time through one jitted MC-dropout
+    call (the last chunk is padded, so one compile per window length), and each window
+    contributes only its frame t. Each chunk uses `fold_in(key, chunk_index)`.
+
+    Args:
+      model: as in `predict_offline`.
+      x: (T, D) inputs of one sequence.
+      key, num_samples, sigma_scale: as in `predict_offline`.
+      past, future: window sizes in frames (paper: 130, 30).
+      chunk: windows per batched call (memory: chunk * window * M activations).
+
+    Returns:
+      `Prediction` of (T, O) arrays.
+    """
+    apply_fn, dim, params, stored = _resolve(model)
+    _check_key(key, num_samples)
+    x = np.asarray(x, np.float32)
+    if x.ndim != 2 or x.shape[-1] != (dim or x.shape[-1]) or x.shape[0] == 0:
+        raise ValueError(f"expected inputs of shape (time, {dim or 'D'}), got {x.shape}")
+    idx, valid, pos = window_indices(x.shape[0], past, future)
+    T, C = x.shape[0], max(1, min(chunk, x.shape[0]))
+    pad = -T % C
+    idx = np.concatenate([idx, np.repeat(idx[:1], pad, axis=0)])
+    valid = np.concatenate([valid, np.repeat(valid[:1], pad, axis=0)]).astype(np.float32)
+    pos = np.concatenate([pos, np.repeat(pos[:1], pad)]).astype(np.int32)
+    means, sigmas = [], []
+    for i, s in enumerate(range(0, T + pad, C)):
+        k = None if key is None else jax.random.fold_in(key, i)
+        m, sg = _online_chunk(
+            apply_fn, params, x[idx[s : s + C]], valid[s : s + C], pos[s : s + C], k,
+            num_samples=num_samples,
+        )
+        means.append(m)
+        sigmas.append(sg)
+    means = jnp.concatenate(means, axis=1)[:, :T]
+    sigmas = jnp.concatenate(sigmas, axis=1)[:, :T]
+    return _prediction(means, sigmas, stored if sigma_scale is None else float(sigma_scale))
