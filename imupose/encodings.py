@@ -188,8 +188,9 @@ def _decode_paper6(x: Array) -> Array:
     where r32 = r33 = 0 and the in-plane angle is free. There r12 resolves it: in the
     basis u' = normalize(e_x - r11 c1), v' = c1 x u' of the same plane,
     c2 = cos(b) u' + sin(b) v' with cos(b) = r12 / |e_x - r11 c1|. The sign of sin(b)
-    is taken from p . v'; when that is exactly 0 the rule is **r22 >= 0**
-    (sin(b) has the sign of v'_y; at c1 = (0, 0, s) v' = s e_y, so r22 = |sin(b)|).
+    is taken from p . v' where that exceeds its rounding noise (8 eps h, h = |c1 x e_z|);
+    otherwise (the degenerate case up to rounding) the rule is **r22 >= 0**: sin(b) gets
+    the sign of v'_y, and at c1 = (0, 0, s) v' = s e_y, so r22 = |sin(b)|.
 
     Blend: c2 = normalize(p + lam q), q the r12-based unit estimate,
     lam = 1e-3 r31^2 (|sin b| + eps). For consistent input q is parallel to p (same
@@ -222,7 +223,11 @@ def _decode_paper6(x: Array) -> Array:
     sin_b = jnp.where(sin2 > 0, jnp.sqrt(jnp.where(sin2 > 0, sin2, 1.0)), 0.0)
     pv = _dot(p, v2)
     rule = jnp.where(v2[..., 1] < 0, -1.0, 1.0)
-    sign = jnp.where(pv != 0, jnp.sign(pv), rule)
+    # p . v' ~ h^2 sin(b) carries rounding noise ~ eps * h (h = |c1 x e_z|); below that
+    # its sign is noise, so the documented rule decides instead.
+    h = _safe_norm(c1_x_ez)
+    informative = jnp.abs(pv) > 8.0 * float(np.finfo(x.dtype).eps) * h
+    sign = jnp.where(informative, jnp.sign(pv), rule)
     q = cos_b[..., None] * u2 + (sign * sin_b)[..., None] * v2
 
     lam = _FALLBACK_WEIGHT * r31 * r31 * (sin_b + float(np.finfo(x.dtype).eps))
