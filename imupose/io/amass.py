@@ -1,0 +1,96 @@
+"""AMASS .npz reader: SMPL(-H/-X) axis-angle poses, Z up -> the Y-up SMPL-24 `Motion`."""
+
+from __future__ import annotations
+
+import io
+import os
+
+import numpy as np
+
+from imupose import errors
+from imupose.motion import Motion
+
+# AMASS stores motion in a Z-up world; R_yup_zup maps Z-up coordinates to Y-up ones.
+R_YUP_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle (radians) -> (..., 3, 3) by Rodrigues, float64 NumPy."""
+    aa = np.asarray(aa, np.float64)
+    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
+    small = theta < 1e-8
+    axis = aa / np.where(small, 1.0, theta)
+    x, y, z = np.moveaxis(axis, -1, 0)
+    zero = np.zeros_like(x)
+    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(aa.shape[:-1] + (3, 3))
+    s = np.sin(theta)[..., None]
+    c = np.cos(theta)[..., None]
+    R = np.eye(3) + s * K + (1 - c) * (K @ K)
+    # First order for tiny angles: R = I + [aa]x.
+    ax, ay, az = np.moveaxis(aa, -1, 0)
+    R1 = np.eye(3) + np.stack([zero, -az, ay, az, zero, -ax, -ay, ax, zero], -1).reshape(R.shape)
+    return np.where(small[..., None], R1, R)
+
+
+def read_amass(source, name: str | None = None) -> Motion:
+    """Reads an AMASS npz (path or bytes) into a Motion at its own frame rate.
+
+    Keys: `poses` (T, 156 | 72 | 165 ...) axis-angle, first 66 values are the root and 21 body
+    joints (SMPL-H / SMPL-X hands are ignored; SMPL's two hand joints are identity unless a 72-wide
+    SMPL pose gives them), `trans` (T, 3) metres, `mocap_framerate` or `mocap_frame_rate`;
+    `betas` is not used (SMPL-24 offsets are the neutral template). The root orientation and the
+    translation are rotated from AMASS's Z-up world into the Y-up world.
+
+    Raises:
+      InputError: not an npz, missing/wrong keys or shapes, zero frames, NaN values.
+    """
+    if name is None:
+        name = os.fspath(source) if isinstance(source, (str, os.PathLike)) else "<npz>"
+    src = io.BytesIO(source) if isinstance(source, (bytes, bytearray, memoryview)) else source
+    try:
+        with np.load(src, allow_pickle=False) as z:
+            keys = set(z.files)
+            if "poses" not in keys:
+                raise errors.InputError(f"{name}: not an AMASS motion (no 'poses' key; keys: "
+                                        f"{', '.join(sorted(keys)) or 'none'})")
+            poses = np.asarray(z["poses"], np.float64)
+            trans = np.asarray(z["trans"], np.float64) if "trans" in keys else None
+            fps = None
+            for k in ("mocap_framerate", "mocap_frame_rate"):
+                if k in keys:
+                    fps = float(np.asarray(z[k]).reshape(-1)[0])
+    except errors.InputError:
+        raise
+    except (OSError, ValueError, EOFError) as e:
+        raise errors.InputError(f"{name}: cannot read npz ({e})") from None
+    except Exception as e:  # zipfile.BadZipFile and friends
+        raise errors.InputError(f"{name}: cannot read npz ({type(e).__name__}: {e})") from None
+    if fps is None:
+        raise errors.InputError(f"{name}: no 'mocap_framerate' or 'mocap_frame_rate' key")
+    if not fps > 0 or not np.isfinite(fps):
+        raise errors.InputError(f"{name}: bad frame rate {fps}")
+    if poses.ndim != 2 or poses.shape[1] < 66 or poses.shape[1] % 3:
+        raise errors.InputError(f"{name}: 'poses' must be (T, 72|156|...) got {poses.shape}")
+    T = poses.shape[0]
+    if T == 0:
+        raise errors.InputError(f"{name}: zero-length motion (0 frames)")
+    if trans is None:
+        raise errors.InputError(f"{name}: no 'trans' key")
+    if trans.shape != (T, 3):
+        raise errors.InputError(f"{name}: 'trans' must be ({T}, 3), got {trans.shape}")
+    if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(trans))):
+        raise errors.InputError(f"{name}: NaN or infinite values in poses/trans")
+    aa = np.zeros((T, 24, 3))
+    aa[:, :22] = poses[:, :66].reshape(T, 22, 3)
+    if poses.shape[1] == 72:
+        aa[:, 22:] = poses[:, 66:72].reshape(T, 2, 3)
+    R = axis_angle_to_matrix(aa)
+    R[:, 0] = R_YUP_ZUP @ R[:, 0]
+    # SMPL puts the pelvis at J0 + trans (J0: rest pelvis position). Rotating the whole Z-up
+    # world gives pelvis_yup = C (J0 + trans), so trans_yup = C (J0 + trans) - J0 (neutral J0).
+    from imupose import skeleton
+
+    j0 = np.asarray(skeleton.OFFSETS[0], np.float64)
+    tr = (j0 + trans) @ R_YUP_ZUP.T - j0
+    return Motion(rot=R.astype(np.float32), fps=fps, name=name, trans=tr.astype(np.float32),
+                  source_fps=fps)

@@ -1,0 +1,111 @@
+"""BVH parser and SMPL-24 writer: channel orders, round trip, bad input."""
+
+import numpy as np
+import pytest
+
+from imupose import errors, retarget
+from imupose.io import amass, bvh
+from imupose.motion import Motion
+
+_TWO_JOINT = """HIERARCHY
+ROOT Hips
+{
+  OFFSET 0 0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT Knee
+  {
+    OFFSET 0 -40 0
+    CHANNELS 3 Xrotation Yrotation Zrotation
+    End Site
+    {
+      OFFSET 0 -40 0
+    }
+  }
+}
+MOTION
+Frames: 2
+Frame Time: 0.0333333
+1 2 3 10 20 30 40 50 60
+0 0 0 0 0 0 0 0 0
+"""
+
+
+def _angle_deg(A, B):
+    c = (np.trace(np.swapaxes(A, -1, -2) @ B, axis1=-2, axis2=-1) - 1) / 2
+    return np.rad2deg(np.arccos(np.clip(c, -1, 1)))
+
+
+def random_motion(T=20, seed=0, fps=30.0, name="synthetic"):
+    rng = np.random.default_rng(seed)
+    rot = amass.axis_angle_to_matrix(rng.normal(0.0, 0.5, (T, 24, 3))).astype(np.float32)
+    trans = rng.normal(0, 0.3, (T, 3)).astype(np.float32)
+    return Motion(rot=rot, fps=fps, name=name, trans=trans, source_fps=fps)
+
+
+@pytest.mark.parametrize("order", ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"])
+def test_euler_round_trip(order):
+    rng = np.random.default_rng(1)
+    a = rng.uniform(-3, 3, (200, 3))
+    a[:, 1] = rng.uniform(-1.5, 1.5, 200)
+    a[:3, 1] = np.pi / 2  # gimbal lock
+    R = bvh.euler_to_matrix(a, order)
+    np.testing.assert_allclose(bvh.euler_to_matrix(bvh.matrix_to_euler(R, order), order), R, atol=1e-9)
+
+
+def test_parse_channel_orders_and_positions():
+    d = bvh.parse_bvh(_TWO_JOINT, name="two.bvh")
+    assert d.skeleton.names == ("Hips", "Knee")
+    assert d.skeleton.parents == (-1, 0)
+    assert d.num_frames == 2 and d.fps == 30.0
+    L = d.local_rotations()
+    r = np.deg2rad
+    np.testing.assert_allclose(L[0, 0], bvh._axis_rot(r(10), 2) @ bvh._axis_rot(r(20), 0)
+                               @ bvh._axis_rot(r(30), 1), atol=1e-12)
+    np.testing.assert_allclose(L[0, 1], bvh._axis_rot(r(40), 0) @ bvh._axis_rot(r(50), 1)
+                               @ bvh._axis_rot(r(60), 2), atol=1e-12)
+    np.testing.assert_allclose(L[1], np.broadcast_to(np.eye(3), (2, 3, 3)), atol=1e-12)
+    tr = d.translations()
+    np.testing.assert_allclose(tr[0, 0], [1, 2, 3])
+    np.testing.assert_allclose(tr[0, 1], [0, -40, 0])
+    assert d.skeleton.has_end_site.tolist() == [False, True]
+
+
+@pytest.mark.parametrize("skeleton", ["auto", "smpl"])
+def test_smpl_round_trip(tmp_path, skeleton):
+    m = random_motion(T=25)
+    path = tmp_path / "smpl.bvh"
+    bvh.write_smpl_bvh(m, path)
+    d = bvh.read_bvh(path)
+    rot, trans = retarget.retarget(d, skeleton)
+    assert rot.shape == (25, 24, 3, 3)
+    err = _angle_deg(rot.astype(np.float64), m.rot.astype(np.float64))
+    assert err.max() < 0.1, err.max()
+    np.testing.assert_allclose(trans, m.trans, atol=1e-4)
+    assert d.fps == pytest.approx(30.0)
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        (_TWO_JOINT[: _TWO_JOINT.index("0 0 0 0 0 0 0 0 0")], "truncated"),
+        (_TWO_JOINT.replace("MOTION", "").replace("Frames", "X"), "no MOTION"),
+        (_TWO_JOINT[:60], "no MOTION"),
+        (_TWO_JOINT.replace("40 50 60", "40 nan 60"), "NaN"),
+        (_TWO_JOINT.replace("40 50 60", "40 abc 60"), "non-numeric"),
+        (_TWO_JOINT.replace("Frames: 2", "Frames: 0"), "zero-length"),
+        (_TWO_JOINT.replace("OFFSET 0 -40 0\n    CHANNELS", "OFFSET 0 -40\n    CHANNELS"), "malformed"),
+        (_TWO_JOINT.replace("  }\n}\nMOTION", "  }\nMOTION"), "unbalanced"),
+        (_TWO_JOINT.replace("Xrotation Yrotation Zrotation", "Xrotation Yrotation Wrotation"), "unknown channel"),
+        ("hello world", "no MOTION"),
+    ],
+)
+def test_bad_bvh(text, problem):
+    with pytest.raises(errors.InputError) as e:
+        bvh.parse_bvh(text, name="bad.bvh")
+    msg = str(e.value)
+    assert msg.startswith("bad.bvh: ") and problem in msg and "\n" not in msg
+
+
+def test_read_missing_file(tmp_path):
+    with pytest.raises(errors.InputError, match="cannot read"):
+        bvh.read_bvh(tmp_path / "nope.bvh")
