@@ -314,10 +314,10 @@ def tpose_reference(sk: bvh_io.BVHSkeleton, jm: JointMap) -> dict[str, np.ndarra
         target = np.asarray(CANONICAL_DIRECTIONS[k], float)
         bone = None
         c = _CHAIN_CHILD.get(k)
-        while c is not None and c not in idx:
+        while c is not None and bone is None:  # next mapped joint down the chain at a distance
+            if c in idx:
+                bone = _unit(P0[idx[c]] - P0[j])
             c = _CHAIN_CHILD.get(c)
-        if c is not None:
-            bone = _unit(P0[idx[c]] - P0[j])
         if bone is None:
             kids = [i for i, p in enumerate(sk.parents) if p == j]
             for i in kids:
