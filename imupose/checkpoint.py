@@ -1,0 +1,378 @@
+"""Checkpoint layout, Orbax manager, trained-model loading and the shipped-weights format."""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import shutil
+import warnings
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from imupose import configs
+from imupose.errors import InputError
+
+# Layout of a training workdir:
+#   WORKDIR/config.json          the run's config (configs.to_json), also copied into ckpt/
+#   WORKDIR/metrics.jsonl        one JSON object per log/eval line
+#   WORKDIR/calibration.json     {"sigma_scale": s} once `save_sigma_scale` ran (optional)
+#   WORKDIR/ckpt/config.json     config of the checkpoints (evaluate/predict need only this directory)
+#   WORKDIR/ckpt/model.json      encodings: input/output kind, rate/acc inputs, fps, dims
+#   WORKDIR/ckpt/<step>/state    the flax TrainState (Orbax StandardSave)
+#   WORKDIR/ckpt/<step>/meta     JSON: data-pipeline position (epoch, batch_in_epoch, step), early-stopping
+#                                state, config and encodings, so each step directory is self-contained
+# Orbax keeps LatestN(1) (for resuming) united with BestN(1) by validation loss (for evaluation).
+# A shipped-weights directory (`export_weights`) holds params.npz, config.json, meta.json and README.md.
+
+CKPT_SUBDIR = "ckpt"
+WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
+SHIPPED_FORMAT = "imupose-weights-v1"
+
+
+class LoadedModel(NamedTuple):
+    """A trained model ready for `model.apply(params, x, config=config.model, ...)`.
+
+    meta: dict with at least sigma_scale (float, 1.0 unless calibrated), step, format ("orbax" | "npz"),
+      path (the model directory), input_kind and output_kind.
+    """
+
+    config: configs.Config
+    params: Any
+    meta: dict
+
+
+def _val_loss(m) -> float:
+    return m["val_loss"]
+
+
+def manager_options(*, read_only: bool = False) -> ocp.CheckpointManagerOptions:
+    """Options of the conventions' recipe: best_fn on val_loss, LatestN(1) united with BestN(1)."""
+    policy = ocp.checkpoint_managers.AnyPreservationPolicy([
+        ocp.checkpoint_managers.LatestN(1),
+        ocp.checkpoint_managers.BestN(get_metric_fn=_val_loss, reverse=True, n=1),
+    ])
+    return ocp.CheckpointManagerOptions(
+        best_fn=_val_loss, best_mode="min", preservation_policy=policy, read_only=read_only,
+    )
+
+
+def open_manager(workdir, *, read_only: bool = False) -> ocp.CheckpointManager:
+    """The CheckpointManager of WORKDIR/ckpt; use it as a context manager."""
+    d = ckpt_dir(workdir)
+    return ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=read_only))
+
+
+def ckpt_dir(workdir) -> pathlib.Path:
+    return pathlib.Path(workdir) / CKPT_SUBDIR
+
+
+def encoding_info(cfg: configs.Config) -> dict:
+    """What a consumer needs to build inputs and decode outputs of this model."""
+    d = cfg.data
+    return {
+        "input_kind": d.input_kind, "output_kind": d.output_kind, "use_rate": d.use_rate,
+        "use_acc": d.use_acc, "fps": d.fps, "input_dim": cfg.model.input_dim,
+        "output_dim": cfg.model.output_dim, "aux_dim": cfg.model.aux_dim,
+    }
+
+
+def write_run_files(workdir, cfg: configs.Config) -> None:
+    """config.json in WORKDIR and WORKDIR/ckpt, model.json (encodings) in WORKDIR/ckpt."""
+    d = ckpt_dir(workdir)
+    d.mkdir(parents=True, exist_ok=True)
+    text = configs.to_json(cfg)
+    for path in (pathlib.Path(workdir) / "config.json", d / "config.json"):
+        _atomic_write(path, text)
+    _atomic_write(d / "model.json", json.dumps(encoding_info(cfg), indent=2, sort_keys=True))
+
+
+def _atomic_write(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def finite_or_big(v: float) -> float:
+    """Orbax stores metrics as JSON: NaN/inf become a large finite number (never 'best')."""
+    v = float(v)
+    return v if math.isfinite(v) else 1e30
+
+
+def save(mngr: ocp.CheckpointManager, step: int, state, meta: dict, val_loss: float) -> None:
+    """Saves the TrainState (a host copy, so donated device buffers can be reused) and the meta JSON."""
+    host_state = jax.device_get(state)
+    mngr.save(
+        step,
+        args=ocp.args.Composite(state=ocp.args.StandardSave(host_state), meta=ocp.args.JsonSave(meta)),
+        metrics={"val_loss": finite_or_big(val_loss)},
+    )
+
+
+def restore(mngr: ocp.CheckpointManager, step: int, state_like):
+    """(state, meta) of `step`, restored into the structure of `state_like` (a TrainState)."""
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state_like)
+    out = mngr.restore(
+        step,
+        args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+    )
+    return out["state"], dict(out["meta"])
+
+
+# ----------------------------------------------------------------------------- loading trained models
+
+
+def available_models() -> list[str]:
+    """Names of shipped models under imupose/weights/."""
+    if not WEIGHTS_DIR.is_dir():
+        return []
+    return sorted(p.name for p in WEIGHTS_DIR.iterdir() if p.is_dir() and _is_model_dir(p))
+
+
+def _is_model_dir(p: pathlib.Path) -> bool:
+    return (p / "params.npz").is_file() or (p / CKPT_SUBDIR).is_dir() or (p / "config.json").is_file()
+
+
+def resolve(path_or_name) -> pathlib.Path:
+    """A model directory from a path (workdir, its ckpt/ dir, a step dir, shipped dir) or shipped name."""
+    p = pathlib.Path(path_or_name)
+    if p.exists():
+        if not p.is_dir():
+            raise InputError(f"{p}: expected a checkpoint directory or a shipped model name, got a file")
+        return p
+    name = str(path_or_name)
+    if "/" not in name and "\\" not in name and (WEIGHTS_DIR / name).is_dir():
+        return WEIGHTS_DIR / name
+    names = available_models()
+    shipped = ", ".join(names) if names else "none shipped yet (train one: imupose train --config tiny)"
+    raise InputError(f"{name}: no such checkpoint directory or shipped model; shipped models: {shipped}")
+
+
+def _read_json(path: pathlib.Path, what: str) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read the {what} ({e})") from None
+
+
+def _read_config(*candidates: pathlib.Path) -> configs.Config:
+    for c in candidates:
+        if c.is_file():
+            try:
+                return configs.from_dict(_read_json(c, "model config"))
+            except (KeyError, TypeError) as e:
+                raise InputError(f"{c}: not an imupose config ({e})") from None
+    raise InputError(f"{candidates[0].parent}: no config.json (is this an imupose checkpoint directory?)")
+
+
+def _sigma_scale(*dirs: pathlib.Path) -> float:
+    for d in dirs:
+        f = d / "calibration.json"
+        if f.is_file():
+            s = _read_json(f, "calibration").get("sigma_scale", 1.0)
+            return float(s)
+    return 1.0
+
+
+def load_model(path_or_name) -> LoadedModel:
+    """Loads a trained model for inference.
+
+    Args:
+      path_or_name: a training workdir (its best checkpoint is loaded), its ckpt/ directory, one step
+        directory inside it, a shipped-weights directory (from `export_weights`), or the name of a
+        shipped model under imupose/weights/.
+
+    Returns:
+      LoadedModel(config, params (float32), meta) with meta["sigma_scale"] from calibration.json (1.0 if
+      absent).
+
+    Raises:
+      InputError: unknown name (the message lists shipped models), missing config, no readable checkpoint.
+    """
+    p = resolve(path_or_name)
+    if (p / "params.npz").is_file():
+        return _load_npz(p)
+    if (p / CKPT_SUBDIR).is_dir():
+        return _load_orbax(p / CKPT_SUBDIR, root=p)
+    if p.name.isdigit() and (p.parent / "config.json").is_file():
+        return _load_orbax(p.parent, root=p.parent.parent, step=int(p.name))
+    if (p / "config.json").is_file() and any(c.name.isdigit() for c in p.iterdir()):
+        return _load_orbax(p, root=p.parent)
+    raise InputError(f"{p}: not an imupose checkpoint (no {CKPT_SUBDIR}/, params.npz or step directories)")
+
+
+def _abstract_state(cfg: configs.Config):
+    from imupose import train  # circular at import time: train uses this module
+
+    return jax.eval_shape(lambda k: train.create_train_state(k, cfg), jax.random.key(0))
+
+
+def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None) -> LoadedModel:
+    cfg = _read_config(d / "config.json", root / "config.json")
+    abstract = _abstract_state(cfg)
+    with ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=True)) as mngr:
+        steps = sorted(mngr.all_steps(), reverse=True)
+        if not steps:
+            raise InputError(f"{d}: no complete checkpoint in this directory")
+        if step is not None:
+            if step not in steps:
+                raise InputError(f"{d}: no checkpoint for step {step} (have {sorted(steps)})")
+            order = [step]
+        else:
+            best = mngr.best_step()
+            order = ([best] if best is not None else []) + [s for s in steps if s != best]
+        errors = []
+        for s in order:
+            try:
+                out = mngr.restore(
+                    s,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                    ),
+                )
+            except Exception as e:  # noqa: BLE001 - any failure means this step is unreadable
+                errors.append(f"step {s}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+                continue
+            if errors:
+                warnings.warn(
+                    f"{d}: checkpoint(s) unreadable ({'; '.join(errors)}); loaded step {s} instead",
+                    stacklevel=2,
+                )
+            meta = dict(out["meta"] or {})
+            params = out["state"].params
+            break
+        else:
+            raise InputError(f"{d}: no readable checkpoint ({'; '.join(errors)})")
+    info = encoding_info(cfg)
+    meta = {
+        **info, "step": int(s), "format": "orbax", "path": str(root),
+        "epoch": meta.get("epoch"), "best_val_loss": meta.get("best_val_loss"),
+        "sigma_scale": _sigma_scale(root, d),
+    }
+    return LoadedModel(cfg, params, meta)
+
+
+def _load_npz(d: pathlib.Path) -> LoadedModel:
+    cfg = _read_config(d / "config.json")
+    try:
+        with np.load(d / "params.npz") as z:
+            flat = {k: np.asarray(z[k]) for k in z.files}
+    except (OSError, ValueError, EOFError) as e:
+        raise InputError(f"{d / 'params.npz'}: cannot read the weights ({e})") from None
+    params = _unflatten({k: jnp.asarray(v, jnp.float32) for k, v in flat.items()})
+    from imupose import model
+
+    expected = jax.eval_shape(lambda k: model.init(k, cfg.model, impl=_impl_of(params)), jax.random.key(0))
+    got = jax.tree.map(lambda a: a.shape, params)
+    if jax.tree.map(lambda a: a.shape, expected) != got:
+        raise InputError(f"{d / 'params.npz'}: the weights do not match config.json (partial or corrupt?)")
+    extra = _read_json(d / "meta.json", "model metadata") if (d / "meta.json").is_file() else {}
+    meta = {
+        **encoding_info(cfg), "step": extra.get("step"), "format": "npz", "path": str(d),
+        "sigma_scale": _sigma_scale(d),
+    }
+    return LoadedModel(cfg, params, meta)
+
+
+def _impl_of(params) -> str:
+    from imupose import model
+
+    return model.detect_impl(params)
+
+
+def _flatten(tree, prefix: str = "") -> dict:
+    out = {}
+    for k, v in tree.items():
+        key = f"{prefix}{k}"
+        if hasattr(v, "items"):
+            out.update(_flatten(v, key + "/"))
+        else:
+            out[key] = v
+    return out
+
+
+def _unflatten(flat: dict) -> dict:
+    out: dict = {}
+    for key, v in flat.items():
+        node = out
+        *parents, leaf = key.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return out
+
+
+def save_sigma_scale(path_or_name, s: float) -> pathlib.Path:
+    """Stores a fitted sigma scale in the model directory's calibration.json; returns that file."""
+    s = float(s)
+    if not (math.isfinite(s) and s > 0):
+        raise ValueError(f"sigma scale must be a positive finite number, got {s}")
+    d = resolve(path_or_name)
+    if d.name == CKPT_SUBDIR and not (d / CKPT_SUBDIR).is_dir():
+        d = d.parent
+    f = d / "calibration.json"
+    data = _read_json(f, "calibration") if f.is_file() else {}
+    data["sigma_scale"] = s
+    _atomic_write(f, json.dumps(data, indent=2, sort_keys=True))
+    return f
+
+
+_MODEL_CARD = """# imupose model: {name}
+
+BiRAE (Butt et al., IEEE Access 2021) trained with imupose {version}.
+
+- config: `{name}` (see config.json); inputs `{input_kind}` ({input_dim} per frame), outputs `{output_kind}`
+  ({output_dim} per frame) with a per-component sigma
+- parameters: {num_params} stored as {dtype} (loaded as float32)
+- exported from: `{source}`, step {step}
+- sigma scale: {sigma_scale}
+
+Training data, validation results and intended use: TODO(maintainer): fill in before shipping.
+"""
+
+
+def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
+    """Writes a small self-contained shipped-weights directory from a trained model.
+
+    Args:
+      workdir: anything `load_model` accepts (its best checkpoint is exported).
+      out_dir: directory to write (created; existing files are replaced): params.npz (params cast to
+        `dtype`), config.json, meta.json, README.md (model card stub) and calibration.json if calibrated.
+      dtype: "float16" | "bfloat16" is not storable in npz, so "float16" or "float32".
+
+    Returns:
+      out_dir as a Path.
+    """
+    if dtype not in ("float16", "float32"):
+        raise ValueError(f"export dtype must be float16 or float32, got {dtype!r}")
+    loaded = load_model(workdir)
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    flat = {k: np.asarray(v).astype(dtype) for k, v in _flatten(jax.device_get(loaded.params)).items()}
+    tmp = out / "params.tmp.npz"
+    np.savez_compressed(tmp, **flat)
+    tmp.replace(out / "params.npz")
+    _atomic_write(out / "config.json", configs.to_json(loaded.config))
+    from imupose import __version__, model
+
+    meta = {
+        "format": SHIPPED_FORMAT, "dtype": dtype, "step": loaded.meta.get("step"),
+        "source": str(loaded.meta.get("path")), "num_params": model.num_params(loaded.params),
+        "imupose_version": __version__, **encoding_info(loaded.config),
+    }
+    _atomic_write(out / "meta.json", json.dumps(meta, indent=2, sort_keys=True))
+    card = _MODEL_CARD.format(
+        name=loaded.config.name, version=__version__, dtype=dtype, sigma_scale=loaded.meta["sigma_scale"],
+        **{k: meta[k] for k in ("input_kind", "input_dim", "output_kind", "output_dim", "num_params", "source",
+                                 "step")},
+    )
+    if not (out / "README.md").exists():
+        (out / "README.md").write_text(card)
+    src_cal = pathlib.Path(loaded.meta["path"]) / "calibration.json"
+    if src_cal.is_file() and src_cal.resolve() != (out / "calibration.json").resolve():
+        shutil.copyfile(src_cal, out / "calibration.json")
+    return out

@@ -1,0 +1,193 @@
+"""Tests for the loss, the train/eval steps and the resumable training loop (tiny config, fake data)."""
+
+import dataclasses
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imupose import checkpoint, configs, train
+from imupose.batch import Batch, RawBatch
+
+
+class FakeSource:
+    """A DataSource with random, learnable data: y is a fixed smooth function of x."""
+
+    def __init__(self, cfg, n_train=5, n_val=2, seed=0):
+        self.cfg = cfg
+        b, t, d, o = cfg.train.batch_size, cfg.data.window, cfg.model.input_dim, cfg.model.output_dim
+        rng = np.random.default_rng(seed)
+        self.d, self.o = d, o
+        self.w = rng.normal(size=(d, o)).astype(np.float32) / np.sqrt(d)
+        # RawBatch.rot carries the inputs here (the fake make_batch ignores rotations' meaning).
+        self.train = [
+            RawBatch(rot=rng.normal(size=(b, t, 24, 3, 3)).astype(np.float32), mask=self._mask(rng, b, t))
+            for _ in range(n_train)
+        ]
+        self.val = [self._batch(None, RawBatch(
+            rot=rng.normal(size=(b, t, 24, 3, 3)).astype(np.float32), mask=self._mask(rng, b, t)))
+            for _ in range(n_val)]
+
+    @staticmethod
+    def _mask(rng, b, t):
+        lengths = rng.integers(t // 2, t + 1, size=b)
+        return (np.arange(t)[None] < lengths[:, None]).astype(np.float32)
+
+    def num_train_batches(self):
+        return len(self.train)
+
+    def train_epoch(self, epoch, start=0):
+        order = np.random.default_rng([self.cfg.train.seed, epoch]).permutation(len(self.train))
+        for i in order[start:]:
+            yield self.train[i]
+
+    def _batch(self, key, raw):
+        b, t = raw.mask.shape
+        x = jnp.asarray(raw.rot.reshape(b, t, -1)[..., : self.d]) * 0.5
+        if key is not None:
+            x = x + 0.01 * jax.random.normal(key, x.shape)
+        y = jnp.sin(x @ jnp.asarray(self.w))
+        m = jnp.asarray(raw.mask)
+        return Batch(x=x * m[..., None], y=y * m[..., None], mask=m, aux=jnp.zeros((b, t, 0), jnp.float32))
+
+    def make_batch(self, key, raw, *, augment):
+        return self._batch(key if augment else None, raw)
+
+    def val_batches(self):
+        return self.val
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _fast_compile():
+    """Tiny models: XLA's optimisation passes cost more than they save (as flax lm1b's train_test)."""
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return configs.get_config("tiny")
+
+
+def _params_equal(a, b):
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_gaussian_nll_matches_formula():
+    rng = np.random.default_rng(0)
+    mean, y = rng.normal(size=(2, 3, 4)), rng.normal(size=(2, 3, 4))
+    sigma = rng.uniform(0.5, 2.0, size=(2, 3, 4))
+    mask = np.array([[1, 1, 0], [1, 0, 0]], np.float32)
+    want = np.mean([
+        sum(np.sum((y[b, t] - mean[b, t]) ** 2 / sigma[b, t] ** 2 + np.log(sigma[b, t] ** 2))
+            for t in range(3) if mask[b, t]) for b in range(2)
+    ])
+    got = train.gaussian_nll(*(jnp.asarray(a, jnp.float32) for a in (mean, sigma, y)), jnp.asarray(mask))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+
+
+def test_train_one_step_and_retrace_guard(cfg):
+    src = FakeSource(cfg)
+    batch = src.make_batch(jax.random.key(0), src.train[0], augment=True)
+    state = train.create_train_state(jax.random.key(0), cfg)
+    step = jax.jit(chex.assert_max_traces(train.train_step, n=1), donate_argnums=0)
+    key = jax.random.key(1)
+    losses = []
+    for _ in range(6):
+        state, m = step(state, batch, key)
+        losses.append(float(m["loss"]))
+    assert all(np.isfinite(losses))
+    assert losses[-1] < losses[0]
+    assert int(state.step) == 6
+    assert set(m) >= {"loss", "nll", "mse", "grad_norm"}
+
+
+def test_aux_loss_enters_the_loss():
+    cfg = configs.get_config("tiny", ["data.input_kind=pitchroll3", "data.use_rate=true"])
+    state = train.create_train_state(jax.random.key(0), cfg)
+    b, t = 2, 5
+    x = jax.random.normal(jax.random.key(1), (b, t, cfg.model.input_dim))
+    batch = Batch(x=x, y=jnp.zeros((b, t, 45)), mask=jnp.ones((b, t)), aux=x[..., -15:])
+    _, m = jax.jit(train.train_step)(state, batch, jax.random.key(2))
+    np.testing.assert_allclose(m["loss"], m["nll"] + cfg.train.aux_weight * m["aux_loss"], rtol=1e-5)
+
+
+def test_eval_step_aggregates_exactly(cfg):
+    src = FakeSource(cfg)
+    params = train.create_train_state(jax.random.key(0), cfg).params
+    whole = src.val[0]
+    halves = [Batch(*(a[i : i + 2] for a in whole)) for i in (0, 2)]
+    fn = jax.jit(train.eval_step, static_argnames="config")
+    a = train.evaluate(fn, params, [whole], cfg)
+    b = train.evaluate(fn, params, halves, cfg)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-5)
+    assert set(a) >= {"val_loss", "nll", "mse"}
+    if "mpjae_deg" in a:
+        assert 0.0 <= a["mpjae_deg"] <= 180.0
+
+
+def test_train_and_evaluate_end_to_end(cfg, tmp_path):
+    src = FakeSource(cfg, n_train=7)
+    res = train.train_and_evaluate(cfg, tmp_path, src)
+    assert res["steps"] == cfg.train.max_steps == 12
+    assert res["stop_reason"] == "max_steps"
+    assert res["best_step"] in (6, 12)
+    assert (tmp_path / "config.json").is_file() and (tmp_path / "ckpt" / "config.json").is_file()
+    assert configs.from_dict(json.loads((tmp_path / "ckpt" / "config.json").read_text())) == cfg
+    lines = [json.loads(s) for s in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in lines if r["type"] == "eval"]
+    assert [r["step"] for r in evals] == [6, 12]
+    assert all(np.isfinite(r["val_loss"]) for r in evals)
+    with checkpoint.open_manager(tmp_path, read_only=True) as mngr:
+        assert mngr.best_step() == res["best_step"]
+        restored, meta = checkpoint.restore(mngr, mngr.best_step(), res["state"])
+    assert int(restored.step) == res["best_step"]
+    assert meta["step"] == res["best_step"] and meta["input_kind"] == "paper6"
+    # 7 batches per epoch: step 12 = epoch 1, batch 5
+    with checkpoint.open_manager(tmp_path, read_only=True) as mngr:
+        _, meta = checkpoint.restore(mngr, 12, res["state"])
+    assert (meta["epoch"], meta["batch_in_epoch"]) == (1, 5)
+
+
+def test_resume_equals_uninterrupted(cfg, tmp_path):
+    full_cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_epochs=10))
+    src = FakeSource(full_cfg)
+    full = train.train_and_evaluate(full_cfg, tmp_path / "full", src)
+    part_cfg = dataclasses.replace(full_cfg, train=dataclasses.replace(full_cfg.train, max_steps=6))
+    first = train.train_and_evaluate(part_cfg, tmp_path / "resumed", src)
+    assert first["steps"] == 6
+    resumed = train.train_and_evaluate(full_cfg, tmp_path / "resumed", src)
+    assert resumed["steps"] == full["steps"] == 12
+    assert _params_equal(resumed["state"].params, full["state"].params)
+    assert _params_equal(resumed["state"].opt_state, full["state"].opt_state)
+    assert resumed["best_step"] == full["best_step"]
+    # a finished run resumes to nothing new
+    again = train.train_and_evaluate(full_cfg, tmp_path / "resumed", src)
+    assert again["steps"] == 12 and _params_equal(again["state"].params, full["state"].params)
+
+
+def test_per_epoch_eval_and_early_stopping(cfg, tmp_path):
+    c = dataclasses.replace(cfg, train=dataclasses.replace(
+        cfg.train, eval_every=0, max_steps=0, max_epochs=50, patience=1, learning_rate=0.0))
+    res = train.train_and_evaluate(c, tmp_path, FakeSource(c, n_train=2))
+    # lr 0: the loss never improves after the first evaluation, so patience 1 stops at the second epoch
+    assert res["stop_reason"] == "early_stopping"
+    assert res["steps"] == 4 and res["epochs"] == 2
+    assert res["best_step"] in (2, 4)  # equal losses: Orbax keeps the later checkpoint as the best
+
+
+def test_init_from_loads_params(cfg, tmp_path):
+    c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=2, eval_every=2))
+    src = FakeSource(c, n_train=2)
+    base = train.train_and_evaluate(c, tmp_path / "base", src)
+    c0 = dataclasses.replace(c, train=dataclasses.replace(c.train, learning_rate=0.0, seed=7))
+    tuned = train.train_and_evaluate(c0, tmp_path / "tuned", src, init_from=tmp_path / "base")
+    best = checkpoint.load_model(tmp_path / "base").params
+    assert _params_equal(tuned["state"].params, best)  # lr 0 keeps the loaded weights
+    assert base["best_step"] == 2
