@@ -264,6 +264,8 @@ def prepare(sources, out, *, fps: float = 60.0, skeleton="auto", split=(70, 20, 
                     return Bank(out).summary()
         except (OSError, ValueError, errors.InputError):
             pass
+    if os.path.exists(out) and not _replaceable(out):
+        raise errors.InputError(f"{out}: exists and is not a motion bank; refusing to replace it")
     parent = os.path.dirname(os.path.abspath(out)) or "."
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=".bank-tmp-", dir=parent)
@@ -278,8 +280,6 @@ def prepare(sources, out, *, fps: float = 60.0, skeleton="auto", split=(70, 20, 
             os.rename(out, os.path.join(old, "bank"))
             os.rename(tmp, out)
             shutil.rmtree(old, ignore_errors=True)
-        elif os.path.exists(out):
-            raise errors.InputError(f"{out}: exists and is not a directory")
         else:
             os.rename(tmp, out)
         os.chmod(out, 0o755)  # mkdtemp made it 0700
@@ -291,6 +291,19 @@ def prepare(sources, out, *, fps: float = 60.0, skeleton="auto", split=(70, 20, 
         print(f"imupose prepare: {len(meta['flagged'])} sequence(s) have a joint rotated beyond "
               f"{FLAG_ANGLE_DEG:.0f} deg (listed in {meta_path})", file=sys.stderr)
     return summary
+
+
+def _replaceable(out: str) -> bool:
+    """An existing `out` may be replaced only if it is an empty directory or an imupose bank."""
+    if not os.path.isdir(out):
+        return False
+    if not os.listdir(out):
+        return True
+    try:
+        with open(os.path.join(out, "meta.json")) as f:
+            return json.load(f).get("format") == "imupose-bank"
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
