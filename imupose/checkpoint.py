@@ -342,7 +342,7 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
       workdir: anything `load_model` accepts (its best checkpoint is exported).
       out_dir: directory to write (created; existing files are replaced): params.npz (params cast to
         `dtype`), config.json, meta.json, README.md (model card stub) and calibration.json if calibrated.
-      dtype: "float16" | "bfloat16" is not storable in npz, so "float16" or "float32".
+      dtype: storage dtype, "float16" (default, half the size) or "float32" (npz cannot hold bfloat16).
 
     Returns:
       out_dir as a Path.
