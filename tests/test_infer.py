@@ -125,3 +125,13 @@ def test_real_model_online_matches_window():
     off = infer.predict_offline((cfg, params), x[None], num_samples=1)
     full = infer.predict_online((cfg, params), x, num_samples=1, past=20, future=20)
     np.testing.assert_allclose(full.mean, off.mean[0], rtol=1e-4, atol=1e-5)
+
+
+def test_no_retrace_for_same_config(fake):
+    cfg = dataclasses.replace(configs.get_config("tiny").model, dense=8, hidden=4)
+    params = pytest.importorskip("imupose.model").init(jax.random.key(0), cfg)
+    x = jnp.zeros((1, 5, cfg.input_dim))
+    infer.predict_offline((cfg, params), x, key=jax.random.key(1), num_samples=2)
+    n = infer.mc_dropout_sample._cache_size()
+    infer.predict_offline((dataclasses.replace(cfg), params), x + 1.0, key=jax.random.key(2), num_samples=2)
+    assert infer.mc_dropout_sample._cache_size() == n

@@ -1,0 +1,116 @@
+"""End to end `imupose evaluate` and `imupose predict` on an untrained tiny model (CPU, seconds)."""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from imupose import cli, configs, data, model, predict, sensors, synth
+
+TINY = dataclasses.replace(
+    configs.get_config("tiny"),
+)
+TINY = dataclasses.replace(TINY, model=dataclasses.replace(TINY.model, dense=8, hidden=4))
+
+
+def _flatten(tree, prefix=""):
+    out = {}
+    for k, v in tree.items():
+        if hasattr(v, "items"):
+            out.update(_flatten(v, f"{prefix}{k}/"))
+        else:
+            out[f"{prefix}{k}"] = np.asarray(v)
+    return out
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    """A shipped-weights style directory (params.npz + config.json) of an untrained tiny model."""
+    d = tmp_path_factory.mktemp("model")
+    params = model.init(jax.random.key(0), TINY.model)
+    np.savez(d / "params.npz", **_flatten(jax.device_get(params)))
+    (d / "config.json").write_text(configs.to_json(TINY))
+    return d
+
+
+@pytest.fixture
+def small_bank(monkeypatch):
+    """`data.open_bank` returns a few short procedural clips (train/val/test split)."""
+    bank = data.synthetic_bank(TINY, seed=3, n=10)
+    monkeypatch.setattr(data, "open_bank", lambda path: bank)
+    return bank
+
+
+def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
+    out = tmp_path / "res.json"
+    rc = cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mc-samples", "3",
+                   "--json", str(out), "--plots", str(tmp_path / "plots")])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    for k in ("mpjae_deg", "per_joint_deg", "global_angle_deg", "sip_deg", "jerk", "coverage_1sigma",
+              "coverage_2sigma", "nll", "ece", "spearman_sigma_error", "ause", "sigma_scale", "frames",
+              "sequences", "mode", "mc_samples", "fps"):
+        assert k in res, k
+    assert set(res["mpjae_deg"]) == {"distal", "tracking", "other", "all"}
+    assert res["sequences"] == len(small_bank.split("test")) and res["mc_samples"] == 3
+    assert res["sigma_scale"] > 0 and np.isfinite(res["nll"])
+    # After sigma-scaling on val the stored file exists and coverage moved towards 0.683.
+    assert (model_dir / "calibration.json").is_file()
+    assert json.loads((model_dir / "calibration.json").read_text())["sigma_scale"] == pytest.approx(res["sigma_scale"])
+    for name in ("sigma_bands.png", "reliability.png", "sigma_vs_error.png", "per_joint_error.png"):
+        assert (tmp_path / "plots" / name).stat().st_size > 1000
+    assert "MPJAE" in capsys.readouterr().out
+
+
+def test_evaluate_online_and_fps(model_dir, small_bank):
+    from imupose import evaluate
+
+    res = evaluate.run_evaluate(checkpoint=str(model_dir), data="BANK", mode="online", window=(5, 2),
+                                mc_samples=1, fps=30.0, store_scale=False, quiet=True)
+    assert res["mode"] == "online" and res["fps"] == 30.0 and res["window"] == [5, 2]
+    n60 = sum(small_bank.motion(i).num_frames for i in small_bank.split("test"))
+    assert res["frames"] < 0.6 * n60  # resampled to half the rate
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    m = synth.generate(1, "walk", 1.5, 60.0)
+    ori = np.asarray(sensors.synthesize(m.rot, m.fps).ori, np.float32)
+    p = tmp_path_factory.mktemp("rec") / "rec.npz"
+    np.savez(p, ori=ori, fps=np.float64(60.0))
+    return p, ori.shape[0]
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".json", ".bvh"])
+def test_predict_outputs(model_dir, recording, tmp_path, suffix):
+    path, T = recording
+    out = tmp_path / f"pred{suffix}"
+    rc = cli.main(["predict", "--checkpoint", str(model_dir), "--input", str(path), "--out", str(out),
+                   "--mc-samples", "2"])
+    assert rc == 0 and out.stat().st_size > 0
+    if suffix == ".npz":
+        with np.load(out) as z:
+            assert z["pose"].shape == (T, 24, 3) and z["sigma"].shape == (T, 15, 3)
+            assert z["confidence"].shape == (T,) and float(z["fps"]) == 60.0
+            assert np.all(z["pose"][:, [0, 7, 8, 10, 11, 20, 21, 22, 23]] == 0)
+            assert np.all((z["confidence"] > 0) & (z["confidence"] <= 1))
+    elif suffix == ".json":
+        obj = json.loads(out.read_text())
+        assert len(obj["pose"]) == T and obj["fps"] == 60.0
+    else:
+        assert out.read_text().startswith("HIERARCHY")
+
+
+def test_predict_online_and_errors(model_dir, recording, tmp_path, capsys):
+    path, T = recording
+    pred = predict.run_predict(checkpoint=str(model_dir), input=str(path), out=str(tmp_path / "o.npz"),
+                               mode="online", window=(10, 3), mc_samples=1)
+    assert pred.pose.shape == (T, 24, 3)
+    assert cli.main(["predict", "--checkpoint", str(model_dir), "--input", str(path),
+                     "--out", str(tmp_path / "o.txt")]) == 2
+    assert cli.main(["predict", "--checkpoint", str(model_dir), "--input", str(tmp_path / "missing.npz"),
+                     "--out", str(tmp_path / "o2.npz")]) == 2
+    assert not (tmp_path / "o2.npz").exists() and not (tmp_path / "o.txt").exists()
+    assert "error" in capsys.readouterr().err
