@@ -190,3 +190,14 @@ def test_cli_prepare_and_info(tmp_path, capsys):
     assert cli.main(["info", str(tmp_path / "nobank")]) == 2
     err = capsys.readouterr().err
     assert "not a motion bank" in err and err.count("\n") == 1
+
+
+def test_host_resampling_matches_rotations(src=30.0, dst=60.0):
+    from imupose import rotations
+    from imupose.io import resample as rs
+
+    R = random_motion(T=17, seed=2).rot[:, :3].astype(np.float64)
+    ours = rs.quat_to_matrix(rs.resample_quats(rs.matrix_to_quat(R), src, dst))
+    ref = np.asarray(rotations.resample_rotations(R.astype(np.float32), src, dst), np.float64)
+    assert ours.shape == ref.shape
+    assert _angle_deg(ours, ref).max() < 0.05
