@@ -1,6 +1,5 @@
 """Tests for the seeded augmentations."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

@@ -1,6 +1,5 @@
 """Tests for model inputs and pose targets."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
