@@ -354,6 +354,21 @@ def tpose_reference(sk: bvh_io.BVHSkeleton, jm: JointMap) -> dict[str, np.ndarra
     return out
 
 
+_REF_CACHE: dict = {}
+
+
+def _cached_reference(sk: bvh_io.BVHSkeleton, jm: JointMap) -> dict[str, np.ndarray]:
+    # A data set shares a handful of skeletons; the reference is ~10 ms of small-vector NumPy.
+    key = (repr(jm), sk.names, sk.parents, sk.offsets.tobytes(), sk.end_sites.tobytes(),
+           sk.has_end_site.tobytes())
+    ref = _REF_CACHE.get(key)
+    if ref is None:
+        if len(_REF_CACHE) > 256:
+            _REF_CACHE.clear()
+        ref = _REF_CACHE[key] = tpose_reference(sk, jm)
+    return ref
+
+
 def retarget(data: bvh_io.BVHData, joint_map: JointMap | str = "auto"):
     """BVH motion -> SMPL-24 local rotations and root translation.
 
@@ -371,7 +386,7 @@ def retarget(data: bvh_io.BVHData, joint_map: JointMap | str = "auto"):
             f"{data.name}: joints {missing} of joint map {jm.name!r} not in the file; "
             f"joints found: {', '.join(sk.names)}"
         )
-    A = tpose_reference(sk, jm)
+    A = _cached_reference(sk, jm)
     W = np.asarray(jm.world, float)
     local = data.local_rotations()
     tr = data.translations()

@@ -109,3 +109,9 @@ def test_bad_bvh(text, problem):
 def test_read_missing_file(tmp_path):
     with pytest.raises(errors.InputError, match="cannot read"):
         bvh.read_bvh(tmp_path / "nope.bvh")
+
+
+def test_crlf_and_tabs():
+    d = bvh.parse_bvh(_TWO_JOINT.replace("\n", "\r\n").replace(" ", "\t"), name="crlf.bvh")
+    assert d.skeleton.names == ("Hips", "Knee") and d.values.shape == (2, 9)
+    assert d.values[0, 8] == 60.0
