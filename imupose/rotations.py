@@ -548,6 +548,11 @@ def resample_rotations(R, src_fps: float, dst_fps: float) -> Array:
 def project_to_so3(M) -> Array:
     """Nearest rotation (Frobenius) to each 3x3 matrix: U diag(1, 1, det(U V^T)) V^T.
 
+    Differentiable at rotations too: the SVD's own gradient is NaN there (repeated
+    singular values), so a custom JVP uses the polar-factor derivative
+    dR = U' Omega V^T, Omega_ij = (X_ij - X_ji) / (s_i + s_j), X = U'^T dM V, which only
+    needs s_i + s_j > 0 (s with the sign flip of the det correction folded in).
+
     Args:
       M: (..., 3, 3) arbitrary matrices.
 
@@ -555,14 +560,40 @@ def project_to_so3(M) -> Array:
       (..., 3, 3) rotation matrices (det = +1 even for reflections).
 
     References:
-      Horn, Hilden, Negahdaripour (1988); Umeyama (1991) det correction.
+      Horn, Hilden, Negahdaripour (1988); Umeyama (1991) det correction; Higham,
+      "Functions of Matrices" (2008), polar decomposition derivative.
     """
     M = _mat(M, "project_to_so3")
-    U, _, Vt = jnp.linalg.svd(M, full_matrices=False)
+    return _project(M)
+
+
+def _signed_svd(M: Array) -> tuple[Array, Array, Array]:
+    """M = U' diag(s') V^T with det(U' V^T) = +1 (last singular pair sign-folded)."""
+    U, S, Vt = jnp.linalg.svd(M, full_matrices=False)
     d = jnp.linalg.det(_matmul(U, Vt))
-    ones = jnp.ones_like(d)
-    D = jnp.stack([ones, ones, jnp.sign(jnp.where(d == 0, 1.0, d))], axis=-1)
-    return _matmul(U * D[..., None, :], Vt)
+    flip = jnp.where(d < 0, -1.0, 1.0)
+    ones = jnp.ones_like(flip)
+    D = jnp.stack([ones, ones, flip], axis=-1)
+    return U * D[..., None, :], S * D, Vt
+
+
+@jax.custom_jvp
+def _project(M: Array) -> Array:
+    U, _, Vt = _signed_svd(M)
+    return _matmul(U, Vt)
+
+
+@_project.defjvp
+def _project_jvp(primals, tangents):
+    (M,), (dM,) = primals, tangents
+    U, S, Vt = _signed_svd(M)
+    R = _matmul(U, Vt)
+    X = jnp.einsum("...ji,...jk,...lk->...il", U, dM, Vt)  # U^T dM V
+    denom = S[..., :, None] + S[..., None, :]
+    # Shim to avoid NaNs in jnp.where branches: s_i + s_j = 0 only for rank-deficient input.
+    ok = jnp.abs(denom) > float(np.finfo(M.dtype).tiny)
+    omega = jnp.where(ok, (X - _transpose(X)) / jnp.where(ok, denom, 1.0), 0.0)
+    return R, _matmul(_matmul(U, omega), Vt)
 
 
 def orthonormality_error(M) -> Array:
