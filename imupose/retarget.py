@@ -92,10 +92,6 @@ class JointMap:
     world: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
-def _lr(prefix_map: dict[str, str]) -> dict[str, str]:
-    return dict(prefix_map)
-
-
 _BANDAI_JOINTS = {
     "pelvis": "Hips", "spine1": "Spine", "spine3": "Chest", "neck": "Neck", "head": "Head",
     "left_collar": "Shoulder_L", "left_shoulder": "UpperArm_L", "left_elbow": "LowerArm_L",
@@ -162,7 +158,7 @@ BUILTIN = {
 _SIGNATURES = {
     "smpl": ("pelvis", "left_hip", "right_knee", "spine3", "left_elbow", "right_wrist"),
     "bandai": ("Hips", "UpperLeg_L", "LowerLeg_R", "Chest", "LowerArm_L", "Hand_R"),
-    "xsens": ("Hips", "Chest4", "RightCollar", "LeftElbow", "RightHip", "LeftKnee"),
+    "xsens": ("Hips", "Chest4", "RightCollar", "LeftCollar", "LeftElbow", "RightWrist"),
     "cmu": ("Hips", "LHipJoint", "LeftUpLeg", "RightLeg", "LowerBack", "LeftForeArm"),
 }
 
@@ -381,6 +377,11 @@ def retarget(data: bvh_io.BVHData, joint_map: JointMap | str = "auto"):
     sk = data.skeleton
     jm = resolve(joint_map, sk.names)
     missing = [b for b in jm.joints.values() if b not in sk.names]
+    if missing and jm.name in BUILTIN and BUILTIN[jm.name] is jm and jm.joints["pelvis"] in sk.names:
+        # Built-in maps tolerate absent joints (e.g. an Xsens upper-body export without legs):
+        # they become unmapped, i.e. identity. User maps are explicit, so a typo is an error.
+        jm = dataclasses.replace(jm, joints={k: b for k, b in jm.joints.items() if b in sk.names})
+        missing = []
     if missing:
         raise errors.InputError(
             f"{data.name}: joints {missing} of joint map {jm.name!r} not in the file; "

@@ -150,6 +150,28 @@ def test_xsens_mvn_bvh(shared_data):
     assert np.all(rot[:, 0, 1, 1] > np.cos(np.deg2rad(30)))
 
 
+_XSENS_UPPER = [
+    ("Hips", None, (0, 0, 0)), ("Chest", "Hips", (0, 11, 0)), ("Chest2", "Chest", (0, 9, 0)),
+    ("Chest3", "Chest2", (0, 8, 0)), ("Chest4", "Chest3", (0, 8, 0)), ("Neck", "Chest4", (0, 12, 0)),
+    ("Head", "Neck", (0, 9, 0)),
+    ("LeftCollar", "Chest4", (3, 7, 0)), ("LeftShoulder", "LeftCollar", (14, 0, 0)),
+    ("LeftElbow", "LeftShoulder", (26, 0, 0)), ("LeftWrist", "LeftElbow", (22, 0, 0)),
+    ("RightCollar", "Chest4", (-3, 7, 0)), ("RightShoulder", "RightCollar", (-14, 0, 0)),
+    ("RightElbow", "RightShoulder", (-26, 0, 0)), ("RightWrist", "RightElbow", (-22, 0, 0)),
+]  # fmt: skip
+
+
+def test_xsens_without_legs_gives_identity_legs():
+    order = _dfs(_XSENS_UPPER)
+    frames = np.zeros((3, 3 + 3 * len(order)))
+    frames[:, 3 + 3 * order.index("LeftElbow") + 2] = -70.0  # Y rotation: left elbow flexion
+    d = bvh.parse_bvh(_bvh_text(_XSENS_UPPER, frames), name="upper.bvh")
+    rot, _ = retarget.retarget(d, "auto")
+    np.testing.assert_allclose(_rotvec_deg(rot[:, J["left_elbow"]]), [[0, -70, 0]] * 3, atol=1e-3)
+    legs = [J[n] for n in ("left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle")]
+    assert _angle_deg(rot[:, legs], np.eye(3)).max() < 1e-4
+
+
 def _bandai_member(tar_path, member):
     with tarfile.open(tar_path, "r|xz") as tf:
         for ti in tf:

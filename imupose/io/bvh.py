@@ -151,9 +151,6 @@ def _err(name: str, msg: str) -> errors.InputError:
     return errors.InputError(f"{name}: {msg}")
 
 
-_NUM = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
-
-
 def _num(tok: str, name: str, what: str) -> float:
     try:
         v = float(tok)
