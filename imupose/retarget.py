@@ -377,7 +377,8 @@ def retarget(data: bvh_io.BVHData, joint_map: JointMap | str = "auto"):
     sk = data.skeleton
     jm = resolve(joint_map, sk.names)
     missing = [b for b in jm.joints.values() if b not in sk.names]
-    if missing and jm.name in BUILTIN and BUILTIN[jm.name] is jm and jm.joints["pelvis"] in sk.names:
+    if (missing and jm.name in BUILTIN and BUILTIN[jm.name] is jm
+            and all(n in sk.names for n in _SIGNATURES[jm.name])):
         # Built-in maps tolerate absent joints (e.g. an Xsens upper-body export without legs):
         # they become unmapped, i.e. identity. User maps are explicit, so a typo is an error.
         jm = dataclasses.replace(jm, joints={k: b for k, b in jm.joints.items() if b in sk.names})

@@ -170,6 +170,8 @@ def test_xsens_without_legs_gives_identity_legs():
     np.testing.assert_allclose(_rotvec_deg(rot[:, J["left_elbow"]]), [[0, -70, 0]] * 3, atol=1e-3)
     legs = [J[n] for n in ("left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle")]
     assert _angle_deg(rot[:, legs], np.eye(3)).max() < 1e-4
+    with pytest.raises(errors.InputError, match="not in the file"):  # too few joints for bandai
+        retarget.retarget(d, "bandai")
 
 
 def _bandai_member(tar_path, member):
