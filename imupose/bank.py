@@ -192,9 +192,11 @@ def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
     for p in paths:
         st = os.stat(p)
         files.append([os.path.abspath(p), st.st_size, st.st_mtime_ns])
-    skel = skeleton
-    if isinstance(skeleton, str) and os.path.isfile(skeleton):
-        with open(skeleton, "rb") as f:
+    skel = os.fspath(skeleton) if isinstance(skeleton, os.PathLike) else skeleton
+    if not isinstance(skel, (str, type(None))):
+        skel = repr(skel)  # a JointMap object
+    elif isinstance(skel, str) and os.path.isfile(skel):
+        with open(skel, "rb") as f:
             skel = ["file", hashlib.sha256(f.read()).hexdigest()]
     settings = {"v": FORMAT_VERSION, "files": files, "fps": float(fps), "skeleton": skel,
                 "split": [float(x) for x in split], "seed": int(seed), "flag": FLAG_ANGLE_DEG}
@@ -272,7 +274,8 @@ def prepare(sources, out, *, fps: float = 60.0, skeleton="auto", split=(70, 20, 
     try:
         meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress)
         meta["cache_key"] = key
-        meta["settings"]["skeleton"] = skeleton if isinstance(skeleton, str) else getattr(skeleton, "name", str(skeleton))
+        meta["settings"]["skeleton"] = (os.fspath(skeleton) if isinstance(skeleton, (str, os.PathLike))
+                                        else getattr(skeleton, "name", str(skeleton)))
         with open(os.path.join(tmp, "meta.json"), "w") as f:
             json.dump(meta, f, indent=1)
         if os.path.isdir(out):
