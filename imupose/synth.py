@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -19,6 +20,8 @@ _L_ANKLE, _R_ANKLE, _SPINE3, _NECK, _L_COLLAR, _R_COLLAR, _HEAD = 7, 8, 9, 12, 1
 _L_SHOULDER, _R_SHOULDER, _L_ELBOW, _R_ELBOW, _L_WRIST, _R_WRIST = 16, 17, 18, 19, 20, 21
 _FEET = (7, 8, 10, 11)
 _LEG_LENGTH = 0.85  # metres, hip to sole of the neutral template
+# Jitted once per sequence length: eager FK dominates the cost of `generate_set` otherwise.
+_fk_positions = jax.jit(lambda rot, trans: skeleton.forward_kinematics(rot, root_pos=trans)[1])
 
 
 class _Layer:
@@ -296,7 +299,7 @@ def generate(seed: int, kind: str, seconds: float, fps: float = 60.0) -> Motion:
     trans = np.concatenate([np.zeros((1, 3)), np.cumsum(forward[:-1] * speed[:-1, None], 0) / fps])
     trans[:, 1] += bob
     rot32 = rotations.project_to_so3(jnp.asarray(rot, dtype=jnp.float32))
-    _, pos = skeleton.forward_kinematics(rot32, root_pos=jnp.asarray(trans, dtype=jnp.float32))
+    pos = _fk_positions(rot32, jnp.asarray(trans, dtype=jnp.float32))
     trans[:, 1] -= float(np.min(np.asarray(pos)[:, list(_FEET), 1]))
     return Motion(
         rot=np.asarray(rot32, dtype=np.float32),
