@@ -437,8 +437,7 @@ def run_calibrate(input, format="auto", out=None, pose="ipose", seconds=1.0, sen
     fmt = (format or "auto").lower()
     if fmt == "auto" and os.path.exists(str(input)):
         fmt = _recording.detect_format(input)
-    kwargs = {"source": "sensors"} if fmt == "mvnx" else {}
-    rec = _recording.read_recording(input, fmt, sensor_map=sensor_map, **kwargs)
+    rec = _recording.read_recording(input, fmt, sensor_map=sensor_map, source="sensors")
     calib = calibrate(rec, pose=pose, seconds=seconds)
     calib.save(out)
     print(format_report(calib))

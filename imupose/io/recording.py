@@ -454,7 +454,7 @@ def detect_format(path) -> str:
 
 
 def read_recording(path, format: str = "auto", *, sensor_map=None, fps: float | None = None,
-                   **kwargs) -> Recording:
+                   source: str = "segments", fusion: str = "auto") -> Recording:
     """Reads any supported recording into a `Recording`.
 
     Args:
@@ -463,7 +463,9 @@ def read_recording(path, format: str = "auto", *, sensor_map=None, fps: float | 
         .pkl files are told apart as DIP-IMU or TotalCapture by their keys).
       sensor_map: device label -> body position (`sensormap.parse_sensor_map` input) for mvnx and xsens.
       fps: overrides the file's frame rate where the format has one, required where it has none.
-      **kwargs: passed on to the reader (e.g. `source="sensors"` for mvnx).
+      source: mvnx only: "segments" (MVN's calibrated segment orientations, model-ready) or "sensors" (raw
+        sensor orientations, for `imupose calibrate`).
+      fusion: xsens only, for files without orientation columns: "auto" | "9d" | "6d" (see `imupose.fusion`).
 
     Raises:
       InputError: unknown format, missing/unreadable file, or invalid content.
@@ -489,17 +491,17 @@ def read_recording(path, format: str = "auto", *, sensor_map=None, fps: float | 
     try:
         if fmt == "transpose":
             from imupose.io import transpose
-            return transpose.read_transpose(paths[0], fps=fps, **kwargs)
+            return transpose.read_transpose(paths[0], fps=fps)
         if fmt in ("dip", "totalcapture"):
             from imupose.io import dip
             reader = {"dip": dip.read_pkl, "totalcapture": dip.read_totalcapture}[fmt]
-            return reader(paths[0], fps=fps, **kwargs)
+            return reader(paths[0], fps=fps)
         if fmt == "mvnx":
             from imupose.io import mvnx
-            return mvnx.read_mvnx(paths[0], sensor_map=mapping, fps=fps, **kwargs)
+            return mvnx.read_mvnx(paths[0], sensor_map=mapping, fps=fps, source=source)
         if fmt == "xsens":
             from imupose.io import xsens_mt
-            return xsens_mt.read_xsens_recording(paths, sensor_map=mapping, fps=fps, **kwargs)
+            return xsens_mt.read_xsens_recording(paths, sensor_map=mapping, fps=fps, fusion=fusion)
         if fmt == "npz":
             return read_npz(paths[0], fps=fps)
         return read_csv(paths[0], fps=fps)
