@@ -227,6 +227,16 @@ class Calibration:
         return cls.from_dict(d, where)
 
 
+def load(path) -> Calibration:
+    """Reads a calibration JSON written by `save` / `imupose calibrate`."""
+    return Calibration.load(path)
+
+
+def save(calib: Calibration, path) -> None:
+    """Writes `calib` as JSON (atomically)."""
+    calib.save(path)
+
+
 def _window(rec: _recording.Recording, seconds: float, where: str) -> int:
     if not (np.isfinite(seconds) and seconds > 0):
         raise InputError(f"--seconds: must be positive, got {seconds}")
