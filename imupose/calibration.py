@@ -161,7 +161,9 @@ class Calibration:
     source_ids: tuple = ()
 
     def to_dict(self) -> dict:
-        nan_none = lambda v: [None if not np.isfinite(x) else round(float(x), 4) for x in v]  # noqa: E731
+        def nan_none(v):  # JSON has no NaN
+            return [None if not np.isfinite(x) else round(float(x), 4) for x in v]
+
         return {
             "format": "imupose-calibration", "version": FORMAT_VERSION, "sensor_names": list(SENSOR_NAMES),
             "pose": self.pose, "frames": self.frames, "heading": self.heading, "root_forward": self.root_forward,
@@ -172,7 +174,7 @@ class Calibration:
         }
 
     @classmethod
-    def from_dict(cls, d: dict, where: str = "calibration") -> "Calibration":
+    def from_dict(cls, d: dict, where: str = "calibration") -> Calibration:
         if not isinstance(d, dict) or d.get("format") != "imupose-calibration":
             raise InputError(f"{where}: not an imupose calibration file")
         if d.get("version") != FORMAT_VERSION:
@@ -185,10 +187,10 @@ class Calibration:
             nums = {k: np.array([np.nan if x is None else x for x in d[k]], np.float64)
                     for k in ("residual_deg", "gravity_deg")}
             present = np.asarray(d["present"], bool)
-            kw = dict(pose=str(d["pose"]), frames=str(d["frames"]), heading=str(d["heading"]),
-                      root_forward=str(d["root_forward"]), up=tuple(float(x) for x in d["up"]),
-                      fps=float(d["fps"]), seconds=float(d["seconds"]),
-                      source_ids=tuple(str(s) for s in d.get("source_ids", ())))
+            kw = {"pose": str(d["pose"]), "frames": str(d["frames"]), "heading": str(d["heading"]),
+                  "root_forward": str(d["root_forward"]), "up": tuple(float(x) for x in d["up"]),
+                  "fps": float(d["fps"]), "seconds": float(d["seconds"]),
+                  "source_ids": tuple(str(s) for s in d.get("source_ids", ()))}
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"{where}: malformed calibration ({type(e).__name__}: {e})") from None
         for k, m in mats.items():
@@ -215,7 +217,7 @@ class Calibration:
             raise
 
     @classmethod
-    def load(cls, path) -> "Calibration":
+    def load(cls, path) -> Calibration:
         where = os.fspath(path)
         try:
             with open(where, encoding="utf-8") as f:
@@ -240,7 +242,7 @@ def save(calib: Calibration, path) -> None:
 def _window(rec: _recording.Recording, seconds: float, where: str) -> int:
     if not (np.isfinite(seconds) and seconds > 0):
         raise InputError(f"--seconds: must be positive, got {seconds}")
-    n = int(round(seconds * rec.fps))
+    n = round(seconds * rec.fps)
     if n < 1:
         raise InputError(f"--seconds: {seconds} s is less than one frame at {rec.fps:g} Hz")
     if n > rec.num_frames:

@@ -27,7 +27,7 @@ MODES = ("auto", "9d", "6d")
 
 def _vqf():
     try:
-        import vqf  # noqa: PLC0415 (optional dependency, imported on use)
+        import vqf  # optional dependency, imported on use
     except ImportError:
         raise InputError("sensor fusion from raw acc/gyro/mag needs the 'vqf' package: "
                          "pip install 'imupose[fusion]' (or pip install vqf)") from None

@@ -134,8 +134,8 @@ def test_totalcapture_order_and_trim(tmp_path):
 def _mvnx_text(seg_labels, sensor_labels, seg_q, sens_q, fps=60):
     segs = "".join(f'<segment label="{s}" id="{i + 1}"/>' for i, s in enumerate(seg_labels))
     sens = "".join(f'<sensor label="{s}"/>' for s in sensor_labels)
-    frames = [f'<frame time="0" type="identity"><orientation>{" ".join(["1 0 0 0"] * len(seg_labels))}'
-              f"</orientation></frame>"]
+    frames = [(f'<frame time="0" type="identity"><orientation>{" ".join(["1 0 0 0"] * len(seg_labels))}'
+              f"</orientation></frame>")]
     for k in range(seg_q.shape[0]):
         q1 = " ".join(f"{v:.7f}" for v in seg_q[k].ravel())
         q2 = " ".join(f"{v:.7f}" for v in sens_q[k].ravel())
@@ -219,7 +219,7 @@ def _mt_file(path, n=50, fps=100.0, counter0=100, quat=True, rate_line=True):
     for k in range(n):
         row = [counter0 + k, *(R[k].T @ [0, 0, 9.81]), *rng.normal(0, 0.01, 3)]
         rows.append(row + (list(_wxyz(R[k])) if quat else []))
-    head = (["// Sample rate: %.1fHz" % fps] if rate_line else []) + ["// DeviceId: 00B4DEAD"]
+    head = ([f"// Sample rate: {fps:.1f}Hz"] if rate_line else []) + ["// DeviceId: 00B4DEAD"]
     path.write_text("\n".join(head + ["\t".join(cols) + "\t"] + ["\t".join(f"{v:.6f}" for v in r) + "\t"
                                                                   for r in rows]) + "\n")
     return R

@@ -27,20 +27,20 @@ def test_valid_recording_and_helpers():
 
 
 @pytest.mark.parametrize("change, match", [
-    (dict(ori=np.zeros((5, 5, 3, 3))), r"\(T, 6, 3, 3\)"),
-    (dict(ori=np.zeros((0, 6, 3, 3))), "no frames"),
-    (dict(acc=np.zeros((5, 6, 2))), "acc must be"),
-    (dict(gyro=np.zeros((4, 6, 3))), "gyro must be"),
-    (dict(fps=0), "frame rate"),
-    (dict(fps=float("nan")), "frame rate"),
-    (dict(timestamps=np.array([0, 1, 1, 2, 3.0])), "strictly increasing"),
-    (dict(sensor_names=("a", "b", "c", "d", "e", "f")), "sensors must be"),
-    (dict(present=np.zeros(6, bool)), "none of the six"),
-    (dict(acc_frame="body"), "acc_frame"),
-    (dict(gt=np.zeros((5, 71))), "ground truth"),
+    ({"ori": np.zeros((5, 5, 3, 3))}, r"\(T, 6, 3, 3\)"),
+    ({"ori": np.zeros((0, 6, 3, 3))}, "no frames"),
+    ({"acc": np.zeros((5, 6, 2))}, "acc must be"),
+    ({"gyro": np.zeros((4, 6, 3))}, "gyro must be"),
+    ({"fps": 0}, "frame rate"),
+    ({"fps": float("nan")}, "frame rate"),
+    ({"timestamps": np.array([0, 1, 1, 2, 3.0])}, "strictly increasing"),
+    ({"sensor_names": ("a", "b", "c", "d", "e", "f")}, "sensors must be"),
+    ({"present": np.zeros(6, bool)}, "none of the six"),
+    ({"acc_frame": "body"}, "acc_frame"),
+    ({"gt": np.zeros((5, 71))}, "ground truth"),
 ])
 def test_invalid_recordings(change, match):
-    kw = dict(ori=_rots(5), fps=60.0, name="bad.npz")
+    kw = {"ori": _rots(5), "fps": 60.0, "name": "bad.npz"}
     kw.update(change)
     with pytest.raises(InputError, match=match):
         Recording(**kw)

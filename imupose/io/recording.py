@@ -102,7 +102,10 @@ class Recording:
 
     def __post_init__(self):
         where = self.name or "recording"
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
+
+        def set_(k, v):  # the dataclass is frozen; validation normalises fields in place
+            object.__setattr__(self, k, v)
+
         ori = np.asarray(self.ori)
         if ori.ndim != 4 or ori.shape[1:] != (NUM_SENSORS, 3, 3):
             raise InputError(f"{where}: orientations must be (T, 6, 3, 3) (six sensors: "
@@ -174,10 +177,13 @@ class Recording:
             return self.timestamps
         return np.arange(self.num_frames, dtype=np.float64) / self.fps
 
-    def slice(self, start: int, stop: int | None) -> "Recording":
+    def slice(self, start: int, stop: int | None) -> Recording:
         """Frames [start, stop) as a new Recording."""
         sl = slice(start, stop)
-        cut = lambda v: None if v is None else v[sl]  # noqa: E731
+
+        def cut(v):
+            return None if v is None else v[sl]
+
         return dataclasses.replace(self, ori=self.ori[sl], acc=cut(self.acc), gyro=cut(self.gyro),
                                    mag=cut(self.mag), timestamps=cut(self.timestamps), gt=cut(self.gt))
 

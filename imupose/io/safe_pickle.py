@@ -17,6 +17,7 @@ import builtins
 import collections
 import io
 import pickle
+import types
 import zipfile
 
 import numpy as np
@@ -63,7 +64,7 @@ class RestrictedUnpickler(pickle.Unpickler):
       pickle.UnpicklingError: for any other global (caught and turned into `InputError` by the loaders).
     """
 
-    allowed = _NUMPY_GLOBALS
+    allowed = types.MappingProxyType(_NUMPY_GLOBALS)  # read-only: the allow-list is not extensible at runtime
 
     def find_class(self, module, name):
         try:
@@ -137,11 +138,11 @@ def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=Fals
 
 
 class _TorchUnpickler(RestrictedUnpickler):
-    allowed = {
+    allowed = types.MappingProxyType({
         **_NUMPY_GLOBALS,
         ("torch._utils", "_rebuild_tensor_v2"): _rebuild_tensor_v2,
         **{("torch", n): _StorageType(d) for n, d in _TORCH_DTYPES.items()},
-    }
+    })
 
     def __init__(self, file, zf: zipfile.ZipFile, prefix: str, byteorder: str):
         super().__init__(file, encoding="utf-8")

@@ -61,13 +61,13 @@ def read_xsens_mt(path) -> XsensMT:
         if not s:
             continue
         if s.startswith("//"):
-            m = re.search(r"sample\s*rate\s*:\s*([0-9.eE+-]+)", s, re.I)
+            m = re.search(r"sample\s*rate\s*:\s*([0-9.eE+-]+)", s, re.IGNORECASE)
             if m:
                 try:
                     fps = float(m.group(1))
                 except ValueError:
                     raise InputError(f"{where}: bad sample rate in {s!r}") from None
-            m = re.search(r"device\s*id\s*:\s*(\S+)", s, re.I)
+            m = re.search(r"device\s*id\s*:\s*(\S+)", s, re.IGNORECASE)
             if m:
                 device = m.group(1)
             continue
