@@ -115,3 +115,13 @@ def test_crlf_and_tabs():
     d = bvh.parse_bvh(_TWO_JOINT.replace("\n", "\r\n").replace(" ", "\t"), name="crlf.bvh")
     assert d.skeleton.names == ("Hips", "Knee") and d.values.shape == (2, 9)
     assert d.values[0, 8] == 60.0
+
+
+def test_read_motion_resamples(tmp_path):
+    m = random_motion(T=11, fps=30.0)
+    bvh.write_smpl_bvh(m, tmp_path / "a.bvh")
+    out = bvh.read_motion(tmp_path / "a.bvh", fps=60.0)
+    assert out.num_frames == 21 and out.fps == 60.0 and out.source_fps == 30.0
+    assert _angle_deg(out.rot[::2], m.rot).max() < 0.1
+    same = bvh.read_motion(tmp_path / "a.bvh")
+    assert same.num_frames == 11 and same.fps == 30.0

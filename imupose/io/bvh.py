@@ -326,6 +326,18 @@ def read_bvh(path: str | os.PathLike) -> BVHData:
     return parse_bvh(data, name=path)
 
 
+def read_motion(path: str | os.PathLike, skeleton="auto", fps: float | None = None):
+    """Reads a BVH file as an SMPL-24 `Motion` (retargeted, see `imupose.retarget`), resampled
+    to `fps` by slerp when given.
+
+    Raises:
+      InputError: unreadable/malformed file, unknown skeleton.
+    """
+    from imupose import bank
+
+    return bank.read_motion(path, skeleton=skeleton, fps=fps)
+
+
 # --- SMPL-24 writer ---------------------------------------------------------------------------
 
 _SMPL_END_SITES = {  # leaf joint -> End Site offset (m), pointing along the segment
