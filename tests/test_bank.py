@@ -201,3 +201,17 @@ def test_host_resampling_matches_rotations(src=30.0, dst=60.0):
     ref = np.asarray(rotations.resample_rotations(R.astype(np.float32), src, dst), np.float64)
     assert ours.shape == ref.shape
     assert _angle_deg(ours, ref).max() < 0.05
+
+
+def test_prepare_from_tar_xz(tmp_path):
+    import tarfile
+
+    _write_set(tmp_path / "src", lengths=(6, 7))
+    arc = tmp_path / "set.tar.xz"
+    with tarfile.open(arc, "w:xz") as tf:
+        for n in ("m0.bvh", "m1.bvh"):
+            tf.add(tmp_path / "src" / n, arcname=f"data/{n}")
+    s = bank.prepare([arc], tmp_path / "bank", fps=30, workers=1, progress=False)
+    assert s["sequences"] == 2 and s["frames"] == 13
+    b = bank.Bank(tmp_path / "bank")
+    assert b.names == [f"{arc}:data/m0.bvh", f"{arc}:data/m1.bvh"]
