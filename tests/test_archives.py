@@ -10,7 +10,8 @@ import pytest
 from imupose import errors
 from imupose.io import archives
 
-FILES = {"a/one.bvh": b"one", "a/b/two.npz": b"two", "readme.txt": b"skip me"}
+FILES = {"a/one.bvh": b"one", "a/b/two.npz": b"two", "readme.txt": b"skip me",
+         "a/shape.npz": b"AMASS betas only"}
 
 
 def _tar(path, mode, files):

@@ -45,7 +45,9 @@ def is_archive(path: str) -> bool:
 
 
 def is_motion(name: str) -> bool:
-    return name.lower().endswith(MOTION_SUFFIXES)
+    """A .bvh or .npz file, except AMASS's per-subject `shape.npz` (betas only, no motion)."""
+    low = name.lower()
+    return low.endswith(MOTION_SUFFIXES) and posixpath.basename(low.replace("\\", "/")) != "shape.npz"
 
 
 def safe_member_name(name: str) -> str | None:
