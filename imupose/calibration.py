@@ -275,7 +275,7 @@ def calibrate(rec: _recording.Recording, pose: str = "ipose", seconds: float = 1
       pose: "ipose" (default) or "tpose".
       seconds: length of the static window.
       up: the inertial frames' up axis ('z', '-y', or a 3-vector) when frames are shared; default: from the
-        accelerometers when rec.acc is in sensor axes, else 'z' (VQF, Xsens) for raw and 'y' for calibrated data.
+        accelerometers when rec.acc is in sensor axes, else 'z' (VQF, Xsens MVN and MT all report Z up).
       root_forward: the root sensor axis that points forward (heading="root").
       heading: "root" (R_T_G from the root sensor) or "none" (R_T_G = identity).
       alignment: None (shared inertial frame), or per-sensor orientations R_Ii_Si ((6,3,3), (T,6,3,3) or a
@@ -286,16 +286,16 @@ def calibrate(rec: _recording.Recording, pose: str = "ipose", seconds: float = 1
       The `Calibration`; warns when a residual is implausible.
 
     Raises:
-      InputError: bad arguments, window longer than the recording, root sensor missing with heading="root",
-        root forward axis near vertical.
+      InputError: an already calibrated recording, bad arguments, window longer than the recording, root sensor
+        missing with heading="root", root forward axis near vertical.
     """
     where = rec.name or "recording"
     ref = reference_pose(pose)
     if heading not in ("root", "none"):
         raise InputError(f"heading: must be 'root' or 'none', got {heading!r}")
     if rec.calibrated:
-        warnings.warn(f"{where}: the recording is already calibrated; calibrating its segment orientations "
-                      f"again (mounting refinement)", stacklevel=2)
+        raise InputError(f"{where}: the recording already holds calibrated segment orientations, nothing to "
+                         f"calibrate (for raw sensor data in npz/CSV set calibrated=false)")
     n = _window(rec, seconds, where)
     present = rec.present.copy()
     R = rec.ori[:n].astype(np.float64)  # (n, 6, 3, 3) R_Ii_Si
@@ -327,7 +327,7 @@ def calibrate(rec: _recording.Recording, pose: str = "ipose", seconds: float = 1
             up_vec = g_I.mean(axis=0)
             up_vec /= np.linalg.norm(up_vec)
         else:
-            up_vec = np.array([0.0, 1.0, 0.0]) if rec.calibrated else np.array([0.0, 0.0, 1.0])
+            up_vec = np.array([0.0, 0.0, 1.0])
         R_G_I = np.tile(_rotation_between(up_vec, np.array([0.0, 1.0, 0.0])), (6, 1, 1))
 
     R_G_S = _mm(R_G_I, R_mean)  # (6, 3, 3) sensor orientations in G at the pose

@@ -154,6 +154,8 @@ def test_argument_errors(ipose_motion):
     out = calibration.apply(calibration.calibrate(rec), rec)
     with pytest.raises(InputError, match="already calibrated"):
         calibration.apply(calibration.calibrate(rec), out)
+    with pytest.raises(InputError, match="already holds calibrated"):
+        calibration.calibrate(out)
     with pytest.raises(InputError, match="pose"):
         calibration.calibrate(rec, pose="apose")
     with pytest.raises(InputError, match="longer than the recording"):

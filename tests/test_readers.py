@@ -276,3 +276,23 @@ def test_xsens_mt_shared(shared_data):
     assert rec.num_frames == 3511 and rec.fps == 120 and not rec.calibrated
     assert list(rec.present) == [False, False, False, True, False, True]
     assert rec.gyro is not None and rec.mag is not None
+
+
+def _py2_array(a) -> bytes:
+    """An ndarray as Python 2 + numpy 1 pickle it (numpy.core names, data as a py2 str): DIP's real files."""
+    a = np.ascontiguousarray(a, "<f8")
+    shape = b"(" + b"".join(b"K" + bytes([s]) for s in a.shape) + b"t"
+    raw = a.tobytes()
+    return (b"cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85U\x01b\x87R(K\x01" + shape
+            + b"cnumpy\ndtype\nU\x02f8K\x00K\x01\x87R(K\x03U\x01<NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tb\x89T"
+            + struct.pack("<i", len(raw)) + raw + b"tb")
+
+
+def test_dip_python2_pickle(tmp_path):
+    ori, acc = _rots(3, 17, seed=7), np.random.default_rng(2).normal(size=(3, 17, 3))
+    data = (b"\x80\x02}(U\x07imu_ori" + _py2_array(ori) + b"U\x07imu_acc" + _py2_array(acc) + b"U\x02gt"
+            + _py2_array(np.zeros((3, 72))) + b"u.")
+    (tmp_path / "py2.pkl").write_bytes(data)
+    rec = recording.read_recording(tmp_path / "py2.pkl", format="dip")
+    np.testing.assert_allclose(rec.ori, ori[:, list(dip.DIP_SENSORS)], atol=1e-6)
+    np.testing.assert_allclose(rec.acc, acc[:, list(dip.DIP_SENSORS)], atol=1e-6)
