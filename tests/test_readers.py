@@ -178,6 +178,7 @@ def test_mvnx_small(tmp_path):
     ("<notmvnx/>", "not an MVNX"),
     ("<mvnx><subject frameRate='60'><segments/><frames/></subject></mvnx>", "no frames"),
     ('<!DOCTYPE m [<!ENTITY a "aaaa">]><mvnx>&a;</mvnx>', "entity"),
+    ('<?xml version="1.0" encoding="UTF-9"?><mvnx/>', "encoding"),
 ])
 def test_mvnx_errors(tmp_path, text, match):
     (tmp_path / "b.mvnx").write_text(text)

@@ -144,6 +144,8 @@ def parse_mvnx(source) -> dict:
                 el.clear()
     except ET.ParseError as e:
         raise InputError(f"{where}: not valid XML ({e})") from None
+    except LookupError as e:  # an unknown encoding in the XML declaration
+        raise InputError(f"{where}: not readable XML ({e})") from None
     except RecursionError:
         raise InputError(f"{where}: XML nested too deeply") from None
     if root_tag is None:
