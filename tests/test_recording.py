@@ -167,3 +167,14 @@ def test_sensor_map_text_and_json(tmp_path):
             sensormap.parse_sensor_map(bad)
     with pytest.raises(InputError, match="not among"):
         sensormap.assign(["x"], {"y": "head"})
+
+
+def test_corrupt_npz_is_an_input_error(tmp_path):
+    recording.write_npz(tmp_path / "r.npz", Recording(ori=_rots(4), fps=60))
+    data = bytearray((tmp_path / "r.npz").read_bytes())
+    data[len(data) // 3] ^= 0xFF  # CRC mismatch inside an entry
+    (tmp_path / "crc.npz").write_bytes(bytes(data))
+    (tmp_path / "cut.npz").write_bytes(bytes(data[: len(data) // 2]))
+    for name in ("crc.npz", "cut.npz"):
+        with pytest.raises(InputError, match="npz"):
+            recording.read_recording(tmp_path / name)

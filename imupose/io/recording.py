@@ -43,6 +43,8 @@ import dataclasses
 import os
 import pathlib
 import warnings
+import zipfile
+import zlib
 
 import numpy as np
 
@@ -310,16 +312,26 @@ def _fps_from(timestamps, fps, where: str) -> float:
     return float(1.0 / np.median(dt))
 
 
-def read_npz(path, fps: float | None = None) -> Recording:
-    """Reads the plain npz layout (see the module docstring); `allow_pickle=False`."""
+def load_npz_arrays(path) -> dict[str, np.ndarray]:
+    """All arrays of an .npz with `allow_pickle=False`; any corruption is an `InputError`."""
     where = str(path)
     try:
         with np.load(path, allow_pickle=False) as d:
-            data = {k: d[k] for k in d.files}
+            if not hasattr(d, "files"):
+                raise InputError(f"{where}: a single .npy array, expected an .npz archive")
+            return {k: d[k] for k in d.files}
+    except InputError:
+        raise
     except ValueError as e:  # object arrays need pickle: refused
         raise InputError(f"{where}: not a plain npz file ({e})") from None
-    except (OSError, EOFError) as e:
-        raise InputError(f"{where}: cannot read as npz ({e})") from None
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError, KeyError) as e:
+        raise InputError(f"{where}: cannot read as npz ({type(e).__name__}: {e})") from None
+
+
+def read_npz(path, fps: float | None = None) -> Recording:
+    """Reads the plain npz layout (see the module docstring); `allow_pickle=False`."""
+    where = str(path)
+    data = load_npz_arrays(path)
     if "ori" in data:
         ori = np.asarray(data["ori"])
     elif "quat" in data:

@@ -19,6 +19,7 @@ import io
 import pickle
 import types
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -181,9 +182,11 @@ def load_torch_zip(path):
     where = str(path)
     try:
         zf = zipfile.ZipFile(path)
-    except zipfile.BadZipFile:
-        raise InputError(f"{where}: not a torch zip file (legacy torch files are not supported; re-save with "
-                         f"torch >= 1.6 or convert to .npz)") from None
+    except (zipfile.BadZipFile, NotImplementedError, OSError, EOFError) as e:
+        if isinstance(e, (FileNotFoundError, PermissionError, IsADirectoryError)):
+            raise
+        raise InputError(f"{where}: not a torch zip file ({e}; legacy pre-1.6 torch files are not supported: "
+                         f"re-save with torch >= 1.6 or convert to .npz)") from None
     with zf:
         pkls = [n for n in zf.namelist() if n.endswith("data.pkl") and n.count("/") == 1]
         if not pkls:
@@ -197,5 +200,6 @@ def load_torch_zip(path):
         except pickle.UnpicklingError as e:
             raise InputError(f"{where}: unsafe or invalid torch file ({e})") from None
         except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, MemoryError,
-                OverflowError, UnicodeDecodeError, zipfile.BadZipFile, ImportError) as e:
+                OverflowError, UnicodeDecodeError, zipfile.BadZipFile, ImportError, NotImplementedError, OSError,
+                zlib.error) as e:
             raise InputError(f"{where}: corrupt torch file ({type(e).__name__}: {e})") from None

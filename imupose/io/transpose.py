@@ -44,11 +44,8 @@ def read_transpose(path, fps: float | None = None) -> recording.Recording:
     """
     p = pathlib.Path(path)
     if p.suffix.lower() == ".npz":
-        try:
-            with np.load(p, allow_pickle=False) as d:
-                has_rate = "fps" in d.files or "timestamps" in d.files
-        except (ValueError, OSError, EOFError) as e:
-            raise InputError(f"{p}: cannot read as npz ({e})") from None
+        keys = recording.load_npz_arrays(p)
+        has_rate = "fps" in keys or "timestamps" in keys
         rec = recording.read_npz(p, fps=fps if fps is not None or has_rate else DEFAULT_FPS)
         if not rec.calibrated:
             raise InputError(f"{p}: TransPose recordings are calibrated; this npz says calibrated=False")
