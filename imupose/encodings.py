@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -60,6 +62,7 @@ def _basis_vec(i: int, like: Array) -> Array:
     return jnp.broadcast_to(jnp.eye(3, dtype=like.dtype)[i], like.shape)
 
 
+@jax.jit
 def to_z_up(R) -> Array:
     """Express rotations in the Z-up frame: C R C^T with C = `Z_UP_FROM_Y_UP`.
 
@@ -79,6 +82,7 @@ def to_z_up(R) -> Array:
     return jnp.einsum("...ij,...jk,...lk->...il", C, R, C)
 
 
+@functools.partial(jax.jit, static_argnames="kind")
 def encode(R, kind: str) -> Array:
     """Encode rotation matrices as network inputs/outputs.
 
@@ -114,6 +118,7 @@ def encode(R, kind: str) -> Array:
     return R.reshape(R.shape[:-2] + (9,))
 
 
+@functools.partial(jax.jit, static_argnames="kind")
 def decode(x, kind: str) -> Array:
     """Decode encodings back to rotation matrices (always exactly orthonormal, det +1).
 
@@ -237,6 +242,7 @@ def _decode_paper6(x: Array) -> Array:
     return _columns(c1, c2, _cross(c1, c2))
 
 
+@jax.jit
 def root_relative(R_w_s) -> Array:
     """Eq. 1: orientations of the five non-root sensors in the root (pelvis) sensor frame.
 
@@ -282,6 +288,11 @@ def angular_rate(R, fps: float) -> Array:
         raise ValueError(f"angular_rate: expected (T, ..., 3, 3), got {tuple(R.shape)}")
     if R.shape[0] < 2:
         return jnp.zeros(R.shape[:-1], dtype=R.dtype)
+    return _angular_rate(R, jnp.asarray(fps, dtype=R.dtype))
+
+
+@jax.jit
+def _angular_rate(R: Array, fps: Array) -> Array:
     delta = _matmul(R[1:], jnp.swapaxes(R[:-1], -1, -2))
-    omega = rotations.so3_log(delta) * float(fps)
+    omega = rotations.so3_log(delta) * fps
     return jnp.concatenate([omega, omega[-1:]], axis=0)

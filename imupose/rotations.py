@@ -38,6 +38,9 @@ __all__ = [
 REFLECTION_PENALTY = 1e6
 
 
+# Public functions are jitted: eager callers (data pipelines, tests) then run one compiled
+# kernel per shape instead of ~100 op-by-op dispatches; shape checks run at trace time.
+
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -124,6 +127,7 @@ def _bcast_param(t, batch_shape: tuple[int, ...], dtype) -> Array:
 # ----------------------------------------------------------------------------- SO(3) exp/log
 
 
+@jax.jit
 def so3_exp(w) -> Array:
     """Rotation vector (axis * angle) to rotation matrix (Rodrigues' formula).
 
@@ -151,6 +155,7 @@ def so3_exp(w) -> Array:
     return eye + a[..., None, None] * k + b[..., None, None] * _matmul(k, k)
 
 
+@jax.jit
 def so3_log(R) -> Array:
     """Rotation matrix to rotation vector with angle in [0, pi].
 
@@ -214,6 +219,7 @@ def _quat_exp(w: Array) -> Array:
     return jnp.concatenate([real[..., None], imag[..., None] * w], axis=-1)
 
 
+@jax.jit
 def quat_normalize(q) -> Array:
     """Scale quaternions to unit norm (a zero quaternion stays zero).
 
@@ -227,6 +233,7 @@ def quat_normalize(q) -> Array:
     return _safe_normalize(q)
 
 
+@jax.jit
 def quat_mul(q1, q2) -> Array:
     """Hamilton product q1 * q2 (apply q2 first, then q1).
 
@@ -255,6 +262,7 @@ def quat_mul(q1, q2) -> Array:
     )
 
 
+@jax.jit
 def quat_inv(q) -> Array:
     """Quaternion inverse conj(q) / |q|^2 (the conjugate for unit quaternions).
 
@@ -270,6 +278,7 @@ def quat_inv(q) -> Array:
     return conj / jnp.where(n2 > 0, n2, 1.0)[..., None]
 
 
+@jax.jit
 def quat_to_matrix(q) -> Array:
     """Quaternion (wxyz, need not be unit) to rotation matrix.
 
@@ -299,6 +308,7 @@ def quat_to_matrix(q) -> Array:
     )
 
 
+@jax.jit
 def matrix_to_quat(R) -> Array:
     """Rotation matrix to unit quaternion, wxyz, canonical sign w >= 0.
 
@@ -350,6 +360,7 @@ def matrix_to_quat(R) -> Array:
     return _safe_normalize(q)
 
 
+@jax.jit
 def quat_slerp(q0, q1, t) -> Array:
     """Spherical linear interpolation along the shortest path (q1 ~ -q1).
 
@@ -388,21 +399,25 @@ def _rot_axis(angle, axis: int) -> Array:
     return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
 
 
+@jax.jit
 def rot_x(angle) -> Array:
     """Rotation about x by `angle` (...) radians -> (..., 3, 3)."""
     return _rot_axis(angle, 0)
 
 
+@jax.jit
 def rot_y(angle) -> Array:
     """Rotation about y by `angle` (...) radians -> (..., 3, 3)."""
     return _rot_axis(angle, 1)
 
 
+@jax.jit
 def rot_z(angle) -> Array:
     """Rotation about z by `angle` (...) radians -> (..., 3, 3)."""
     return _rot_axis(angle, 2)
 
 
+@jax.jit
 def yaw_pitch_roll_to_matrix(ypr) -> Array:
     """R = Rz(yaw) Ry(pitch) Rx(roll), the rotation the paper's eq. 3 inverts.
 
@@ -422,6 +437,7 @@ def yaw_pitch_roll_to_matrix(ypr) -> Array:
     return _matmul(_matmul(rot_z(ypr[..., 0]), rot_y(ypr[..., 1])), rot_x(ypr[..., 2]))
 
 
+@jax.jit
 def matrix_to_yaw_pitch_roll(R) -> Array:
     """Paper eq. 3: yaw = atan2(r21, r11), pitch = atan2(-r31, sqrt(r32^2 + r33^2)), roll = atan2(r32, r33).
 
@@ -458,6 +474,7 @@ def matrix_to_yaw_pitch_roll(R) -> Array:
 # ----------------------------------------------------------------------------- distances, interpolation
 
 
+@jax.jit
 def geodesic_angle(R_a, R_b) -> Array:
     """Angle of the relative rotation R_a^T R_b, in [0, pi] radians.
 
@@ -485,6 +502,7 @@ def geodesic_angle(R_a, R_b) -> Array:
     return _safe_atan2(_safe_norm(skew), cos)
 
 
+@jax.jit
 def slerp_matrix(R0, R1, t) -> Array:
     """Geodesic interpolation R0 exp(t log(R0^T R1)) (shortest path).
 
@@ -545,6 +563,7 @@ def resample_rotations(R, src_fps: float, dst_fps: float) -> Array:
 # ----------------------------------------------------------------------------- projection, checks
 
 
+@jax.jit
 def project_to_so3(M) -> Array:
     """Nearest rotation (Frobenius) to each 3x3 matrix: U diag(1, 1, det(U V^T)) V^T.
 
@@ -596,6 +615,7 @@ def _project_jvp(primals, tangents):
     return R, _matmul(_matmul(U, omega), Vt)
 
 
+@jax.jit
 def orthonormality_error(M) -> Array:
     """Frobenius norm of M^T M - I, plus `REFLECTION_PENALTY` (1e6) when det(M) < 0.
 
