@@ -231,11 +231,11 @@ def _decode_paper6(x: Array) -> Array:
     # p . v' ~ h^2 sin(b) carries rounding noise ~ eps * h (h = |c1 x e_z|); below that
     # its sign is noise, so the documented rule decides instead.
     h = _safe_norm(c1_x_ez)
-    informative = jnp.abs(pv) > 8.0 * float(np.finfo(x.dtype).eps) * h
+    informative = jnp.abs(pv) > 8.0 * float(jnp.finfo(x.dtype).eps) * h
     sign = jnp.where(informative, jnp.sign(pv), rule)
     q = cos_b[..., None] * u2 + (sign * sin_b)[..., None] * v2
 
-    lam = _FALLBACK_WEIGHT * r31 * r31 * (sin_b + float(np.finfo(x.dtype).eps))
+    lam = _FALLBACK_WEIGHT * r31 * r31 * (sin_b + float(jnp.finfo(x.dtype).eps))
     c2 = p + lam[..., None] * q
     c2 = c2 - _dot(c2, c1)[..., None] * c1
     c2 = _unit_or(c2, _any_perpendicular(c1))

@@ -462,7 +462,7 @@ def matrix_to_yaw_pitch_roll(R) -> Array:
     r11, r21, r31 = R[..., 0, 0], R[..., 1, 0], R[..., 2, 0]
     r32, r33 = R[..., 2, 1], R[..., 2, 2]
     r12, r22 = R[..., 0, 1], R[..., 1, 1]
-    gimbal = (r11 * r11 + r21 * r21) < float(np.finfo(R.dtype).eps)
+    gimbal = (r11 * r11 + r21 * r21) < float(jnp.finfo(R.dtype).eps)
     yaw_regular = _safe_atan2(jnp.where(gimbal, 0.0, r21), jnp.where(gimbal, 1.0, r11))
     roll_regular = _safe_atan2(jnp.where(gimbal, 0.0, r32), jnp.where(gimbal, 1.0, r33))
     yaw = jnp.where(gimbal, _safe_atan2(-r12, r22), yaw_regular)
@@ -610,7 +610,7 @@ def _project_jvp(primals, tangents):
     X = jnp.einsum("...ji,...jk,...lk->...il", U, dM, Vt)  # U^T dM V
     denom = S[..., :, None] + S[..., None, :]
     # Shim to avoid NaNs in jnp.where branches: s_i + s_j = 0 only for rank-deficient input.
-    ok = jnp.abs(denom) > float(np.finfo(M.dtype).tiny)
+    ok = jnp.abs(denom) > float(jnp.finfo(M.dtype).tiny)
     omega = jnp.where(ok, (X - _transpose(X)) / jnp.where(ok, denom, 1.0), 0.0)
     return R, _matmul(_matmul(U, omega), Vt)
 
