@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -102,6 +103,78 @@ def _time_reverse(x_tb: jax.Array, rev_idx: jax.Array | None) -> jax.Array:
     return jnp.take_along_axis(x_tb, idx, axis=0)
 
 
+def _cell(gx, h, c, w_hh, dtype):
+    """One LSTM step for both directions: gx (2, B, 4H) input pre-activations, h/c (2, B, H)."""
+    gates = gx + jnp.einsum("dbh,dhg->dbg", h.astype(dtype), w_hh, preferred_element_type=jnp.float32)
+    i, f, g, o = jnp.split(gates, 4, axis=-1)
+    i, f, g, o = jax.nn.sigmoid(i), jax.nn.sigmoid(f), jnp.tanh(g), jax.nn.sigmoid(o)
+    c = f * c + i * g
+    h = o * jnp.tanh(c)
+    return h, c, (i, f, g, o)
+
+
+def _recurrence_plain(xs, w_hh, dtype, unroll):
+    """hs (T, 2, B, H) from xs (T, 2, B, 4H); differentiated by JAX's scan autodiff."""
+    w = w_hh.astype(dtype)  # cast once, outside the loop
+    zeros = jnp.zeros(xs.shape[1:3] + (w_hh.shape[1],), jnp.float32)
+
+    def step(carry, gx):
+        h, c, _ = _cell(gx, *carry, w, dtype)
+        return (h, c), h
+
+    return jax.lax.scan(step, (zeros, zeros), xs, unroll=unroll)[1]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _recurrence(xs, w_hh, dtype, unroll):
+    """As `_recurrence_plain`, with a cuDNN-style backward pass (see `_recurrence_bwd`)."""
+    return _recurrence_plain(xs, w_hh, dtype, unroll)
+
+
+def _recurrence_fwd(xs, w_hh, dtype, unroll):
+    w = w_hh.astype(dtype)
+    zeros = jnp.zeros(xs.shape[1:3] + (w_hh.shape[1],), jnp.float32)
+
+    def step(carry, gx):
+        h, c, acts = _cell(gx, *carry, w, dtype)
+        return (h, c), (h, c, jnp.concatenate(acts, axis=-1))
+
+    _, (hs, cs, acts) = jax.lax.scan(step, (zeros, zeros), xs, unroll=unroll)
+    return hs, (w_hh, hs, cs, acts)
+
+
+def _recurrence_bwd(dtype, unroll, res, dhs):
+    """Backward scan computes only the gate gradients and dh (the sequential part); the recurrent-weight
+    gradient is then one (2H x T*B) x (T*B x 4H) matmul over all frames instead of T small ones
+    accumulated in the scan carry (autodiff's default), as cuDNN does."""
+    w_hh, hs, cs, acts = res
+    w = w_hh.astype(dtype)
+    zeros = jnp.zeros_like(hs[0])
+    h_prev = jnp.concatenate([zeros[None], hs[:-1]], axis=0)
+    c_prev = jnp.concatenate([zeros[None], cs[:-1]], axis=0)
+
+    def step(carry, inp):
+        dh_next, dc_next = carry
+        dh_t, c, cp, a = inp
+        i, f, g, o = jnp.split(a, 4, axis=-1)
+        tc = jnp.tanh(c)
+        dh = dh_t + dh_next
+        dc = dc_next + dh * o * (1.0 - tc * tc)
+        dgates = jnp.concatenate(
+            [dc * g * i * (1.0 - i), dc * cp * f * (1.0 - f), dc * i * (1.0 - g * g), dh * tc * o * (1.0 - o)],
+            axis=-1,
+        )
+        dh_prev = jnp.einsum("dbg,dhg->dbh", dgates.astype(dtype), w, preferred_element_type=jnp.float32)
+        return (dh_prev, dc * f), dgates
+
+    _, dxs = jax.lax.scan(step, (zeros, zeros), (dhs, cs, c_prev, acts), reverse=True, unroll=unroll)
+    dw = jnp.einsum("tdbh,tdbg->dhg", h_prev.astype(dtype), dxs.astype(dtype), preferred_element_type=jnp.float32)
+    return dxs, dw.astype(w_hh.dtype)
+
+
+_recurrence.defvjp(_recurrence_fwd, _recurrence_bwd)
+
+
 def bilstm_scan(
     x_tb: jax.Array,
     w_ih: jax.Array,
@@ -111,6 +184,7 @@ def bilstm_scan(
     rev_idx: jax.Array | None = None,
     matmul_dtype=jnp.float32,
     unroll: int = 1,
+    custom_grad: bool = True,
 ) -> jax.Array:
     """One bidirectional LSTM layer, time-major, both directions in a single `lax.scan`.
 
@@ -128,6 +202,8 @@ def bilstm_scan(
       rev_idx: (T, B) int32 from `reverse_index`, or None when no frame is padded.
       matmul_dtype: jnp.float32 or jnp.bfloat16 (bf16 inputs, float32 accumulation).
       unroll: scan unroll factor.
+      custom_grad: use the hand-written backward pass (weight gradients as one matmul after the backward
+        scan); False = JAX's scan autodiff (same values up to float rounding).
 
     Returns:
       (T, B, 2H) float32 [h_forward, h_backward] per frame.
@@ -140,20 +216,8 @@ def bilstm_scan(
     fwd = proj[:, :, 0]
     bwd = _time_reverse(proj[:, :, 1], rev_idx)
     xs = jnp.stack([fwd, bwd], axis=1)  # (T, 2, B, 4H)
-    w_hh_c = w_hh.astype(matmul_dtype)  # cast once, outside the loop
-
-    def step(carry, gx):
-        h, c = carry  # (2, B, H) each
-        gates = gx + jnp.einsum(
-            "dbh,dhg->dbg", h.astype(matmul_dtype), w_hh_c, preferred_element_type=jnp.float32
-        )
-        i, f, g, o = jnp.split(gates, 4, axis=-1)
-        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
-        h = jax.nn.sigmoid(o) * jnp.tanh(c)
-        return (h, c), h
-
-    zeros = jnp.zeros((2, batch, hidden), jnp.float32)
-    _, hs = jax.lax.scan(step, (zeros, zeros), xs, unroll=unroll)  # (T, 2, B, H)
+    recurrence = _recurrence if custom_grad else _recurrence_plain
+    hs = recurrence(xs, w_hh, matmul_dtype, unroll)  # (T, 2, B, H)
     return jnp.concatenate([hs[:, 0], _time_reverse(hs[:, 1], rev_idx)], axis=-1)
 
 

@@ -152,3 +152,19 @@ def test_jit_and_grad(cfg, params):
 
     g = jax.grad(loss)(params)
     assert all(bool(jnp.all(jnp.isfinite(a))) for a in jax.tree.leaves(g))
+
+
+def test_custom_backward_matches_autodiff(params):
+    layer = params["bilstm_0"]
+    x = jax.random.normal(jax.random.key(1), (7, 3, layer["w_ih"].shape[0]))
+    mask = jnp.asarray([[1] * 7, [1] * 5 + [0] * 2, [1] * 3 + [0] * 4], jnp.float32)
+    rev = model.reverse_index(mask)
+    ct = jax.random.normal(jax.random.key(2), (7, 3, 2 * layer["w_hh"].shape[1]))
+
+    def f(x, p, custom):
+        out = model.bilstm_scan(x, p["w_ih"], p["w_hh"], p["b"], rev_idx=rev, custom_grad=custom)
+        return jnp.sum(out * ct)
+
+    g_custom = jax.jit(jax.grad(f, argnums=(0, 1)), static_argnums=2)(x, layer, True)
+    g_auto = jax.jit(jax.grad(f, argnums=(0, 1)), static_argnums=2)(x, layer, False)
+    chex.assert_trees_all_close(g_custom, g_auto, atol=1e-5)
