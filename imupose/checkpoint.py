@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import math
 import pathlib
 import shutil
@@ -56,9 +58,22 @@ def manager_options(*, read_only: bool = False) -> ocp.CheckpointManagerOptions:
         ocp.checkpoint_managers.LatestN(1),
         ocp.checkpoint_managers.BestN(get_metric_fn=_val_loss, reverse=True, n=1),
     ])
+    extra = {"save_interval_steps": 0, "create": False} if read_only else {}
     return ocp.CheckpointManagerOptions(
-        best_fn=_val_loss, best_mode="min", preservation_policy=policy, read_only=read_only,
+        best_fn=_val_loss, best_mode="min", preservation_policy=policy, read_only=read_only, **extra,
     )
+
+
+@contextlib.contextmanager
+def _quiet_absl():
+    """Orbax logs a warning for every read-only manager; loading a model for inference is not news."""
+    logger = logging.getLogger("absl")
+    old = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(old)
 
 
 def open_manager(workdir, *, read_only: bool = False) -> ocp.CheckpointManager:
@@ -214,7 +229,7 @@ def _abstract_state(cfg: configs.Config):
 def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None) -> LoadedModel:
     cfg = _read_config(d / "config.json", root / "config.json")
     abstract = _abstract_state(cfg)
-    with ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=True)) as mngr:
+    with _quiet_absl(), ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=True)) as mngr:
         steps = sorted(mngr.all_steps(), reverse=True)
         if not steps:
             raise InputError(f"{d}: no complete checkpoint in this directory")
@@ -312,8 +327,10 @@ def save_sigma_scale(path_or_name, s: float) -> pathlib.Path:
     if not (math.isfinite(s) and s > 0):
         raise ValueError(f"sigma scale must be a positive finite number, got {s}")
     d = resolve(path_or_name)
-    if d.name == CKPT_SUBDIR and not (d / CKPT_SUBDIR).is_dir():
+    if d.name.isdigit() and (d.parent / "config.json").is_file():  # a step dir: WORKDIR/ckpt/<step>
         d = d.parent
+    if d.name == CKPT_SUBDIR and not (d / CKPT_SUBDIR).is_dir() and not (d / "params.npz").is_file():
+        d = d.parent  # the workdir, where load_model looks first
     f = d / "calibration.json"
     data = _read_json(f, "calibration") if f.is_file() else {}
     data["sigma_scale"] = s
