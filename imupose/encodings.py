@@ -9,19 +9,26 @@ import jax.numpy as jnp
 import numpy as np
 
 from imupose import rotations
-from imupose.rotations import _as_float, _check_trailing, _matmul, _safe_atan2, _safe_norm, _safe_normalize
+from imupose.rotations import (
+    _as_float,
+    _check_trailing,
+    _matmul,
+    _safe_atan2,
+    _safe_norm,
+    _safe_normalize,
+)
 
 Array = jax.Array
 
 __all__ = [
-    "Z_UP_FROM_Y_UP",
     "ENCODING_DIMS",
     "ROOT_SENSOR",
-    "to_z_up",
-    "encode",
-    "decode",
-    "root_relative",
+    "Z_UP_FROM_Y_UP",
     "angular_rate",
+    "decode",
+    "encode",
+    "root_relative",
+    "to_z_up",
 ]
 
 # Change of basis from SMPL's Y-up frame to a Z-up frame: (x, y, z) -> (x, -z, y), a rotation
@@ -37,7 +44,9 @@ ROOT_SENSOR = 5
 
 def _check_kind(kind: str) -> None:
     if kind not in ENCODING_DIMS:
-        raise ValueError(f"unknown encoding kind {kind!r}; expected one of {sorted(ENCODING_DIMS)}")
+        raise ValueError(
+            f"unknown encoding kind {kind!r}; expected one of {sorted(ENCODING_DIMS)}"
+        )
 
 
 def _cross(a: Array, b: Array) -> Array:
@@ -109,7 +118,15 @@ def encode(R, kind: str) -> Array:
     _check_trailing(R, (3, 3), f"encode({kind!r})", "matrices")
     if kind == "paper6":
         return jnp.stack(
-            [R[..., 0, 0], R[..., 1, 0], R[..., 2, 0], R[..., 2, 1], R[..., 2, 2], R[..., 0, 1]], axis=-1
+            [
+                R[..., 0, 0],
+                R[..., 1, 0],
+                R[..., 2, 0],
+                R[..., 2, 1],
+                R[..., 2, 2],
+                R[..., 0, 1],
+            ],
+            axis=-1,
         )
     if kind == "zhou6":
         return jnp.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
@@ -211,10 +228,12 @@ def _decode_paper6(x: Array) -> Array:
       Butt et al. 2021, sec. "Input" and eq. 9 (eq. 9d printed "= c32" must be "= r12").
     """
     a, r32, r33, r12 = x[..., :3], x[..., 3], x[..., 4], x[..., 5]
-    ex, ez = _basis_vec(0, a), _basis_vec(2, a)
+    ex = _basis_vec(0, a)
     c1 = _unit_or(a, ex)
     r11, r21, r31 = c1[..., 0], c1[..., 1], c1[..., 2]
-    ez_perp = jnp.stack([-r31 * r11, -r31 * r21, r11 * r11 + r21 * r21], axis=-1)  # e_z - r31 c1
+    ez_perp = jnp.stack(
+        [-r31 * r11, -r31 * r21, r11 * r11 + r21 * r21], axis=-1
+    )  # e_z - r31 c1
     c1_x_ez = jnp.stack([r21, -r11, jnp.zeros_like(r11)], axis=-1)
     p = r32[..., None] * ez_perp - r33[..., None] * c1_x_ez
 
@@ -261,7 +280,9 @@ def root_relative(R_w_s) -> Array:
     """
     R = _as_float(R_w_s)
     _check_trailing(R, (6, 3, 3), "root_relative", "six sensor orientations")
-    return jnp.einsum("...ji,...sjk->...sik", R[..., ROOT_SENSOR, :, :], R[..., :ROOT_SENSOR, :, :])
+    return jnp.einsum(
+        "...ji,...sjk->...sik", R[..., ROOT_SENSOR, :, :], R[..., :ROOT_SENSOR, :, :]
+    )
 
 
 def angular_rate(R, fps: float) -> Array:

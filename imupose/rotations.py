@@ -11,26 +11,26 @@ import numpy as np
 Array = jax.Array
 
 __all__ = [
-    "so3_exp",
-    "so3_log",
     "axis_angle_to_matrix",
+    "geodesic_angle",
     "matrix_to_axis_angle",
-    "quat_to_matrix",
     "matrix_to_quat",
-    "quat_mul",
+    "matrix_to_yaw_pitch_roll",
+    "orthonormality_error",
+    "project_to_so3",
     "quat_inv",
+    "quat_mul",
     "quat_normalize",
     "quat_slerp",
+    "quat_to_matrix",
+    "resample_rotations",
     "rot_x",
     "rot_y",
     "rot_z",
-    "yaw_pitch_roll_to_matrix",
-    "matrix_to_yaw_pitch_roll",
-    "geodesic_angle",
     "slerp_matrix",
-    "resample_rotations",
-    "project_to_so3",
-    "orthonormality_error",
+    "so3_exp",
+    "so3_log",
+    "yaw_pitch_roll_to_matrix",
 ]
 
 # Added to the orthonormality error of matrices with det < 0 (reflections), so that a
@@ -54,14 +54,18 @@ def _as_float(x) -> Array:
 
 def _eps(dtype) -> float:
     """Taylor-branch threshold on squared angles (jaxlie `get_epsilon`)."""
-    return {np.dtype(np.float64): 1e-10, np.dtype(np.float32): 1e-5}.get(np.dtype(dtype), 1e-3)
+    return {np.dtype(np.float64): 1e-10, np.dtype(np.float32): 1e-5}.get(
+        np.dtype(dtype), 1e-3
+    )
 
 
 def _check_trailing(x: Array, trailing: tuple[int, ...], name: str, what: str) -> None:
     n = len(trailing)
     if x.ndim < n or tuple(x.shape[x.ndim - n :]) != trailing:
         spec = ", ".join(str(d) for d in trailing)
-        raise ValueError(f"{name}: expected {what} of shape (..., {spec}), got {tuple(x.shape)}")
+        raise ValueError(
+            f"{name}: expected {what} of shape (..., {spec}), got {tuple(x.shape)}"
+        )
 
 
 def _mat(x, name: str) -> Array:
@@ -89,7 +93,12 @@ def _skew(w: Array) -> Array:
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     o = jnp.zeros_like(x)
     return jnp.stack(
-        [jnp.stack([o, -z, y], -1), jnp.stack([z, o, -x], -1), jnp.stack([-y, x, o], -1)], -2
+        [
+            jnp.stack([o, -z, y], -1),
+            jnp.stack([z, o, -x], -1),
+            jnp.stack([-y, x, o], -1),
+        ],
+        -2,
     )
 
 
@@ -114,7 +123,9 @@ def _safe_atan2(y: Array, x: Array) -> Array:
     """atan2 with value 0 and a finite (zero) gradient at (0, 0)."""
     # Shim to avoid NaNs in jnp.where branches: d atan2 = (x dy - y dx) / (x^2 + y^2).
     zero = (x == 0) & (y == 0)
-    return jnp.where(zero, 0.0, jnp.arctan2(jnp.where(zero, 0.0, y), jnp.where(zero, 1.0, x)))
+    return jnp.where(
+        zero, 0.0, jnp.arctan2(jnp.where(zero, 0.0, y), jnp.where(zero, 1.0, x))
+    )
 
 
 def _bcast_param(t, batch_shape: tuple[int, ...], dtype) -> Array:
@@ -149,7 +160,9 @@ def so3_exp(w) -> Array:
     half_sin = jnp.sin(0.5 * theta)
     a = jnp.where(use_taylor, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
     # (1 - cos t) / t^2 written as 2 sin^2(t/2) / t^2: no cancellation for small t.
-    b = jnp.where(use_taylor, 0.5 - theta2 / 24.0, 2.0 * half_sin * half_sin / theta2_safe)
+    b = jnp.where(
+        use_taylor, 0.5 - theta2 / 24.0, 2.0 * half_sin * half_sin / theta2_safe
+    )
     k = _skew(w)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=w.dtype), k.shape)
     return eye + a[..., None, None] * k + b[..., None, None] * _matmul(k, k)
@@ -354,7 +367,9 @@ def matrix_to_quat(R) -> Array:
     denom = 2.0 * jnp.sqrt(jnp.where(ok, t_sel, 1.0))
     q = jnp.select([(k == i)[..., None] for i in range(3)], cands[:3], cands[3])
     q = q / denom[..., None]
-    identity = jnp.broadcast_to(jnp.asarray([1.0, 0.0, 0.0, 0.0], dtype=R.dtype), q.shape)
+    identity = jnp.broadcast_to(
+        jnp.asarray([1.0, 0.0, 0.0, 0.0], dtype=R.dtype), q.shape
+    )
     q = jnp.where(ok[..., None], q, identity)
     q = jnp.where(q[..., :1] < 0, -q, q)
     return _safe_normalize(q)
@@ -495,7 +510,11 @@ def geodesic_angle(R_a, R_b) -> Array:
     R_b = _mat(R_b, "geodesic_angle")
     rel = jnp.einsum("...ji,...jk->...ik", R_a, R_b)
     skew = 0.5 * jnp.stack(
-        [rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0], rel[..., 1, 0] - rel[..., 0, 1]],
+        [
+            rel[..., 2, 1] - rel[..., 1, 2],
+            rel[..., 0, 2] - rel[..., 2, 0],
+            rel[..., 1, 0] - rel[..., 0, 1],
+        ],
         axis=-1,
     )
     cos = 0.5 * (rel[..., 0, 0] + rel[..., 1, 1] + rel[..., 2, 2] - 1.0)
@@ -544,14 +563,18 @@ def resample_rotations(R, src_fps: float, dst_fps: float) -> Array:
     """
     R = _mat(R, "resample_rotations")
     if R.ndim < 3:
-        raise ValueError(f"resample_rotations: expected (T, ..., 3, 3), got {tuple(R.shape)}")
+        raise ValueError(
+            f"resample_rotations: expected (T, ..., 3, 3), got {tuple(R.shape)}"
+        )
     if not (src_fps > 0 and dst_fps > 0):
-        raise ValueError(f"resample_rotations: fps must be > 0, got src={src_fps} dst={dst_fps}")
+        raise ValueError(
+            f"resample_rotations: fps must be > 0, got src={src_fps} dst={dst_fps}"
+        )
     T = R.shape[0]
     if T == 1:
         return R
     # Small tolerance so that e.g. (T-1) * 30 / 60 == 2.9999999 still gives 3 frames.
-    n_out = int(math.floor((T - 1) * dst_fps / src_fps + 1e-9)) + 1
+    n_out = math.floor((T - 1) * dst_fps / src_fps + 1e-9) + 1
     times = np.arange(n_out, dtype=np.float64) * (float(src_fps) / float(dst_fps))
     i0 = np.clip(np.floor(times + 1e-9).astype(np.int64), 0, T - 2)
     frac = np.clip(times - i0, 0.0, 1.0)

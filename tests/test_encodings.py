@@ -22,7 +22,9 @@ def x64():
 
 def rand_rot(shape, seed=0):
     n = int(np.prod(shape)) if shape else 1
-    return Rotation.random(n, random_state=seed).as_matrix().reshape(tuple(shape) + (3, 3))
+    return (
+        Rotation.random(n, random_state=seed).as_matrix().reshape(tuple(shape) + (3, 3))
+    )
 
 
 def assert_rotation(R, atol=1e-12):
@@ -53,10 +55,16 @@ def mirror_r22(R):
 
 def test_layouts_are_literal():
     M = np.arange(1.0, 10.0).reshape(3, 3)  # r_ij = 3 (i - 1) + j
-    np.testing.assert_array_equal(enc.encode(M, "paper6"), [1, 4, 7, 8, 9, 2])  # r11 r21 r31 r32 r33 r12
-    np.testing.assert_array_equal(enc.encode(M, "zhou6"), [1, 4, 7, 2, 5, 8])  # columns 1, 2
+    np.testing.assert_array_equal(
+        enc.encode(M, "paper6"), [1, 4, 7, 8, 9, 2]
+    )  # r11 r21 r31 r32 r33 r12
+    np.testing.assert_array_equal(
+        enc.encode(M, "zhou6"), [1, 4, 7, 2, 5, 8]
+    )  # columns 1, 2
     np.testing.assert_array_equal(enc.encode(M, "pitchroll3"), [7, 8, 9])  # row 3
-    np.testing.assert_array_equal(enc.encode(M, "rotmat9"), np.arange(1.0, 10.0))  # row-major
+    np.testing.assert_array_equal(
+        enc.encode(M, "rotmat9"), np.arange(1.0, 10.0)
+    )  # row-major
     assert enc.ENCODING_DIMS == {"paper6": 6, "zhou6": 6, "pitchroll3": 3, "rotmat9": 9}
 
 
@@ -105,14 +113,22 @@ def test_pitchroll3_decode_is_yaw_free(x64, shape):
     np.testing.assert_allclose(D[..., 2, :], x, atol=1e-14)  # same vertical axis
     ypr = np.asarray(rot.matrix_to_yaw_pitch_roll(D))
     np.testing.assert_allclose(ypr[..., 0], 0.0, atol=1e-14)
-    np.testing.assert_allclose(ypr[..., 1:], np.asarray(rot.matrix_to_yaw_pitch_roll(R))[..., 1:], atol=1e-12)
+    np.testing.assert_allclose(
+        ypr[..., 1:], np.asarray(rot.matrix_to_yaw_pitch_roll(R))[..., 1:], atol=1e-12
+    )
     # A rotation with zero yaw round-trips exactly.
     R0 = rot.yaw_pitch_roll_to_matrix(ypr * np.array([0.0, 1.0, 1.0]))
-    np.testing.assert_allclose(enc.decode(enc.encode(R0, "pitchroll3"), "pitchroll3"), R0, atol=1e-14)
+    np.testing.assert_allclose(
+        enc.decode(enc.encode(R0, "pitchroll3"), "pitchroll3"), R0, atol=1e-14
+    )
 
 
 def test_pitchroll3_gimbal(x64):
-    for x in [np.array([1.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])]:
+    for x in [
+        np.array([1.0, 0.0, 0.0]),
+        np.array([-1.0, 0.0, 0.0]),
+        np.array([0.0, 0.0, 1.0]),
+    ]:
         D = enc.decode(x, "pitchroll3")
         assert_rotation(D)
         np.testing.assert_allclose(np.asarray(D)[2], x, atol=1e-15)
@@ -127,7 +143,9 @@ def test_paper6_1000_random(x64):
 
 
 def test_paper6_edge_rotations(x64):
-    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0.3, -0.5, 0.8]], float)
+    axes = np.array(
+        [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [0.3, -0.5, 0.8]], float
+    )
     axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
     R = np.concatenate([np.eye(3)[None], np.asarray(rot.so3_exp(np.pi * axes))])
     for kind in ["paper6", "zhou6", "rotmat9"]:
@@ -144,14 +162,18 @@ def test_paper6_degenerate_exact(x64, sign):
     assert_rotation(D, atol=1e-14)
     # The paper's named case [0, 0, 1, 0, 0] (+ r12) and its mirror: rule r22 >= 0.
     np.testing.assert_allclose(D, mirror_r22(R), atol=1e-14)
-    np.testing.assert_allclose(D[np.sin(gammas) >= 0], R[np.sin(gammas) >= 0], atol=1e-14)
+    np.testing.assert_allclose(
+        D[np.sin(gammas) >= 0], R[np.sin(gammas) >= 0], atol=1e-14
+    )
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_paper6_degenerate_up_to_rounding(x64, sign):
     # scipy leaves ~1e-17 in r32, r33: below rounding noise, so the rule decides.
     g = np.random.default_rng(5).uniform(-np.pi, np.pi, (50, 1))
-    R = (Rotation.from_euler("y", [[-sign * np.pi / 2]]) * Rotation.from_euler("x", g)).as_matrix()
+    R = (
+        Rotation.from_euler("y", [[-sign * np.pi / 2]]) * Rotation.from_euler("x", g)
+    ).as_matrix()
     assert np.allclose(R[:, :, 0], [0, 0, sign], atol=1e-15)
     D = np.asarray(enc.decode(enc.encode(R, "paper6"), "paper6"))
     assert_rotation(D, atol=1e-14)
@@ -164,7 +186,11 @@ def test_paper6_near_degenerate(x64, sign, eps):
     rng = np.random.default_rng(6)
     base = Rotation.from_euler("y", [[-sign * np.pi / 2]])
     g = rng.uniform(-np.pi, np.pi, (200, 1))
-    R = (Rotation.from_rotvec(eps * rng.normal(size=(200, 3))) * base * Rotation.from_euler("x", g)).as_matrix()
+    R = (
+        Rotation.from_rotvec(eps * rng.normal(size=(200, 3)))
+        * base
+        * Rotation.from_euler("x", g)
+    ).as_matrix()
     D = np.asarray(enc.decode(enc.encode(R, "paper6"), "paper6"))
     assert_rotation(D, atol=1e-13)
     np.testing.assert_allclose(D, R, atol=1e-9)
@@ -199,9 +225,18 @@ def _finite(tree):
 
 
 def test_decode_gradients_finite(x64):
-    near = (Rotation.from_rotvec([1e-7, -2e-7, 0.5e-7]) * Rotation.from_euler("y", -np.pi / 2)).as_matrix()
+    near = (
+        Rotation.from_rotvec([1e-7, -2e-7, 0.5e-7])
+        * Rotation.from_euler("y", -np.pi / 2)
+    ).as_matrix()
     cases = {
-        "paper6": [degenerate(1.0, 0.3), degenerate(-1.0, 0.0), degenerate(1.0, np.pi / 2), near, np.eye(3)],
+        "paper6": [
+            degenerate(1.0, 0.3),
+            degenerate(-1.0, 0.0),
+            degenerate(1.0, np.pi / 2),
+            near,
+            np.eye(3),
+        ],
         "zhou6": [np.eye(3), degenerate(1.0, 0.3)],
         "pitchroll3": [np.eye(3), degenerate(1.0, 0.3), rot.rot_y(np.pi / 2)],
         "rotmat9": [rand_rot((), seed=8)],
@@ -209,7 +244,7 @@ def test_decode_gradients_finite(x64):
     for kind, mats in cases.items():
         for R in mats:
             x = enc.encode(R, kind)
-            f = lambda v: enc.decode(v, kind)  # noqa: E731
+            f = lambda v, kind=kind: enc.decode(v, kind)
             assert _finite(jax.jacrev(f)(x)), (kind, R)
             assert _finite(jax.jacfwd(f)(x)), (kind, R)
 
@@ -217,20 +252,30 @@ def test_decode_gradients_finite(x64):
 @pytest.mark.parametrize("kind", ["paper6", "zhou6", "pitchroll3"])
 def test_decode_gradients_numerical(x64, kind):
     x = enc.encode(rand_rot((), seed=9), kind) + 0.01
-    check_grads(lambda v: enc.decode(v, kind), (x,), order=1, modes=("fwd", "rev"), eps=1e-6)
+    check_grads(
+        lambda v: enc.decode(v, kind), (x,), order=1, modes=("fwd", "rev"), eps=1e-6
+    )
 
 
 def test_jit_vmap_match_eager(x64):
     R = rand_rot((4, 5), seed=10)
     for kind in KINDS:
         x = enc.encode(R, kind)
-        dec = lambda v: enc.decode(v, kind)  # noqa: E731
+        dec = lambda v, kind=kind: enc.decode(v, kind)
         np.testing.assert_allclose(jax.jit(dec)(x), dec(x), atol=1e-13)
         np.testing.assert_allclose(jax.vmap(dec)(x), dec(x), atol=1e-13)
-        np.testing.assert_allclose(jax.jit(lambda m: enc.encode(m, kind))(R), x)
+        np.testing.assert_allclose(
+            jax.jit(lambda m, kind=kind: enc.encode(m, kind))(R), x
+        )
     S = rand_rot((7, 6), seed=11)
-    np.testing.assert_allclose(jax.jit(enc.root_relative)(S), enc.root_relative(S), atol=1e-14)
-    np.testing.assert_allclose(jax.jit(lambda r: enc.angular_rate(r, 60.0))(S), enc.angular_rate(S, 60.0), atol=1e-12)
+    np.testing.assert_allclose(
+        jax.jit(enc.root_relative)(S), enc.root_relative(S), atol=1e-14
+    )
+    np.testing.assert_allclose(
+        jax.jit(lambda r: enc.angular_rate(r, 60.0))(S),
+        enc.angular_rate(S, 60.0),
+        atol=1e-12,
+    )
 
 
 # ----------------------------------------------------------------------------- frames, eq. 1, rates
@@ -241,29 +286,41 @@ def test_to_z_up(x64):
     assert_rotation(C)
     np.testing.assert_allclose(C @ np.array([0.0, 1.0, 0.0]), [0.0, 0.0, 1.0])
     a = np.linspace(-3.0, 3.0, 7)
-    np.testing.assert_allclose(enc.to_z_up(rot.rot_y(a)), rot.rot_z(a), atol=1e-15)  # heading -> yaw
+    np.testing.assert_allclose(
+        enc.to_z_up(rot.rot_y(a)), rot.rot_z(a), atol=1e-15
+    )  # heading -> yaw
     R = rand_rot((3, 2), seed=12)
     np.testing.assert_allclose(enc.to_z_up(R), C @ R @ C.T, atol=1e-15)
     # Row 3 of the Z-up matrix is the world vertical (Y-up e_y) seen in the body frame (relabelled).
-    np.testing.assert_allclose(np.asarray(enc.to_z_up(R))[..., 2, :], (R[..., 1, :] @ C.T), atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(enc.to_z_up(R))[..., 2, :], (R[..., 1, :] @ C.T), atol=1e-15
+    )
 
 
 def test_root_relative(x64):
     S = rand_rot((2, 3, 6), seed=13)
     rel = np.asarray(enc.root_relative(S))
     assert rel.shape == (2, 3, 5, 3, 3)
-    np.testing.assert_allclose(rel, np.swapaxes(S[..., 5:, :, :], -1, -2) @ S[..., :5, :, :], atol=1e-15)
+    np.testing.assert_allclose(
+        rel, np.swapaxes(S[..., 5:, :, :], -1, -2) @ S[..., :5, :, :], atol=1e-15
+    )
     G = rand_rot((), seed=14)
-    np.testing.assert_allclose(enc.root_relative(G @ S), rel, atol=1e-14)  # eq. 1: invariant to global rotation
+    np.testing.assert_allclose(
+        enc.root_relative(G @ S), rel, atol=1e-14
+    )  # eq. 1: invariant to global rotation
 
 
 def test_angular_rate(x64):
     fps = 50.0
-    omega = np.array([[0.4, -1.2, 2.0], [-3.0, 0.1, 0.5]])  # rad/s, constant, per sensor
+    omega = np.array(
+        [[0.4, -1.2, 2.0], [-3.0, 0.1, 0.5]]
+    )  # rad/s, constant, per sensor
     T = 9
     t = np.arange(T) / fps
     R0 = rand_rot((2,), seed=15)
-    R = np.asarray(rot.so3_exp(t[:, None, None] * omega[None])) @ R0[None]  # R_t = exp(t w) R0
+    R = (
+        np.asarray(rot.so3_exp(t[:, None, None] * omega[None])) @ R0[None]
+    )  # R_t = exp(t w) R0
     rate = np.asarray(enc.angular_rate(R, fps))
     assert rate.shape == (T, 2, 3)
     np.testing.assert_allclose(rate, np.broadcast_to(omega, rate.shape), atol=1e-10)
@@ -271,7 +328,11 @@ def test_angular_rate(x64):
     np.testing.assert_array_equal(enc.angular_rate(R[:1], fps), np.zeros((1, 2, 3)))
     # Body-frame increments R_t = R0 exp(t w) give the rate rotated into the outer frame: R_t w.
     Rb = R0[None] @ np.asarray(rot.so3_exp(t[:, None, None] * omega[None]))
-    np.testing.assert_allclose(enc.angular_rate(Rb, fps)[:-1], np.einsum("tsij,sj->tsi", Rb[:-1], omega), atol=1e-9)
+    np.testing.assert_allclose(
+        enc.angular_rate(Rb, fps)[:-1],
+        np.einsum("tsij,sj->tsi", Rb[:-1], omega),
+        atol=1e-9,
+    )
 
 
 # ----------------------------------------------------------------------------- heading invariance
@@ -297,7 +358,9 @@ def test_heading_invariance(x64):
 
     whole = np.einsum("ij,sjk->sik", spin, sensors)
     for kind in KINDS:
-        np.testing.assert_allclose(_inputs(whole, kind), _inputs(sensors, kind), atol=1e-14)
+        np.testing.assert_allclose(
+            _inputs(whole, kind), _inputs(sensors, kind), atol=1e-14
+        )
 
     for i in range(5):
         one = sensors.copy()
@@ -306,10 +369,15 @@ def test_heading_invariance(x64):
         np.testing.assert_allclose(after, before, atol=1e-14)
         p_before, p_after = _inputs(sensors, "paper6"), _inputs(one, "paper6")
         assert np.max(np.abs(p_after[i] - p_before[i])) > 1e-2
-        np.testing.assert_allclose(np.delete(p_after, i, 0), np.delete(p_before, i, 0), atol=1e-14)
+        np.testing.assert_allclose(
+            np.delete(p_after, i, 0), np.delete(p_before, i, 0), atol=1e-14
+        )
 
     tilted = sensors.copy()
     tilted[5] = np.asarray(rot.rot_x(0.4)) @ tilted[5]  # pelvis pitched forward
     one = tilted.copy()
     one[0] = spin @ tilted[0]
-    assert np.max(np.abs(_inputs(one, "pitchroll3")[0] - _inputs(tilted, "pitchroll3")[0])) > 1e-2
+    assert (
+        np.max(np.abs(_inputs(one, "pitchroll3")[0] - _inputs(tilted, "pitchroll3")[0]))
+        > 1e-2
+    )

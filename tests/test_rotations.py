@@ -22,12 +22,16 @@ def x64():
 
 def rand_rot(shape, seed=0):
     n = int(np.prod(shape)) if shape else 1
-    return Rotation.random(n, random_state=seed).as_matrix().reshape(tuple(shape) + (3, 3))
+    return (
+        Rotation.random(n, random_state=seed).as_matrix().reshape(tuple(shape) + (3, 3))
+    )
 
 
 def rand_rotvec(shape, seed=0, scale=1.0):
     n = int(np.prod(shape)) if shape else 1
-    return (Rotation.random(n, random_state=seed).as_rotvec() * scale).reshape(tuple(shape) + (3,))
+    return (Rotation.random(n, random_state=seed).as_rotvec() * scale).reshape(
+        tuple(shape) + (3,)
+    )
 
 
 def to_wxyz(q_xyzw):
@@ -43,7 +47,9 @@ def assert_rotation(R, atol=1e-12):
 
 
 def half_turns():
-    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -2, 3], [-1, -1, -1]], float)
+    axes = np.array(
+        [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -2, 3], [-1, -1, -1]], float
+    )
     rng = np.random.default_rng(3)
     axes = np.concatenate([axes, rng.normal(size=(10, 3))])
     axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
@@ -61,7 +67,9 @@ def test_exp_log_roundtrip_and_scipy(x64, shape):
     ref = Rotation.from_rotvec(w.reshape(-1, 3)).as_matrix().reshape(R.shape)
     np.testing.assert_allclose(R, ref, atol=1e-14)
     np.testing.assert_allclose(rot.so3_log(R), w, atol=1e-12)
-    np.testing.assert_allclose(rot.matrix_to_axis_angle(rot.axis_angle_to_matrix(w)), w, atol=1e-12)
+    np.testing.assert_allclose(
+        rot.matrix_to_axis_angle(rot.axis_angle_to_matrix(w)), w, atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("shape", SHAPES)
@@ -104,7 +112,9 @@ def test_float32_roundtrip():
     w = rot.so3_log(R)
     assert w.dtype == jnp.float32
     np.testing.assert_allclose(rot.so3_exp(w), R, atol=2e-6)
-    np.testing.assert_allclose(rot.so3_exp(np.zeros((2, 3), np.float32)), np.broadcast_to(np.eye(3), (2, 3, 3)))
+    np.testing.assert_allclose(
+        rot.so3_exp(np.zeros((2, 3), np.float32)), np.broadcast_to(np.eye(3), (2, 3, 3))
+    )
 
 
 def test_accepts_int_and_lists():
@@ -119,7 +129,9 @@ def test_accepts_int_and_lists():
 def test_quat_matches_scipy(x64, shape):
     R = rand_rot(shape, seed=6)
     q = rot.matrix_to_quat(R)
-    ref = to_wxyz(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()).reshape(shape + (4,))
+    ref = to_wxyz(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()).reshape(
+        shape + (4,)
+    )
     np.testing.assert_allclose(q, ref, atol=1e-14)
     assert np.all(np.asarray(q)[..., 0] >= 0)
     np.testing.assert_allclose(rot.quat_to_matrix(q), R, atol=1e-14)
@@ -139,12 +151,20 @@ def test_quat_mul_inv_normalize(x64):
     q1 = to_wxyz(Rotation.random(20, random_state=7).as_quat())
     q2 = to_wxyz(Rotation.random(20, random_state=8).as_quat())
     R12 = rot.quat_to_matrix(rot.quat_mul(q1, q2))
-    np.testing.assert_allclose(R12, rot.quat_to_matrix(q1) @ rot.quat_to_matrix(q2), atol=1e-14)
+    np.testing.assert_allclose(
+        R12, rot.quat_to_matrix(q1) @ rot.quat_to_matrix(q2), atol=1e-14
+    )
     ident = rot.quat_mul(q1, rot.quat_inv(q1))
-    np.testing.assert_allclose(ident, np.broadcast_to([1.0, 0, 0, 0], ident.shape), atol=1e-15)
-    np.testing.assert_allclose(rot.quat_inv(3.0 * q1), rot.quat_inv(q1) / 3.0, atol=1e-15)
+    np.testing.assert_allclose(
+        ident, np.broadcast_to([1.0, 0, 0, 0], ident.shape), atol=1e-15
+    )
+    np.testing.assert_allclose(
+        rot.quat_inv(3.0 * q1), rot.quat_inv(q1) / 3.0, atol=1e-15
+    )
     np.testing.assert_allclose(rot.quat_normalize(2.5 * q1), q1, atol=1e-15)
-    np.testing.assert_allclose(rot.quat_to_matrix(2.5 * q1), rot.quat_to_matrix(q1), atol=1e-14)
+    np.testing.assert_allclose(
+        rot.quat_to_matrix(2.5 * q1), rot.quat_to_matrix(q1), atol=1e-14
+    )
     assert np.all(np.isfinite(rot.quat_normalize(np.zeros(4))))
 
 
@@ -167,7 +187,11 @@ def test_quat_slerp_matches_scipy_and_takes_short_path(x64):
 def test_axis_rotations_match_scipy(x64, shape):
     a = np.random.default_rng(10).uniform(-np.pi, np.pi, shape)
     for fn, ax in [(rot.rot_x, "x"), (rot.rot_y, "y"), (rot.rot_z, "z")]:
-        ref = Rotation.from_euler(ax, a.reshape(-1, 1)).as_matrix().reshape(shape + (3, 3))
+        ref = (
+            Rotation.from_euler(ax, a.reshape(-1, 1))
+            .as_matrix()
+            .reshape(shape + (3, 3))
+        )
         np.testing.assert_allclose(fn(a), ref, atol=1e-15)
 
 
@@ -175,7 +199,9 @@ def test_axis_rotations_match_scipy(x64, shape):
 def test_yaw_pitch_roll_is_scipy_intrinsic_zyx(x64, shape):
     R = rand_rot(shape, seed=11)
     ypr = rot.matrix_to_yaw_pitch_roll(R)
-    ref = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler("ZYX").reshape(shape + (3,))
+    ref = (
+        Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler("ZYX").reshape(shape + (3,))
+    )
     np.testing.assert_allclose(ypr, ref, atol=1e-12)
     np.testing.assert_allclose(rot.yaw_pitch_roll_to_matrix(ypr), R, atol=1e-13)
     # Intrinsic Z-Y-X [yaw, pitch, roll] is also extrinsic x-y-z [roll, pitch, yaw].
@@ -186,20 +212,34 @@ def test_yaw_pitch_roll_is_scipy_intrinsic_zyx(x64, shape):
 
 def test_yaw_pitch_roll_formulas_literally(x64):
     R = rand_rot((30,), seed=12)
-    r = lambda i, j: R[:, i - 1, j - 1]  # noqa: E731  (1-based as in the paper)
+    r = lambda i, j: R[:, i - 1, j - 1]
     ypr = np.asarray(rot.matrix_to_yaw_pitch_roll(R))
     np.testing.assert_allclose(ypr[:, 0], np.arctan2(r(2, 1), r(1, 1)), atol=1e-14)
-    np.testing.assert_allclose(ypr[:, 1], np.arctan2(-r(3, 1), np.hypot(r(3, 2), r(3, 3))), atol=1e-14)
+    np.testing.assert_allclose(
+        ypr[:, 1], np.arctan2(-r(3, 1), np.hypot(r(3, 2), r(3, 3))), atol=1e-14
+    )
     np.testing.assert_allclose(ypr[:, 2], np.arctan2(r(3, 2), r(3, 3)), atol=1e-14)
     ypr_in = np.random.default_rng(13).uniform([-3, -1.5, -3], [3, 1.5, 3], (30, 3))
-    np.testing.assert_allclose(rot.matrix_to_yaw_pitch_roll(rot.yaw_pitch_roll_to_matrix(ypr_in)), ypr_in, atol=1e-12)
-    np.testing.assert_allclose(rot.yaw_pitch_roll_to_matrix(ypr_in), rot.rot_z(ypr_in[:, 0]) @ rot.rot_y(ypr_in[:, 1]) @ rot.rot_x(ypr_in[:, 2]), atol=1e-15)
+    np.testing.assert_allclose(
+        rot.matrix_to_yaw_pitch_roll(rot.yaw_pitch_roll_to_matrix(ypr_in)),
+        ypr_in,
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(
+        rot.yaw_pitch_roll_to_matrix(ypr_in),
+        rot.rot_z(ypr_in[:, 0]) @ rot.rot_y(ypr_in[:, 1]) @ rot.rot_x(ypr_in[:, 2]),
+        atol=1e-15,
+    )
 
 
-@pytest.mark.parametrize("pitch", [np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-9, -np.pi / 2 + 1e-12])
+@pytest.mark.parametrize(
+    "pitch", [np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-9, -np.pi / 2 + 1e-12]
+)
 def test_yaw_pitch_roll_gimbal_lock(x64, pitch):
     rng = np.random.default_rng(14)
-    ypr = np.stack([rng.uniform(-3, 3, 20), np.full(20, pitch), rng.uniform(-3, 3, 20)], -1)
+    ypr = np.stack(
+        [rng.uniform(-3, 3, 20), np.full(20, pitch), rng.uniform(-3, 3, 20)], -1
+    )
     R = rot.yaw_pitch_roll_to_matrix(ypr)
     back = rot.matrix_to_yaw_pitch_roll(R)
     assert np.all(np.isfinite(back))
@@ -217,7 +257,10 @@ def test_geodesic_angle_matches_scipy(x64, shape):
     Ra, Rb = rand_rot(shape, seed=15), rand_rot(shape, seed=16)
     ang = rot.geodesic_angle(Ra, Rb)
     assert ang.shape == shape
-    ref = (Rotation.from_matrix(Ra.reshape(-1, 3, 3)).inv() * Rotation.from_matrix(Rb.reshape(-1, 3, 3))).magnitude()
+    ref = (
+        Rotation.from_matrix(Ra.reshape(-1, 3, 3)).inv()
+        * Rotation.from_matrix(Rb.reshape(-1, 3, 3))
+    ).magnitude()
     np.testing.assert_allclose(ang, ref.reshape(shape), atol=1e-13)
 
 
@@ -225,12 +268,21 @@ def test_geodesic_angle_small_and_half_turn(x64):
     R = rand_rot((16,), seed=17)
     for scale in [1e-12, 1e-7, 1e-3]:
         w = rand_rotvec((16,), seed=18) * scale
-        np.testing.assert_allclose(rot.geodesic_angle(R, R @ rot.so3_exp(w)), np.linalg.norm(w, axis=-1), rtol=1e-6, atol=1e-16)
+        np.testing.assert_allclose(
+            rot.geodesic_angle(R, R @ rot.so3_exp(w)),
+            np.linalg.norm(w, axis=-1),
+            rtol=1e-6,
+            atol=1e-16,
+        )
     np.testing.assert_allclose(rot.geodesic_angle(R, R), 0.0, atol=1e-15)
     w = half_turns()
-    np.testing.assert_allclose(rot.geodesic_angle(np.eye(3), rot.so3_exp(w)), np.pi, atol=1e-14)
+    np.testing.assert_allclose(
+        rot.geodesic_angle(np.eye(3), rot.so3_exp(w)), np.pi, atol=1e-14
+    )
     w = half_turns() / np.pi * (np.pi - 1e-7)
-    np.testing.assert_allclose(rot.geodesic_angle(np.eye(3), rot.so3_exp(w)), np.pi - 1e-7, atol=1e-13)
+    np.testing.assert_allclose(
+        rot.geodesic_angle(np.eye(3), rot.so3_exp(w)), np.pi - 1e-7, atol=1e-13
+    )
 
 
 def test_slerp_matrix(x64):
@@ -241,10 +293,17 @@ def test_slerp_matrix(x64):
     np.testing.assert_allclose(got, Slerp([0.0, 1.0], rs)(ts).as_matrix(), atol=1e-13)
     np.testing.assert_allclose(rot.slerp_matrix(R0, R1, 0.0), R0, atol=1e-14)
     np.testing.assert_allclose(rot.slerp_matrix(R0, R1, 1.0), R1, atol=1e-13)
-    np.testing.assert_allclose(rot.geodesic_angle(R0, rot.slerp_matrix(R0, R1, 0.5)), 0.5 * rot.geodesic_angle(R0, R1), atol=1e-13)
+    np.testing.assert_allclose(
+        rot.geodesic_angle(R0, rot.slerp_matrix(R0, R1, 0.5)),
+        0.5 * rot.geodesic_angle(R0, R1),
+        atol=1e-13,
+    )
 
 
-@pytest.mark.parametrize("T,src,dst", [(10, 30, 60), (10, 60, 30), (7, 60, 60), (31, 120, 60), (5, 25, 60), (1, 30, 60)])
+@pytest.mark.parametrize(
+    "T,src,dst",
+    [(10, 30, 60), (10, 60, 30), (7, 60, 60), (31, 120, 60), (5, 25, 60), (1, 30, 60)],
+)
 def test_resample_shapes_and_constant_rate(x64, T, src, dst):
     omega = np.array([0.3, -1.1, 0.7])  # rad/s, constant: slerp is exact for it
     times = np.arange(T) / src
@@ -283,7 +342,9 @@ def test_orthonormality_error(x64):
     R = rand_rot((5,), seed=24)
     assert np.all(np.asarray(rot.orthonormality_error(R)) < 1e-14)
     assert np.all(np.asarray(rot.orthonormality_error(-R)) >= rot.REFLECTION_PENALTY)
-    np.testing.assert_allclose(rot.orthonormality_error(2.0 * R), 3.0 * np.sqrt(3.0), atol=1e-12)
+    np.testing.assert_allclose(
+        rot.orthonormality_error(2.0 * R), 3.0 * np.sqrt(3.0), atol=1e-12
+    )
 
 
 # ----------------------------------------------------------------------------- gradients, transforms
@@ -307,17 +368,37 @@ def test_gradients_finite(x64, scale):
     assert _finite(jax.grad(lambda m: jnp.sum(rot.matrix_to_quat(m)))(R))
     if scale < 1.0:
         # d exp / dw at 0 is the skew generator: d R[2, 1] / dw_x = 1.
-        np.testing.assert_allclose(jax.jacfwd(rot.so3_exp)(np.zeros(3))[2, 1], [1.0, 0.0, 0.0], atol=1e-12)
+        np.testing.assert_allclose(
+            jax.jacfwd(rot.so3_exp)(np.zeros(3))[2, 1], [1.0, 0.0, 0.0], atol=1e-12
+        )
 
 
 @pytest.mark.parametrize("scale", [1e-7, 0.5, 2.0])
 def test_gradients_numerical(x64, scale):
     w = np.array([0.48, -0.6, 0.64]) * scale
     check_grads(rot.so3_exp, (w,), order=1, modes=("fwd", "rev"), eps=1e-6)
-    check_grads(lambda v: rot.so3_log(rot.so3_exp(v)), (w,), order=1, modes=("fwd", "rev"), eps=1e-6)
+    check_grads(
+        lambda v: rot.so3_log(rot.so3_exp(v)),
+        (w,),
+        order=1,
+        modes=("fwd", "rev"),
+        eps=1e-6,
+    )
     target = rot.so3_exp(np.array([0.1, 0.2, -0.3]))
-    check_grads(lambda v: rot.geodesic_angle(rot.so3_exp(v), target), (w,), order=1, modes=("fwd", "rev"), eps=1e-6)
-    check_grads(lambda v: rot.matrix_to_quat(rot.so3_exp(v)), (w,), order=1, modes=("fwd", "rev"), eps=1e-6)
+    check_grads(
+        lambda v: rot.geodesic_angle(rot.so3_exp(v), target),
+        (w,),
+        order=1,
+        modes=("fwd", "rev"),
+        eps=1e-6,
+    )
+    check_grads(
+        lambda v: rot.matrix_to_quat(rot.so3_exp(v)),
+        (w,),
+        order=1,
+        modes=("fwd", "rev"),
+        eps=1e-6,
+    )
 
 
 def test_jit_and_vmap_match_eager(x64):
