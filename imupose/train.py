@@ -292,6 +292,21 @@ def _init_params_from(state: TrainState, init_from) -> TrainState:
     return state.replace(params=params)
 
 
+def _check_resumable(workdir: pathlib.Path, cfg: configs.Config) -> None:
+    saved = checkpoint.ckpt_dir(workdir) / "config.json"
+    if not saved.is_file():
+        return
+    try:
+        old = configs.from_dict(json.loads(saved.read_text()))
+    except (ValueError, KeyError, TypeError):
+        return
+    if old.model != cfg.model:
+        raise InputError(
+            f"{workdir}: has checkpoints of a different model ({old.name}: {old.model}); use a new --workdir "
+            f"(or --init-from {workdir} in a new workdir to fine-tune)"
+        )
+
+
 class _MetricsLog:
     def __init__(self, path: pathlib.Path):
         self.f = open(path, "a")
@@ -355,6 +370,7 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
     with checkpoint.open_manager(workdir) as mngr:
         latest = mngr.latest_step()
         if latest is not None:
+            _check_resumable(workdir, cfg)
             state, meta = checkpoint.restore(mngr, latest, state)
             p = _progress_from_meta(meta)
             if init_from is not None:

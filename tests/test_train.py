@@ -191,3 +191,13 @@ def test_init_from_loads_params(cfg, tmp_path):
     best = checkpoint.load_model(tmp_path / "base").params
     assert _params_equal(tuned["state"].params, best)  # lr 0 keeps the loaded weights
     assert base["best_step"] == 2
+
+
+def test_resume_with_a_different_model_is_an_input_error(cfg, tmp_path):
+    from imupose.errors import InputError
+
+    c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=1, eval_every=1))
+    train.train_and_evaluate(c, tmp_path, FakeSource(c, n_train=1, n_val=1))
+    other = dataclasses.replace(c, model=dataclasses.replace(c.model, hidden=8))
+    with pytest.raises(InputError, match="different model"):
+        train.train_and_evaluate(other, tmp_path, FakeSource(other, n_train=1, n_val=1))
