@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -35,15 +36,51 @@ class Sequences(NamedTuple):
     rot: list  # (T, 24, 3, 3) true local rotations
 
 
+@functools.lru_cache(maxsize=None)
+def _batch_fn(data_cfg, fps: float, perturb: str):
+    """One jitted clean-sensor batch builder per (data config, rate, perturbation), shared by splits."""
+    from imupose import data as data_lib
+
+    return jax.jit(functools.partial(data_lib.batch_from_motion, data_cfg=data_cfg, fps=fps,
+                                     augment_sensors=False, augment_motion=False, perturb=perturb))
+
+
+def eval_batches(cfg, bank, split: str, *, fps=None, perturb: str = "none", seed: int = 0,
+                 batch_size: int = EVAL_BATCH):
+    """Yields (Batch, EvalBatch) of whole clips like `data.make_eval_batches`, with bucketed shapes.
+
+    Rows are padded to `batch_size` (copies of the first row, dropped later: `EvalBatch.names`
+    lists only real rows) and frames to `infer.bucket_length`, so a split of clips of many lengths
+    compiles the sensor synthesis and the model for a handful of shapes instead of one per batch
+    (measured on bank-ds2, compiles took ~80% of an evaluation without this).
+    """
+    from imupose import data as data_lib
+
+    make = _batch_fn(cfg.data, float(fps or bank.fps), perturb)
+    key = jax.random.key(seed)
+    for i, ev in enumerate(data_lib.sequence_batches(bank, split, batch_size, fps=fps)):
+        B, T = ev.mask.shape
+        T2 = infer.bucket_length(T, 64)
+        rot = np.tile(np.eye(3, dtype=np.float32), (batch_size, T2, 24, 1, 1))
+        mask = np.zeros((batch_size, T2), np.float32)
+        rot[:B, :T], mask[:B, :T] = ev.rot, ev.mask
+        rot[B:], mask[B:] = rot[0], mask[0]
+        ev = ev._replace(rot=rot, mask=mask)
+        yield make(jax.random.fold_in(key, i), rot, mask), ev
+
+
 def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int = 20,
                   key: jax.Array) -> Sequences:
-    """Runs offline or online MC-dropout prediction over `data.make_eval_batches` pairs (unscaled sigma)."""
+    """Offline or online MC-dropout prediction over (Batch, EvalBatch) pairs, unscaled sigma.
+
+    Only the first len(ev.names) rows of each batch and the first mask.sum() frames of a row are kept.
+    """
     out = Sequences([], [], [], [], [], [], [])
     past, future = window
     for i, (batch, ev) in enumerate(pairs):
         k = jax.random.fold_in(key, i)
         x, y, mask = (np.asarray(a) for a in (batch.x, batch.y, batch.mask))
-        lengths = mask.sum(axis=1).astype(int)
+        lengths = mask.sum(axis=1).astype(int)[: len(ev.names)]
         if mode == "offline":
             p = infer.predict_offline(loaded, x, mask, key=k, num_samples=mc_samples, sigma_scale=1.0)
             rows = [tuple(np.asarray(a)[b, :n] for a in (p.mean, p.sigma, p.sigma_epistemic, p.sigma_aleatoric))
@@ -257,8 +294,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     settings = dict(mode=mode, window=tuple(window), mc_samples=mc_samples)
 
     def run(name, k):
-        pairs = data_lib.make_eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed,
-                                           batch_size=EVAL_BATCH)
+        pairs = eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed)
         return predict_split(loaded, pairs, key=k, **settings)
 
     stored = float(loaded.meta.get("sigma_scale", 1.0))

@@ -174,19 +174,34 @@ def predict_offline(
     return _prediction(means, sigmas, stored if sigma_scale is None else float(sigma_scale))
 
 
-def window_indices(num_frames: int, past: int, future: int):
+def bucket_length(n: int, minimum: int = 16) -> int:
+    """The smallest of minimum * 2^(k/2) (rounded up to a multiple of 8) that is >= n.
+
+    Padding sequence lengths to these buckets bounds the number of compiled shapes (one per
+    bucket) at under 42% extra work.
+    """
+    k = 0
+    while True:
+        b = int(np.ceil(minimum * 2.0 ** (k / 2) / 8.0)) * 8
+        if b >= n:
+            return b
+        k += 1
+
+
+def window_indices(num_frames: int, past: int, future: int, length: int | None = None):
     """Left-aligned sliding windows [t - past, t + future], clipped to the sequence.
 
     Args:
       num_frames: T; past, future: window sizes (>= 0).
+      length: window array length L (>= the longest window); default min(past + future + 1, T).
 
     Returns:
       idx (T, L) int frame indices (padding repeats the last frame), valid (T, L) bool, and
-      pos (T,) the position of frame t inside its window; L = min(past + future + 1, T).
+      pos (T,) the position of frame t inside its window.
     """
     if past < 0 or future < 0:
         raise ValueError(f"window sizes must be >= 0, got past={past}, future={future}")
-    L = min(past + future + 1, num_frames)
+    L = min(past + future + 1, num_frames) if length is None else length
     t = np.arange(num_frames)
     start = np.maximum(t - past, 0)
     end = np.minimum(t + future, num_frames - 1)
@@ -209,8 +224,9 @@ def predict_online(
     """Online mode: frame t from the window [t - past, t + future] (clipped at the edges).
 
     Windows are gathered on the host, batched `chunk` at a time through one jitted MC-dropout
-    call (the last chunk is padded, so one compile per window length), and each window
-    contributes only its frame t. Each chunk uses `fold_in(key, chunk_index)`.
+    call, and each window contributes only its frame t. Window and chunk sizes are padded to
+    `bucket_length` sizes (masked), so sequences of many lengths share few compiled shapes.
+    Each chunk uses `fold_in(key, chunk_index)`.
 
     Args:
       model: as in `predict_offline`.
@@ -227,8 +243,10 @@ def predict_online(
     x = np.asarray(x, np.float32)
     if x.ndim != 2 or x.shape[-1] != (dim or x.shape[-1]) or x.shape[0] == 0:
         raise ValueError(f"expected inputs of shape (time, {dim or 'D'}), got {x.shape}")
-    idx, valid, pos = window_indices(x.shape[0], past, future)
-    T, C = x.shape[0], max(1, min(chunk, x.shape[0]))
+    T = x.shape[0]
+    L = min(past + future + 1, bucket_length(min(past + future + 1, T)))
+    idx, valid, pos = window_indices(T, past, future, length=L)
+    C = max(1, min(chunk, bucket_length(T)))
     pad = -T % C
     idx = np.concatenate([idx, np.repeat(idx[:1], pad, axis=0)])
     valid = np.concatenate([valid, np.repeat(valid[:1], pad, axis=0)]).astype(np.float32)
