@@ -75,7 +75,7 @@ def _w_hh_init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
 def _bias_init(key: jax.Array, shape, dtype=jnp.float32) -> jax.Array:
     """(2, 4H) zeros with forget-gate bias 1 (gate order i, f, g, o)."""
     del key
-    ndir, four_h = shape
+    _, four_h = shape
     h = four_h // 4
     return jnp.zeros(shape, dtype).at[:, h : 2 * h].set(1.0)
 

@@ -96,7 +96,7 @@ def make_optimizer(tc: configs.TrainConfig) -> optax.GradientTransformation:
     return _optimizer(tc.learning_rate, tc.decay_rate, tc.decay_steps, tc.clip_norm)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _optimizer(lr: float, decay_rate: float, decay_steps: int, clip_norm: float) -> optax.GradientTransformation:
     # One object per setting: `tx` is static in the TrainState, so runs with equal optimizer settings
     # (a resumed run, tests) share the jitted step instead of recompiling it.
@@ -309,7 +309,7 @@ def _check_resumable(workdir: pathlib.Path, cfg: configs.Config) -> None:
 
 class _MetricsLog:
     def __init__(self, path: pathlib.Path):
-        self.f = open(path, "a")
+        self.f = open(path, "a")  # noqa: SIM115 - kept open for the run, closed in train_and_evaluate
 
     def write(self, record: dict) -> None:
         self.f.write(json.dumps(record, sort_keys=True) + "\n")
@@ -479,7 +479,8 @@ def _mean_metrics(ms: list[dict]) -> dict:
 
 def run_training(cfg: configs.Config, workdir, data=None, init_from=None) -> dict:
     """`imupose train`: builds the data source (a bank path, or None = procedural motion) and trains."""
-    from imupose import data as data_lib  # lazy: the data pipeline pulls in the synthesis modules
+    # Lazy: the data pipeline pulls in the synthesis modules.
+    from imupose import data as data_lib
 
     source = data_lib.make_source(cfg, data)
     return train_and_evaluate(cfg, workdir, source, init_from=init_from)

@@ -7,10 +7,10 @@ import shutil
 import jax
 import numpy as np
 import pytest
+from test_train import FakeSource
 
 from imupose import checkpoint, configs, model, train
 from imupose.errors import InputError
-from test_train import FakeSource
 
 
 @pytest.fixture(scope="module")
