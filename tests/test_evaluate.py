@@ -68,8 +68,9 @@ def test_evaluate_online_and_fps(model_dir, small_bank):
     from imupose import evaluate
 
     res = evaluate.run_evaluate(checkpoint=str(model_dir), data="BANK", mode="online", window=(5, 2),
-                                mc_samples=1, fps=30.0, store_scale=False, quiet=True)
+                                mc_samples=1, fps=30.0, perturb="magnetic", store_scale=False, quiet=True)
     assert res["mode"] == "online" and res["fps"] == 30.0 and res["window"] == [5, 2]
+    assert res["perturb"] == "magnetic" and res["sigma_scale_saved_to"] is None
     n60 = sum(small_bank.motion(i).num_frames for i in small_bank.split("test"))
     assert res["frames"] < 0.6 * n60  # resampled to half the rate
 
