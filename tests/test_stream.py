@@ -1,0 +1,215 @@
+"""Streaming predictor: bounded buffer, frame order, equivalence with direct model calls, line streams."""
+
+import io
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imupose import (
+    calibration,
+    checkpoint,
+    configs,
+    features,
+    infer,
+    model,
+    rotations,
+    sensors,
+    skeleton,
+    stream,
+    synth,
+)
+from imupose.errors import InputError
+
+PRED = np.asarray(skeleton.PREDICTED_JOINTS)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = configs.get_config("tiny")
+    return cfg, model.init(jax.random.key(0), cfg.model)
+
+
+@pytest.fixture(scope="module")
+def tiny_rate():
+    cfg = configs.get_config("tiny", ["data.input_kind=pitchroll3", "data.use_rate=true"])
+    return cfg, model.init(jax.random.key(1), cfg.model)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    motion = synth.generate(3, "mixed", 1.0, 60.0)
+    return np.asarray(sensors.synthesize(motion.rot, 60.0).ori, np.float32)  # (60, 6, 3, 3)
+
+
+def _stream(pred, ori, check_buffer=True):
+    out = []
+    for t in range(ori.shape[0]):
+        out += pred.push(ori[t])
+        if check_buffer:
+            assert pred.buffered <= pred.past + pred.stride + pred.future
+    return out, pred.flush()
+
+
+def _direct(cfg, params, ori, a, b):
+    """Deterministic model output (pose (n, 24, 3) as the stream builds it, sigma (n, 45)) of frames [a, b)."""
+    x = features.model_inputs(jnp.asarray(ori[a:b]), cfg.data, cfg.data.fps)
+    out = model.apply(params, x[None], config=cfg.model, deterministic=True)
+    r15 = features.targets_to_rotations(out.mean[0], cfg.data.output_kind)
+    pose = np.zeros((b - a, 24, 3), np.float32)
+    pose[:, PRED] = np.asarray(rotations.so3_log(r15))
+    return pose, np.asarray(out.sigma[0])
+
+
+def test_bounded_buffer_frame_order_and_latency(tiny, frames):
+    T = 29
+    pred = stream.StreamingPredictor(tiny, past=6, future=3, stride=4, mc_samples=1)
+    live, tail = _stream(pred, frames[:T])
+    results = live + tail
+    assert [r.frame_index for r in results] == list(range(T))
+    assert pred.buffered == pred.past + pred.stride + pred.future
+    assert all(r.latency_frames <= pred.stride + pred.future - 1 for r in live)
+    for r in results:
+        assert r.pose.shape == (24, 3) and r.sigma.shape == (15, 3)
+        unpredicted = np.setdiff1d(np.arange(24), PRED)
+        assert np.all(r.pose[unpredicted] == 0)
+        a, b = r.window
+        assert b - a <= pred.past + pred.stride + pred.future
+        assert r.frame_index - a >= min(r.frame_index, pred.past)  # past context, clipped at the start
+        assert b - 1 - r.frame_index >= min(pred.future, T - 1 - r.frame_index)  # future, clipped at the end
+    with pytest.raises(RuntimeError, match="reset"):
+        pred.push(frames[0])
+    pred.reset()
+    assert pred.push(frames[0]) == [] and pred.frames_received == 1
+
+
+@pytest.mark.parametrize("which", ["tiny", "tiny_rate"])
+def test_deterministic_equals_direct_call_on_each_window(which, frames, request):
+    cfg, params = request.getfixturevalue(which)
+    loaded = checkpoint.LoadedModel(cfg, params, {"sigma_scale": 2.0})
+    T = 45  # leaves 9 frames (> stride) for flush: two clipped windows
+    pred = stream.StreamingPredictor(loaded, past=8, future=5, stride=6, mc_samples=1)
+    live, tail = _stream(pred, frames[:T])
+    results = live + tail
+    assert [r.frame_index for r in results] == list(range(T))
+    cache = {}
+    for r in results:
+        a, b = r.window
+        if (a, b) not in cache:
+            cache[a, b] = _direct(cfg, params, frames, a, b)
+        pose, sigma = cache[a, b]
+        np.testing.assert_allclose(r.pose, pose[r.frame_index - a], atol=2e-5)
+        np.testing.assert_allclose(r.sigma.reshape(-1), 2.0 * sigma[r.frame_index - a], rtol=1e-5, atol=1e-6)
+    assert len({r.window for r in tail}) >= 2  # the end of the stream took more than one clipped window
+
+
+def test_stride_one_equals_predict_online(tiny, frames):
+    cfg, _ = tiny
+    T, past, future = 23, 7, 4
+    live, tail = _stream(stream.StreamingPredictor(tiny, past=past, future=future, stride=1, mc_samples=1),
+                         frames[:T])
+    got = np.stack([r.pose for r in live + tail])
+    x = features.model_inputs(jnp.asarray(frames[:T]), cfg.data, cfg.data.fps)
+    p = infer.predict_online(tiny, x, num_samples=1, past=past, future=future)
+    want = np.asarray(rotations.so3_log(features.targets_to_rotations(p.mean, cfg.data.output_kind)))
+    np.testing.assert_allclose(got[:, PRED], want, atol=2e-5)
+
+
+def test_mc_sigma_finite_positive_and_keyed(tiny, frames):
+    def run(seed):
+        pred = stream.StreamingPredictor(tiny, past=5, future=2, stride=3, mc_samples=3, key=jax.random.key(seed))
+        live, tail = _stream(pred, frames[:14], check_buffer=False)
+        return live + tail
+
+    a, b, c = run(0), run(0), run(1)
+    sig = np.stack([r.sigma for r in a])
+    assert np.all(np.isfinite(sig)) and np.all(sig > 0)
+    assert all(0 < r.confidence <= 1 for r in a)
+    np.testing.assert_array_equal(np.stack([r.pose for r in a]), np.stack([r.pose for r in b]))
+    assert not np.allclose(np.stack([r.pose for r in a]), np.stack([r.pose for r in c]))
+    with pytest.raises(ValueError, match="key"):
+        stream.StreamingPredictor(tiny, mc_samples=3)
+
+
+def test_compiles_once_per_window_shape(tiny, frames):
+    # A window shape no other test uses, so the trace counter starts at zero.
+    pred = stream.StreamingPredictor(tiny, past=9, future=2, stride=5, mc_samples=1)
+    _stream(pred, frames[:33])  # padded first windows, full windows, clipped flush windows
+    assert pred.windows_run >= 7
+    assert pred.num_traces == 1
+    again = stream.StreamingPredictor(tiny, past=9, future=2, stride=5, mc_samples=1)
+    _stream(again, frames[:12])
+    assert again.num_traces == 1
+
+
+def test_push_rejects_bad_frames(tiny):
+    pred = stream.StreamingPredictor(tiny, past=2, future=1, stride=2, mc_samples=1)
+    with pytest.raises(InputError, match=r"\(6, 3, 3\)"):
+        pred.push(np.eye(3))
+    with pytest.raises(InputError, match="NaN"):
+        pred.push(np.full((6, 3, 3), np.nan))
+
+
+def _lines(ori):
+    out = []
+    for t, R in enumerate(ori):
+        if t % 2:
+            out.append(",".join(f"{v:.8f}" for v in R.reshape(-1)))
+        else:
+            out.append(json.dumps({"ori": R.tolist()}))
+    return out
+
+
+def test_run_stream_json_and_csv_lines(tiny, frames):
+    n = 11
+    text = "# comment\n\n" + "\n".join(_lines(frames[:n])) + "\n"
+    out = io.StringIO()
+    summary = stream.run_stream(tiny, infile=io.StringIO(text), outfile=out, past=4, future=2, stride=3,
+                                mc_samples=2, seed=0)
+    rows = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert [r["frame"] for r in rows] == list(range(n))
+    assert summary["frames"] == n and summary["poses"] == n
+    for r in rows:
+        assert np.shape(r["pose"]) == (24, 3) and np.shape(r["sigma"]) == (15, 3)
+        assert 0 < r["confidence"] <= 1 and np.all(np.asarray(r["sigma"]) > 0)
+
+
+def test_run_stream_applies_calibration(tiny, frames):
+    rng = np.random.default_rng(0)
+    R_T_I = np.asarray(rotations.so3_exp(rng.normal(size=(6, 3)).astype(np.float32)), np.float64)
+    R_B_S = np.asarray(rotations.so3_exp(rng.normal(size=(6, 3)).astype(np.float32)), np.float64)
+    cal = calibration.Calibration(R_T_I=R_T_I, R_B_S=R_B_S)
+    seg = frames[:9].astype(np.float64)
+    raw = np.einsum("sji,tsjk,skl->tsil", R_T_I, seg, R_B_S)  # R_I_S = R_T_I^T R_T_B R_B_S
+
+    def run(ori, cal_):
+        out = io.StringIO()
+        text = "\n".join(json.dumps({"ori": R.tolist()}) for R in ori)
+        stream.run_stream(tiny, infile=io.StringIO(text), outfile=out, past=3, future=2, stride=2,
+                          mc_samples=1, seed=0, calibration=cal_)
+        return np.array([json.loads(line)["pose"] for line in out.getvalue().splitlines()])
+
+    np.testing.assert_allclose(run(raw, cal), run(seg, None), atol=1e-4)
+
+
+@pytest.mark.parametrize("bad, match", [
+    ("1,2,3", "expected 54"),
+    ('{"ori": [1, 2]', "invalid JSON"),
+    ('{"acc": []}', '"ori"'),
+    ('{"ori": [[1, 2, 3]]}', "shape"),
+    (",".join(["x"] * 54), "not a number"),
+    (",".join(["2"] * 54), "not a rotation"),
+])
+def test_run_stream_bad_line_names_line_number(tiny, frames, bad, match):
+    lines = _lines(frames[:2]) + [bad] + _lines(frames[2:4])
+    with pytest.raises(InputError, match=f"line 3: .*{match}"):
+        stream.run_stream(tiny, infile=io.StringIO("\n".join(lines)), outfile=io.StringIO(), past=2, future=1,
+                          stride=2, mc_samples=1, seed=0)
+
+
+def test_measure_reports_rates(tiny):
+    r = stream.measure(tiny, seconds=0.5, past=4, future=2, stride=3, mc_samples=2)
+    assert r["stride"] == 3 and r["poses_per_s"] > 0 and r["compute_ms_per_window"] > 0
+    assert r["latency_ms_max"] >= r["latency_ms_mean"] >= 1e3 * 5 / 60
