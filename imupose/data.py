@@ -152,7 +152,8 @@ class EvalBatch(NamedTuple):
 
 
 def sequence_batches(
-    bank, split: str, batch_size: int, *, fps: float | None = None, max_frames: int = 0
+    bank, split: str, batch_size: int, *, fps: float | None = None, max_frames: int = 0,
+    pad_multiple: int = 64,
 ) -> list[EvalBatch]:
     """Whole clips of a split, sorted by length and padded per batch (+ optional resampling).
 
@@ -162,6 +163,8 @@ def sequence_batches(
       batch_size: sequences per batch.
       fps: resample each clip to this rate first (slerp), as in the frame-rate study.
       max_frames: 0 = whole clips; otherwise cut clips to at most this many frames.
+      pad_multiple: pad each batch's length up to a multiple of this, so that a split compiles the
+        model for a handful of shapes instead of one per batch.
     """
     from imupose import rotations
 
@@ -180,6 +183,7 @@ def sequence_batches(
     for s in range(0, len(motions), batch_size):
         chunk = motions[s : s + batch_size]
         t_max = max(r.shape[0] for _, _, r in chunk)
+        t_max = -(-t_max // pad_multiple) * pad_multiple
         rot = np.tile(np.eye(3, dtype=np.float32), (len(chunk), t_max, 24, 1, 1))
         mask = np.zeros((len(chunk), t_max), np.float32)
         for j, (_, _, r) in enumerate(chunk):
