@@ -570,23 +570,6 @@ class WindowSampler:
         return self.epoch_batches(0)
 
 
-def whole_sequences(bank, split, batch_size: int) -> Iterator[RawBatch]:
-    """Whole clips of a split (validation/test), sorted by length to limit padding, batched and
-    padded to the longest clip in each batch (padding = identity rotations, mask 0)."""
-    idx = bank.split(split) if isinstance(split, str) else [int(i) for i in split]
-    idx = sorted(idx, key=lambda i: (int(bank.lengths[i]), i))
-    for b in range(0, len(idx), batch_size):
-        chunk = idx[b:b + batch_size]
-        T = max(int(bank.lengths[i]) for i in chunk)
-        rot = np.broadcast_to(np.eye(3, dtype=np.float32), (len(chunk), T, 24, 3, 3)).copy()
-        mask = np.zeros((len(chunk), T), np.float32)
-        for r, i in enumerate(chunk):
-            n = int(bank.lengths[i])
-            rot[r, :n] = bank.frames(i)
-            mask[r, :n] = 1.0
-        yield RawBatch(rot=rot, mask=mask)
-
-
 def format_summary(summary: dict) -> str:
     """A short human-readable table of a bank summary."""
     sp = summary.get("split", {})

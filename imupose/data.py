@@ -193,24 +193,40 @@ def sequence_batches(
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def _eval_batch_fn(data_cfg: configs.DataConfig, fps: float, perturb: str):
+    """One jitted clean-sensor batch builder per (data config, rate, perturbation), shared by splits."""
+    return jax.jit(functools.partial(batch_from_motion, data_cfg=data_cfg, fps=fps,
+                                     augment_sensors=False, augment_motion=False, perturb=perturb))
+
+
 def make_eval_batches(
     cfg: configs.Config, bank, split: str = "test", *, fps: float | None = None,
-    perturb: str = "none", seed: int = 0, batch_size: int = 8,
-) -> list[tuple[Batch, EvalBatch]]:
-    """Model-ready whole test clips (clean sensors unless `perturb`), with their motion.
+    perturb: str = "none", seed: int = 0, batch_size: int = 4,
+) -> Iterator[tuple[Batch, EvalBatch]]:
+    """Model-ready whole clips of a split (clean sensors unless `perturb`), with their motion.
 
-    Returns pairs of (Batch, EvalBatch); the EvalBatch's `rot` is the ground truth at `fps`.
+    Rows are padded to `batch_size` (copies of the first row; `EvalBatch.names`/`indices` list only
+    the real rows) and frames to `infer.bucket_length` sizes, so a split of clips of many lengths
+    compiles sensor synthesis and the model for a handful of shapes instead of one per batch
+    (on bank-ds2, compiling took ~80% of an evaluation without this).
+
+    Yields:
+      (Batch, EvalBatch) pairs; the EvalBatch's `rot` is the padded ground truth at `fps`.
     """
-    rate = float(fps or bank.fps)
-    make = jax.jit(
-        functools.partial(batch_from_motion, data_cfg=cfg.data, fps=rate,
-                          augment_sensors=False, augment_motion=False, perturb=perturb)
-    )
+    from imupose.infer import bucket_length
+
+    make = _eval_batch_fn(cfg.data, float(fps or bank.fps), perturb)
     key = jax.random.key(seed)
-    return [
-        (make(jax.random.fold_in(key, i), jnp.asarray(ev.rot), jnp.asarray(ev.mask)), ev)
-        for i, ev in enumerate(sequence_batches(bank, split, batch_size, fps=fps))
-    ]
+    for i, ev in enumerate(sequence_batches(bank, split, batch_size, fps=fps, pad_multiple=1)):
+        B, T = ev.mask.shape
+        T2 = bucket_length(T, 64)
+        rot = np.tile(np.eye(3, dtype=np.float32), (batch_size, T2, 24, 1, 1))
+        mask = np.zeros((batch_size, T2), np.float32)
+        rot[:B, :T], mask[:B, :T] = ev.rot, ev.mask
+        rot[B:], mask[B:] = rot[0], mask[0]
+        ev = ev._replace(rot=rot, mask=mask)
+        yield make(jax.random.fold_in(key, i), rot, mask), ev
 
 
 def synthetic_bank(cfg: configs.Config, *, seed: int | None = None, n: int | None = None):

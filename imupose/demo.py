@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from imupose import bank as bank_lib
-from imupose import checkpoint, configs, evaluate, synth
+from imupose import checkpoint, configs, data, evaluate, synth
 from imupose.errors import InputError
 
 DEMO_KINDS = ("walk", "wave", "turn", "raise", "mixed")
@@ -36,7 +36,7 @@ def _say(msg: str) -> None:
 
 def fallback_model(seed: int = 0) -> tuple[checkpoint.LoadedModel, str]:
     """A small paper6-shaped model trained on procedural motion (cached after the first run)."""
-    from imupose import data, train
+    from imupose import train
 
     cfg = configs.get_config("tiny", list(FALLBACK_OVERRIDES) + [f"train.seed={seed}"])
     cfg = configs.Config(name="demo-fallback", model=cfg.model, data=cfg.data, train=cfg.train)
@@ -73,7 +73,7 @@ def _evaluate(loaded, bank, *, mode: str, mc: int, key, perturb: str, out: pathl
     window = (130, 30)
 
     def run(split, k):
-        pairs = evaluate.eval_batches(cfg, bank, split, perturb=perturb, seed=0)
+        pairs = data.make_eval_batches(cfg, bank, split, perturb=perturb, seed=0)
         return evaluate.predict_split(loaded, pairs, mode=mode, window=window, mc_samples=mc, key=k)
 
     val = run("val", jax.random.fold_in(key, 1))

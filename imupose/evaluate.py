@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
@@ -21,7 +20,6 @@ from imupose.errors import InputError
 # Joints shown in the sigma-band plot (paper, Figs. 7-10 show limbs and head).
 PLOT_JOINTS = ("left_shoulder", "right_elbow", "left_knee", "head")
 PLOT_SECONDS = 10.0
-EVAL_BATCH = 4  # sequences per offline call (memory: M * B * T activations)
 
 
 class Sequences(NamedTuple):
@@ -34,39 +32,6 @@ class Sequences(NamedTuple):
     sigma_aleatoric: list  # (T, O) unscaled
     y: list  # (T, O) true targets
     rot: list  # (T, 24, 3, 3) true local rotations
-
-
-@functools.lru_cache(maxsize=None)
-def _batch_fn(data_cfg, fps: float, perturb: str):
-    """One jitted clean-sensor batch builder per (data config, rate, perturbation), shared by splits."""
-    from imupose import data as data_lib
-
-    return jax.jit(functools.partial(data_lib.batch_from_motion, data_cfg=data_cfg, fps=fps,
-                                     augment_sensors=False, augment_motion=False, perturb=perturb))
-
-
-def eval_batches(cfg, bank, split: str, *, fps=None, perturb: str = "none", seed: int = 0,
-                 batch_size: int = EVAL_BATCH):
-    """Yields (Batch, EvalBatch) of whole clips like `data.make_eval_batches`, with bucketed shapes.
-
-    Rows are padded to `batch_size` (copies of the first row, dropped later: `EvalBatch.names`
-    lists only real rows) and frames to `infer.bucket_length`, so a split of clips of many lengths
-    compiles the sensor synthesis and the model for a handful of shapes instead of one per batch
-    (measured on bank-ds2, compiles took ~80% of an evaluation without this).
-    """
-    from imupose import data as data_lib
-
-    make = _batch_fn(cfg.data, float(fps or bank.fps), perturb)
-    key = jax.random.key(seed)
-    for i, ev in enumerate(data_lib.sequence_batches(bank, split, batch_size, fps=fps)):
-        B, T = ev.mask.shape
-        T2 = infer.bucket_length(T, 64)
-        rot = np.tile(np.eye(3, dtype=np.float32), (batch_size, T2, 24, 1, 1))
-        mask = np.zeros((batch_size, T2), np.float32)
-        rot[:B, :T], mask[:B, :T] = ev.rot, ev.mask
-        rot[B:], mask[B:] = rot[0], mask[0]
-        ev = ev._replace(rot=rot, mask=mask)
-        yield make(jax.random.fold_in(key, i), rot, mask), ev
 
 
 def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int = 20,
@@ -294,7 +259,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     settings = dict(mode=mode, window=tuple(window), mc_samples=mc_samples)
 
     def run(name, k):
-        pairs = eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed)
+        pairs = data_lib.make_eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed)
         return predict_split(loaded, pairs, key=k, **settings)
 
     stored = float(loaded.meta.get("sigma_scale", 1.0))

@@ -168,8 +168,10 @@ def test_window_sampler():
 
 
 def test_whole_sequences():
+    from imupose import data
+
     mb = _memory_bank([5, 20, 45, 3, 8])
-    batches = list(bank.whole_sequences(mb, "train", batch_size=2))
+    batches = data.sequence_batches(mb, "train", batch_size=2, pad_multiple=1)
     assert [b.rot.shape[:2] for b in batches] == [(2, 5), (2, 20), (1, 45)]
     assert [b.mask.sum(axis=1).tolist() for b in batches] == [[3, 5], [8, 20], [45]]
     np.testing.assert_array_equal(batches[2].rot[0], mb.motion(2).rot)

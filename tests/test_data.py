@@ -56,11 +56,12 @@ def test_rate_config_has_aux_targets(small_bank):
 
 def test_eval_batches_cover_the_split_once(small_bank):
     cfg = configs.get_config("tiny")
-    pairs = data.make_eval_batches(cfg, small_bank, "test", batch_size=2)
+    pairs = list(data.make_eval_batches(cfg, small_bank, "test", batch_size=2))
     seen = sorted(i for _, ev in pairs for i in ev.indices)
     assert seen == sorted(small_bank.split("test"))
     for b, ev in pairs:
         np.testing.assert_array_equal(np.asarray(b.mask), ev.mask)
+    assert len({b.x.shape for b, _ in pairs}) <= 2, "bucketed shapes"
 
 
 def test_eval_resampling_changes_length(small_bank):
