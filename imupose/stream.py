@@ -21,9 +21,12 @@ from imupose.errors import InputError
 # >= `past` frames of context before it (fewer at the start of the stream) and >= `future` after it (fewer at
 # the end, in `flush`). Latency of a pose: up to future + stride - 1 frames of waiting plus one window's compute.
 #
-# DEFAULT_STRIDE was picked by measuring a paper-size model (hidden 512, 2 layers, paper6) with window
-# [130, 30] and M = 4 on the project's 2-core CPU machine while a training job shared it (load ~6):
-# see `measure` and docs/own_sensors.md. Stride 20 keeps up with 60 Hz with margin and stays under 1 s.
+# DEFAULT_STRIDE was picked by measuring (`measure`) a paper-size model (paper6, hidden 512, 2 layers) with window
+# [130, 30] and M = 4 on the project's 2-core CPU machine while a training job shared it (load average 5.5-6.5):
+# stride 20 sustained 61-67 poses/s (about 300-330 ms per 180-frame window), stride 15 only 44-47 poses/s (it
+# falls behind 60 Hz, and then latency grows without bound). Keeping up comes first, so 20. Latency is then
+# (30 + 20) / 60 s = 0.83 s plus one window's compute: about 1.15 s under that load. It stays under 1 s only
+# while a window takes < 167 ms, i.e. on an otherwise idle machine (not measured here).
 DEFAULT_STRIDE = 20
 NUM_PREDICTED = len(skeleton.PREDICTED_JOINTS)
 CSV_VALUES = 6 * 9  # six row-major 3x3 matrices per line

@@ -1,5 +1,6 @@
 """Streaming predictor: bounded buffer, frame order, equivalence with direct model calls, line streams."""
 
+import functools
 import io
 import json
 
@@ -53,10 +54,15 @@ def _stream(pred, ori, check_buffer=True):
     return out, pred.flush()
 
 
+@functools.cache
+def _apply(cfg):
+    return jax.jit(functools.partial(model.apply, config=cfg.model, deterministic=True))
+
+
 def _direct(cfg, params, ori, a, b):
     """Deterministic model output (pose (n, 24, 3) as the stream builds it, sigma (n, 45)) of frames [a, b)."""
     x = features.model_inputs(jnp.asarray(ori[a:b]), cfg.data, cfg.data.fps)
-    out = model.apply(params, x[None], config=cfg.model, deterministic=True)
+    out = _apply(cfg)(params, x[None])
     r15 = features.targets_to_rotations(out.mean[0], cfg.data.output_kind)
     pose = np.zeros((b - a, 24, 3), np.float32)
     pose[:, PRED] = np.asarray(rotations.so3_log(r15))
@@ -65,7 +71,7 @@ def _direct(cfg, params, ori, a, b):
 
 def test_bounded_buffer_frame_order_and_latency(tiny, frames):
     T = 29
-    pred = stream.StreamingPredictor(tiny, past=6, future=3, stride=4, mc_samples=1)
+    pred = stream.StreamingPredictor(tiny, past=8, future=5, stride=6, mc_samples=1)  # shape shared below
     live, tail = _stream(pred, frames[:T])
     results = live + tail
     assert [r.frame_index for r in results] == list(range(T))
@@ -89,7 +95,7 @@ def test_bounded_buffer_frame_order_and_latency(tiny, frames):
 def test_deterministic_equals_direct_call_on_each_window(which, frames, request):
     cfg, params = request.getfixturevalue(which)
     loaded = checkpoint.LoadedModel(cfg, params, {"sigma_scale": 2.0})
-    T = 45  # leaves 9 frames (> stride) for flush: two clipped windows
+    T = 40  # leaves 10 frames (> stride) for flush: two clipped windows
     pred = stream.StreamingPredictor(loaded, past=8, future=5, stride=6, mc_samples=1)
     live, tail = _stream(pred, frames[:T])
     results = live + tail
@@ -187,7 +193,7 @@ def test_run_stream_applies_calibration(tiny, frames):
     def run(ori, cal_):
         out = io.StringIO()
         text = "\n".join(json.dumps({"ori": R.tolist()}) for R in ori)
-        stream.run_stream(tiny, infile=io.StringIO(text), outfile=out, past=3, future=2, stride=2,
+        stream.run_stream(tiny, infile=io.StringIO(text), outfile=out, past=2, future=1, stride=2,
                           mc_samples=1, seed=0, calibration=cal_)
         return np.array([json.loads(line)["pose"] for line in out.getvalue().splitlines()])
 
