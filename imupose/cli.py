@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 
 from imupose.errors import InputError
@@ -92,7 +93,7 @@ def _cmd_predict(a):
     predict.run_predict(
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
-        sensor_map=a.sensor_map, seed=a.seed,
+        sensor_map=a.sensor_map, seed=a.seed, stride=a.stride,
     )
 
 
@@ -173,8 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default=None, help=".npz, .json or .bvh output")
     s.add_argument("--mode", default="offline", choices=["offline", "online"])
     s.add_argument("--window", type=_window, default=(130, 30))
-    s.add_argument("--mc-samples", type=int, default=20)
-    s.add_argument("--stream", action="store_true", help="read frames from stdin, write results line by line")
+    s.add_argument("--mc-samples", type=int, default=None, help="MC dropout passes (default 20; 4 with --stream)")
+    s.add_argument("--stream", action="store_true",
+                   help="read frames line by line (JSON or 54 CSV numbers) from --input or stdin, write JSON lines")
+    s.add_argument("--stride", type=int, default=None, help="--stream: poses per window run (default 20)")
     s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate`")
     s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...)")
     s.add_argument("--seed", type=int, default=0)
@@ -201,9 +204,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         args.func(args)
-    except KeyboardInterrupt:
-        print("imupose: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        # Ctrl-C (or SIGTERM during training, see train.Interrupted): exit 128 + signal number, as a shell does.
+        if args.debug:
+            raise
+        signum = int(getattr(e, "signum", signal.SIGINT))
+        print(f"imupose {args.command}: interrupted" + (f" ({e})" if str(e) else ""), file=sys.stderr)
+        return 128 + signum
     except (InputError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError, OSError) as e:
         if args.debug:
             raise

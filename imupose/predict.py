@@ -202,15 +202,21 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
 
 
 def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=(130, 30),
-                mc_samples=20, stream=False, calibration=None, sensor_map=None, seed=0) -> PosePrediction:
+                mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
+                stride=None) -> PosePrediction | dict:
     """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
 
     The recording is resampled to the model's frame rate when it differs (the output is at that rate).
+    With `stream`, frames are read line by line from `input` (default stdin) and one JSON line per pose
+    is written to stdout as soon as it is available (`stream.run_stream`); `mc_samples` defaults to 4
+    there and to 20 otherwise.
     """
     from imupose import checkpoint as ckpt_lib
 
     if stream:
-        raise InputError("--stream: streaming prediction is not available yet; pass --input FILE")
+        return _run_stream(checkpoint, input, window, 4 if mc_samples is None else mc_samples, seed,
+                           calibration, stride)
+    mc_samples = 20 if mc_samples is None else mc_samples
     if input is None or input == "-":
         raise InputError("--input: a recording file is required")
     if out is None:
@@ -237,3 +243,26 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     print(f"imupose predict: {pred.pose.shape[0]} frames @ {pred.fps:g} Hz, mean confidence "
           f"{float(pred.confidence.mean()):.3f}, mean sigma {np.degrees(pred.sigma.mean()):.2f} deg -> {path}")
     return pred
+
+
+def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride) -> dict:
+    import sys
+
+    from imupose import checkpoint as ckpt_lib
+    from imupose import stream as stream_lib
+
+    if mc_samples < 1:
+        raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    loaded = ckpt_lib.load_model(checkpoint)
+    if input in (None, "-"):
+        summary = stream_lib.run_stream(loaded, infile=sys.stdin, outfile=sys.stdout, past=window[0],
+                                        future=window[1], stride=stride, mc_samples=mc_samples, seed=seed,
+                                        calibration=calibration)
+    else:
+        with open(input, encoding="utf-8") as src:
+            summary = stream_lib.run_stream(loaded, infile=src, outfile=sys.stdout, past=window[0],
+                                            future=window[1], stride=stride, mc_samples=mc_samples,
+                                            seed=seed, calibration=calibration)
+    print(f"imupose predict --stream: {summary.get('poses')} poses from {summary.get('frames')} frames",
+          file=sys.stderr)
+    return summary

@@ -115,3 +115,17 @@ def test_predict_online_and_errors(model_dir, recording, tmp_path, capsys):
                      "--out", str(tmp_path / "o2.npz")]) == 2
     assert not (tmp_path / "o2.npz").exists() and not (tmp_path / "o.txt").exists()
     assert "error" in capsys.readouterr().err
+
+
+def test_predict_stream_from_a_file(model_dir, tmp_path, capsys):
+    """`imupose predict --stream` reads frames line by line and writes one JSON line per pose."""
+    motion = synth.generate(0, "walk", 1.0, 60.0)
+    ori = np.asarray(sensors.synthesize(motion.rot, 60.0).ori)
+    lines = tmp_path / "frames.jsonl"
+    lines.write_text("".join(json.dumps({"ori": o.tolist()}) + "\n" for o in ori))
+    rc = cli.main(["predict", "--checkpoint", str(model_dir), "--stream", "--input", str(lines),
+                   "--mc-samples", "1", "--window", "10,5", "--stride", "8"])
+    assert rc == 0
+    out = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [o["frame"] for o in out] == list(range(len(ori)))
+    assert np.asarray(out[0]["pose"]).shape == (24, 3) and np.asarray(out[0]["sigma"]).shape == (15, 3)
