@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import math
@@ -28,10 +29,14 @@ from imupose.errors import InputError
 #   WORKDIR/ckpt/<step>/state    the flax TrainState (Orbax StandardSave)
 #   WORKDIR/ckpt/<step>/meta     JSON: data-pipeline position (epoch, batch_in_epoch, step), early-stopping
 #                                state, config and encodings, so each step directory is self-contained
+#   WORKDIR/ckpt/<step>/imupose_files.json  size and sha256 of every file under state/ and meta/, written once
+#                                Orbax has committed the step; loading checks it, so a truncated or altered
+#                                checkpoint is never used
 # Orbax keeps LatestN(1) (for resuming) united with BestN(1) by validation loss (for evaluation).
 # A shipped-weights directory (`export_weights`) holds params.npz, config.json, meta.json and README.md.
 
 CKPT_SUBDIR = "ckpt"
+MANIFEST = "imupose_files.json"
 WEIGHTS_DIR = pathlib.Path(__file__).resolve().parent / "weights"
 SHIPPED_FORMAT = "imupose-weights-v1"
 
@@ -77,9 +82,45 @@ def _quiet_absl():
 
 
 def open_manager(workdir, *, read_only: bool = False) -> ocp.CheckpointManager:
-    """The CheckpointManager of WORKDIR/ckpt; use it as a context manager."""
+    """The CheckpointManager of WORKDIR/ckpt; use it as a context manager.
+
+    Orbax reads every step's metrics file when it opens a directory and fails on a damaged one: read-only, that
+    is an `InputError` naming the file; for training, the step is moved aside (see `restore_latest`) with a
+    warning.
+    """
     d = ckpt_dir(workdir)
+    _check_metrics(d, move_aside=not read_only)
     return ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=read_only))
+
+
+def _check_metrics(d: pathlib.Path, *, move_aside: bool) -> None:
+    if not d.is_dir():
+        return
+    for s in sorted((c for c in d.iterdir() if c.name.isdigit()), key=lambda c: int(c.name)):
+        f = s / "metrics" / "metrics"
+        if not f.is_file():
+            continue
+        try:
+            ok = isinstance(json.loads(f.read_text()), dict)
+            problem = "" if ok else "not a JSON object"
+        except (OSError, ValueError) as e:
+            problem = _first_line(e)
+        if not problem:
+            continue
+        if not move_aside:
+            raise InputError(f"{f}: damaged checkpoint metrics ({problem}); restore the file or move the step "
+                             f"directory {s} away")
+        dest = _move_aside(s)
+        warnings.warn(f"{f}: damaged checkpoint metrics ({problem}); step {s.name} moved to {dest}", stacklevel=3)
+
+
+def _move_aside(src: pathlib.Path) -> pathlib.Path:
+    """Renames a damaged step directory to corrupt-<step>[-n] (kept for inspection; Orbax ignores it)."""
+    dest, n = src.with_name(f"corrupt-{src.name}"), 1
+    while dest.exists():
+        dest, n = src.with_name(f"corrupt-{src.name}-{n}"), n + 1
+    src.rename(dest)
+    return dest
 
 
 def ckpt_dir(workdir) -> pathlib.Path:
@@ -119,13 +160,107 @@ def finite_or_big(v: float) -> float:
 
 
 def save(mngr: ocp.CheckpointManager, step: int, state, meta: dict, val_loss: float) -> None:
-    """Saves the TrainState (a host copy, so donated device buffers can be reused) and the meta JSON."""
+    """Saves the TrainState (a host copy, so donated device buffers can be reused) and the meta JSON, waits
+    for Orbax to commit the step and writes its integrity manifest (`MANIFEST`)."""
     host_state = jax.device_get(state)
     mngr.save(
         step,
         args=ocp.args.Composite(state=ocp.args.StandardSave(host_state), meta=ocp.args.JsonSave(meta)),
         metrics={"val_loss": finite_or_big(val_loss)},
     )
+    mngr.wait_until_finished()
+    d = step_dir(mngr, step)
+    if d.is_dir():
+        write_manifest(d)
+
+
+def step_dir(mngr: ocp.CheckpointManager, step: int) -> pathlib.Path:
+    return pathlib.Path(str(mngr.directory)) / str(int(step))
+
+
+def _sha256(path: pathlib.Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+_MANIFEST_ITEMS = ("state", "meta")  # what `restore` reads; metrics/ only rank steps (a damaged one is reported)
+
+
+def write_manifest(d: pathlib.Path) -> None:
+    """Records size and sha256 of every file of the committed step directory `d` that restoring reads."""
+    files = {f.relative_to(d).as_posix(): {"size": f.stat().st_size, "sha256": _sha256(f)}
+             for item in _MANIFEST_ITEMS for f in sorted((d / item).rglob("*")) if f.is_file()}
+    _atomic_write(d / MANIFEST, json.dumps({"format": "imupose-ckpt-files-v1", "files": files}, indent=1,
+                                           sort_keys=True))
+
+
+def verify_step(d: pathlib.Path) -> str | None:
+    """What is wrong with step directory `d` against its manifest, or None when it matches.
+
+    A step without a manifest (saved before manifests existed, or killed between Orbax's commit and the
+    manifest) is not checked here; Orbax's own reading errors still apply to it.
+    """
+    m = d / MANIFEST
+    if not m.is_file():
+        return None
+    try:
+        files = json.loads(m.read_text())["files"]
+        items = [(str(rel), int(info["size"]), str(info["sha256"])) for rel, info in files.items()]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        return f"unreadable {MANIFEST} ({type(e).__name__})"
+    for rel, size, digest in items:
+        f = d / rel
+        if not f.is_file():
+            return f"{rel} is missing"
+        got = f.stat().st_size
+        if got != size:
+            return f"{rel} has {got} bytes, expected {size} (truncated or partial)"
+        if _sha256(f) != digest:
+            return f"{rel} does not match its checksum (altered or corrupt)"
+    return None
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0][:200]}" if text else type(e).__name__
+
+
+def restore_latest(mngr: ocp.CheckpointManager, state_like):
+    """(state, meta, step) of the newest readable checkpoint, for resuming a training.
+
+    Damaged steps newer than it (manifest mismatch, or Orbax cannot read them) are renamed to
+    `corrupt-<step>[-n]` (kept for inspection, out of Orbax's way: it never saves a step below its latest)
+    with a warning naming each and the problem.
+
+    Raises:
+      InputError: no step is readable (nothing is renamed then).
+    """
+    damaged = []
+    for s in sorted(mngr.all_steps(), reverse=True):
+        problem = verify_step(step_dir(mngr, s))
+        if problem is None:
+            try:
+                state, meta = restore(mngr, s, state_like)
+                break
+            except Exception as e:  # noqa: BLE001 - any failure means this step is unreadable
+                problem = _first_line(e)
+        damaged.append((s, problem))
+    else:
+        detail = "; ".join(f"step {s}: {p}" for s, p in damaged)
+        raise InputError(f"{mngr.directory}: no readable checkpoint to resume from ({detail}); move the damaged "
+                         f"step directories away or use a new --workdir")
+    if damaged:
+        notes = []
+        for bad, problem in damaged:
+            dest = _move_aside(step_dir(mngr, bad))
+            notes.append(f"step {bad} ({problem}) moved to {dest}")
+        mngr.reload()
+        warnings.warn(f"{mngr.directory}: damaged checkpoint(s): {'; '.join(notes)}; resuming from step {s}",
+                      stacklevel=2)
+    return state, meta, int(s)
 
 
 def restore(mngr: ocp.CheckpointManager, step: int, state_like):
@@ -229,6 +364,7 @@ def _abstract_state(cfg: configs.Config):
 def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None) -> LoadedModel:
     cfg = _read_config(d / "config.json", root / "config.json")
     abstract = _abstract_state(cfg)
+    _check_metrics(d, move_aside=False)
     with _quiet_absl(), ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=True)) as mngr:
         steps = sorted(mngr.all_steps(), reverse=True)
         if not steps:
@@ -242,6 +378,10 @@ def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None)
             order = ([best] if best is not None else []) + [s for s in steps if s != best]
         errors = []
         for s in order:
+            problem = verify_step(d / str(s))
+            if problem is not None:
+                errors.append(f"step {s}: {problem}")
+                continue
             try:
                 out = mngr.restore(
                     s,

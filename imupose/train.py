@@ -8,7 +8,9 @@ import json
 import logging
 import math
 import pathlib
+import signal
 import sys
+import threading
 import time
 import warnings
 from typing import Any
@@ -307,6 +309,47 @@ def _check_resumable(workdir: pathlib.Path, cfg: configs.Config) -> None:
         )
 
 
+class Interrupted(KeyboardInterrupt):
+    """Training stopped by SIGINT (Ctrl-C) or SIGTERM, after the current step was checkpointed.
+
+    Attributes: signum (the signal), step (the checkpointed step), workdir. Running the same command again
+    resumes from that step exactly (the data position is in the checkpoint's meta).
+    """
+
+    def __init__(self, signum: int, step: int, workdir):
+        self.signum, self.step, self.workdir = int(signum), int(step), str(workdir)
+        super().__init__(f"{signal.Signals(self.signum).name} at step {self.step}; checkpoint saved in "
+                         f"{checkpoint.ckpt_dir(workdir)}; run the same command again to resume")
+
+
+class _StopSignals:
+    """While active (main thread only), SIGINT and SIGTERM set `signum` instead of stopping the process, so the
+    loop can finish its step and checkpoint; a second signal raises KeyboardInterrupt at once."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    self._old[s] = signal.signal(s, self._handle)
+                except (ValueError, OSError):  # e.g. an embedded interpreter
+                    pass
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        return False
+
+
 class _MetricsLog:
     def __init__(self, path: pathlib.Path):
         self.f = open(path, "a")  # noqa: SIM115 - kept open for the run, closed in train_and_evaluate
@@ -371,7 +414,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
         latest = mngr.latest_step()
         if latest is not None:
             _check_resumable(workdir, cfg)
-            state, meta = checkpoint.restore(mngr, latest, state)
+            # The newest readable step; damaged newer ones are moved aside with a warning, never used.
+            state, meta, latest = checkpoint.restore_latest(mngr, state)
             p = _progress_from_meta(meta)
             if init_from is not None:
                 warnings.warn(f"{workdir}: resuming from step {latest}; --init-from {init_from} ignored", stacklevel=2)
@@ -411,16 +455,22 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
             return p.bad_evals >= tc.patience
 
         stop = None
+        signals = _StopSignals()
         try:
+            signals.__enter__()
             while stop is None:
-                if p.bad_evals >= tc.patience and p.evals > 0:
+                if signals.signum is not None:
+                    stop = "interrupted"
+                elif p.bad_evals >= tc.patience and p.evals > 0:
                     stop = "early_stopping"
                 elif p.epoch >= tc.max_epochs:
                     stop = "max_epochs"
                 if stop:
                     break
                 for raw in source.train_epoch(p.epoch, start=p.batch_in_epoch):
-                    if tc.max_steps and step >= tc.max_steps:
+                    if signals.signum is not None:
+                        stop = "interrupted"
+                    elif tc.max_steps and step >= tc.max_steps:
                         stop = "max_steps"
                     elif tc.max_minutes and time.monotonic() - t_start > 60.0 * tc.max_minutes:
                         stop = "max_minutes"
@@ -445,11 +495,21 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
                     p.batch_in_epoch = 0
                     if not tc.eval_every and do_eval():
                         stop = "early_stopping"
+            if stop == "interrupted":
+                # Checkpoint the current step without evaluating (an extra evaluation would change the
+                # early-stopping state, and a resumed run must follow the uninterrupted one exactly); its
+                # val_loss is "unknown" (big), so it is kept as the latest checkpoint but never the best.
+                if last_saved != step:
+                    checkpoint.save(mngr, step, state, _meta(cfg, step, p, num_batches), math.inf)
+                mngr.wait_until_finished()
+                mlog.write({"type": "interrupted", "step": step, "signal": signal.Signals(signals.signum).name})
+                raise Interrupted(signals.signum, step, workdir)
             if last_saved != step:
                 do_eval()
             mngr.wait_until_finished()
             best_step = mngr.best_step()
         finally:
+            signals.__exit__(None, None, None)
             if bar is not None:
                 bar.close()
             mlog.close()
