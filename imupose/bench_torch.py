@@ -73,7 +73,7 @@ def time_train_and_forward(
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
-        return float(loss)
+        return loss.item()
 
     def forward():
         model.eval()

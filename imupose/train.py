@@ -398,7 +398,11 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
     init_key, data_key, dropout_key = jax.random.split(key, 3)
     del key
     state = create_train_state(init_key, cfg)
-    step_fn = _TRAIN_STEP
+    # Data-parallel over all devices when there are several and the batch divides evenly (imupose.parallel;
+    # IMUPOSE_DATA_PARALLEL=0 turns it off); the step function itself is the same pure `train_step`.
+    from imupose import parallel  # lazy: parallel imports this module
+
+    step_fn = parallel.train_step_for(tc.batch_size) or _TRAIN_STEP
     # Evaluation does not depend on the training settings: normalise them so that runs differing only
     # in limits share one compiled eval step.
     eval_cfg = dataclasses.replace(cfg, train=configs.TrainConfig())
@@ -541,6 +545,8 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None) -> dic
     """`imupose train`: builds the data source (a bank path, or None = procedural motion) and trains."""
     # Lazy: the data pipeline pulls in the synthesis modules.
     from imupose import data as data_lib
+    from imupose import parallel
 
+    parallel.maybe_initialize_distributed()  # multi-host runs (IMUPOSE_DISTRIBUTED=1), before any computation
     source = data_lib.make_source(cfg, data)
     return train_and_evaluate(cfg, workdir, source, init_from=init_from)
