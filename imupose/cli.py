@@ -119,8 +119,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--debug", action="store_true", help="show Python tracebacks on errors")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # --debug is accepted before or after the command name.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show Python tracebacks on errors")
 
-    s = sub.add_parser("demo", help="procedural motion -> virtual IMUs -> pose with uncertainty; writes a report")
+    s = sub.add_parser("demo", parents=[common], help="procedural motion -> virtual IMUs -> pose with uncertainty; writes a report")
     s.add_argument("--out", default="imupose-demo", help="report folder (default: %(default)s)")
     s.add_argument("--checkpoint", default="paper6", help="checkpoint dir or shipped model name")
     s.add_argument("--data", default=None, help="'bandai': also evaluate on held-out Bandai motion")
@@ -128,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=_cmd_demo)
 
-    s = sub.add_parser("prepare", help="mocap files/archives -> motion bank (SMPL-24, resampled, split)")
+    s = sub.add_parser("prepare", parents=[common], help="mocap files/archives -> motion bank (SMPL-24, resampled, split)")
     s.add_argument("sources", nargs="+", help="BVH/AMASS files, directories, or .tar/.tar.xz/.tar.gz/.zip")
     s.add_argument("--out", required=True, help="bank directory to write")
     s.add_argument("--fps", type=float, default=60.0, help="target frame rate (default: %(default)s)")
@@ -139,12 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print a JSON summary")
     s.set_defaults(func=_cmd_prepare)
 
-    s = sub.add_parser("info", help="summary of an existing motion bank")
+    s = sub.add_parser("info", parents=[common], help="summary of an existing motion bank")
     s.add_argument("bank")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=_cmd_info)
 
-    s = sub.add_parser("train", help="train a BiRAE model (resumes if WORKDIR has checkpoints)")
+    s = sub.add_parser("train", parents=[common], help="train a BiRAE model (resumes if WORKDIR has checkpoints)")
     s.add_argument("--config", default="paper6", help="paper6|zhou6|pitchroll3|pitchroll3_rate|dip9acc|tiny")
     s.add_argument("--data", default=None, help="motion bank; default: the built-in procedural generator")
     s.add_argument("--workdir", default="runs/train", help="checkpoints, config and metrics (default: %(default)s)")
@@ -153,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--init-from", default=None, metavar="CKPT", help="start from these weights (fine-tuning)")
     s.set_defaults(func=_cmd_train)
 
-    s = sub.add_parser("evaluate", help="accuracy and uncertainty metrics on a bank split")
+    s = sub.add_parser("evaluate", parents=[common], help="accuracy and uncertainty metrics on a bank split")
     s.add_argument("--checkpoint", required=True, help="checkpoint dir or shipped model name")
     s.add_argument("--data", required=True, help="motion bank")
     s.add_argument("--split", default="test", choices=["train", "val", "test"])
@@ -167,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=_cmd_evaluate)
 
-    s = sub.add_parser("predict", help="pose + sigma from a sensor recording")
+    s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording")
     s.add_argument("--checkpoint", default="paper6", help="checkpoint dir or shipped model name")
     s.add_argument("--input", default=None, help="recording file ('-' or --stream: stdin)")
     s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
@@ -183,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=_cmd_predict)
 
-    s = sub.add_parser("calibrate", help="sensor-to-segment calibration from a static pose (eq. 2)")
+    s = sub.add_parser("calibrate", parents=[common], help="sensor-to-segment calibration from a static pose (eq. 2)")
     s.add_argument("--input", required=True)
     s.add_argument("--format", default="auto")
     s.add_argument("--out", required=True, help="calibration JSON to write")
@@ -192,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sensor-map", default=None)
     s.set_defaults(func=_cmd_calibrate)
 
-    s = sub.add_parser("bench", help="training and inference speed, against PyTorch when installed")
+    s = sub.add_parser("bench", parents=[common], help="training and inference speed, against PyTorch when installed")
     s.add_argument("--json", default=None, metavar="OUT")
     s.add_argument("--quick", action="store_true", help="small shapes, few repeats")
     s.set_defaults(func=_cmd_bench)
