@@ -448,20 +448,43 @@ class Bank(_BankBase):
         if self.meta.get("format") != "imupose-bank":
             raise errors.InputError(f"{self.path}: not an imupose motion bank")
         try:
-            self.quat = np.load(os.path.join(self.path, "quat.npy"), mmap_mode="r")
-            self.trans = np.load(os.path.join(self.path, "trans.npy"), mmap_mode="r")
-            self.index = np.load(os.path.join(self.path, "index.npy"))
-            self.split_ids = np.load(os.path.join(self.path, "split.npy"))
-        except (OSError, ValueError) as e:
+            self.quat = np.load(os.path.join(self.path, "quat.npy"), mmap_mode="r", allow_pickle=False)
+            self.trans = np.load(os.path.join(self.path, "trans.npy"), mmap_mode="r", allow_pickle=False)
+            self.index = np.load(os.path.join(self.path, "index.npy"), allow_pickle=False)
+            self.split_ids = np.load(os.path.join(self.path, "split.npy"), allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
             raise errors.InputError(f"{self.path}: damaged bank ({e})") from None
-        self.fps = float(self.meta["fps"])
-        self.names = [s["name"] for s in self.meta["sequences"]]
+        try:
+            self.fps = float(self.meta["fps"])
+            self.names = [str(s["name"]) for s in self.meta["sequences"]]
+        except (KeyError, TypeError, ValueError) as e:
+            raise errors.InputError(f"{self.path}: damaged bank meta.json (bad or missing {e})") from None
+        self._check_arrays()
         self.lengths = self.index[:, 1].copy()
         self.skipped = self.meta.get("skipped", [])
 
+    def _check_arrays(self) -> None:
+        """The arrays agree with each other and with meta.json (a truncated or mixed-up bank fails here)."""
+        q, t, idx, sp, S = self.quat, self.trans, self.index, self.split_ids, len(self.names)
+        problem = None
+        if q.ndim != 3 or q.shape[1:] != (24, 4):
+            problem = f"quat.npy is {q.shape}, expected (N, 24, 4)"
+        elif t.shape != (q.shape[0], 3):
+            problem = f"trans.npy is {t.shape}, expected ({q.shape[0]}, 3)"
+        elif idx.shape != (S, 2) or not np.issubdtype(idx.dtype, np.integer):
+            problem = f"index.npy is {idx.shape} {idx.dtype}, expected ({S}, 2) integers for {S} sequences"
+        elif sp.shape != (S,) or not np.all((sp >= 0) & (sp < len(SPLITS))):
+            problem = f"split.npy is {sp.shape} or has ids outside 0..2, expected ({S},)"
+        elif S and (np.any(idx[:, 0] < 0) or np.any(idx[:, 1] <= 0) or np.any(idx.sum(axis=1) > q.shape[0])):
+            problem = f"index.npy points outside the {q.shape[0]} frames of quat.npy"
+        elif not (np.isfinite(self.fps) and self.fps > 0):
+            problem = f"meta.json fps is {self.fps}"
+        if problem:
+            raise errors.InputError(f"{self.path}: damaged bank ({problem}); re-run `imupose prepare`")
+
     def max_angles(self) -> np.ndarray:
         """(S, 24) float32 largest rotation angle per sequence and joint (degrees)."""
-        return np.load(os.path.join(self.path, "max_angle.npy"))
+        return np.load(os.path.join(self.path, "max_angle.npy"), allow_pickle=False)
 
     def _range(self, i, start, stop):
         off, n = (int(v) for v in self.index[i])

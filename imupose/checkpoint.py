@@ -10,6 +10,8 @@ import math
 import pathlib
 import shutil
 import warnings
+import zipfile
+import zlib
 from typing import Any, NamedTuple
 
 import jax
@@ -414,10 +416,10 @@ def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None)
 def _load_npz(d: pathlib.Path) -> LoadedModel:
     cfg = _read_config(d / "config.json")
     try:
-        with np.load(d / "params.npz") as z:
+        with np.load(d / "params.npz", allow_pickle=False) as z:
             flat = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError, EOFError) as e:
-        raise InputError(f"{d / 'params.npz'}: cannot read the weights ({e})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as e:
+        raise InputError(f"{d / 'params.npz'}: cannot read the weights ({type(e).__name__}: {e})") from None
     params = _unflatten({k: jnp.asarray(v, jnp.float32) for k, v in flat.items()})
     from imupose import model
 

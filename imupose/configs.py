@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any
 
 import jax
@@ -189,6 +190,37 @@ def _parse_value(text: str, current: Any, key: str):
     raise ValueError(f"--set {key}: cannot override a field of type {type(current).__name__}")
 
 
+# Allowed ranges of overridable values: (low, high, low inclusive); None = unbounded. Floats must be finite.
+_RANGES = {
+    "dense": (1, None, True), "hidden": (1, None, True), "num_layers": (1, None, True),
+    "dropout": (0.0, 0.99, True), "sigma_floor": (0.0, None, False),
+    "fps": (0.0, 10000.0, False), "window": (1, None, True), "min_length": (0, None, True),
+    "batch_size": (1, None, True), "learning_rate": (0.0, None, True), "decay_rate": (0.0, None, False),
+    "decay_steps": (1, None, True), "clip_norm": (0.0, None, False), "max_epochs": (0, None, True),
+    "max_steps": (0, None, True), "max_minutes": (0.0, None, True), "patience": (1, None, True),
+    "eval_every": (0, None, True), "aux_weight": (0.0, None, True),
+    "impulse_prob": (0.0, 1.0, True), "mirror_prob": (0.0, 1.0, True),
+}
+_CHOICES = {"input_kind": ("paper6", "zhou6", "pitchroll3", "rotmat9"),
+            "output_kind": ("expmap", "zhou6", "rotmat9"), "matmul_dtype": ("float32", "bfloat16")}
+
+
+def _check_value(obj, name: str, value, key: str) -> None:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"--set {key}: must be a finite number, got {value}")
+    if name in _CHOICES and value not in _CHOICES[name]:
+        raise ValueError(f"--set {key}: expected one of {', '.join(_CHOICES[name])}, got {value!r}")
+    if isinstance(obj, AugmentConfig) and isinstance(value, (int, float)) and name not in _RANGES:
+        lo, hi, incl = 0.0, None, True  # augmentation magnitudes: non-negative
+    elif name in _RANGES:
+        lo, hi, incl = _RANGES[name]
+    else:
+        return
+    if (lo is not None and (value < lo if incl else value <= lo)) or (hi is not None and value > hi):
+        bound = f"{'>=' if incl else '>'} {lo}" + (f" and <= {hi}" if hi is not None else "")
+        raise ValueError(f"--set {key}: must be {bound}, got {value}")
+
+
 def _replace_path(obj, path: list[str], text: str, key: str):
     field_names = {f.name for f in dataclasses.fields(obj)}
     head = path[0]
@@ -201,7 +233,9 @@ def _replace_path(obj, path: list[str], text: str, key: str):
     if len(path) == 1:
         if dataclasses.is_dataclass(current):
             raise ValueError(f"--set {key}: {head!r} is a section; name one of its fields")
-        return dataclasses.replace(obj, **{head: _parse_value(text, current, key)})
+        value = _parse_value(text, current, key)
+        _check_value(obj, head, value, key)
+        return dataclasses.replace(obj, **{head: value})
     if not dataclasses.is_dataclass(current):
         raise ValueError(f"--set {key}: {head!r} is not a section")
     return dataclasses.replace(obj, **{head: _replace_path(current, path[1:], text, key)})

@@ -149,8 +149,8 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     if data not in (None, "bandai"):
         raise InputError(f"--data: only 'bandai' is supported, got {data!r}")
     out = pathlib.Path(out)
+    loaded, note = demo_model(checkpoint, seed)  # a bad --checkpoint fails before the report folder exists
     out.mkdir(parents=True, exist_ok=True)
-    loaded, note = demo_model(checkpoint, seed)
     fps = float(loaded.config.data.fps)
     bank = demo_bank(seconds, fps, seed)
     key = jax.random.key(seed)

@@ -225,8 +225,9 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         raise InputError(f"--out {out}: unknown output type; use .npz, .json or .bvh")
     if mc_samples < 1:
         raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
-    loaded = ckpt_lib.load_model(checkpoint)
+    # The recording first: its errors need no model, and they are the likelier ones.
     rec = _calibrate(_read_input(input, format, sensor_map), calibration, str(input))
+    loaded = ckpt_lib.load_model(checkpoint)
     model_fps = float(loaded.config.data.fps)
     if abs(rec.fps - model_fps) > 1e-3 * model_fps:
         warnings.warn(f"{input}: resampling from {rec.fps:g} Hz to the model's {model_fps:g} Hz")
@@ -235,10 +236,10 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         ori, acc = np.asarray(rec.ori, np.float32), rec.acc
     pred = predict_recording(loaded, ori, model_fps, acc=acc, mode=mode, window=window,
                              mc_samples=mc_samples, seed=seed)
-    info = dict(checkpoint=str(checkpoint), input=str(input), mode=mode, window=list(window),
-                mc_samples=int(mc_samples), seed=int(seed), input_fps=float(rec.fps),
-                sigma_scale=float(loaded.meta.get("sigma_scale", 1.0)),
-                confidence="exp(-rms(sigma) / 10 deg) per frame")
+    info = {"checkpoint": str(checkpoint), "input": str(input), "mode": mode, "window": list(window),
+            "mc_samples": int(mc_samples), "seed": int(seed), "input_fps": float(rec.fps),
+            "sigma_scale": float(loaded.meta.get("sigma_scale", 1.0)),
+            "confidence": "exp(-rms(sigma) / 10 deg) per frame"}
     path = write_prediction(pred, out, info=info)
     print(f"imupose predict: {pred.pose.shape[0]} frames @ {pred.fps:g} Hz, mean confidence "
           f"{float(pred.confidence.mean()):.3f}, mean sigma {np.degrees(pred.sigma.mean()):.2f} deg -> {path}")

@@ -548,5 +548,7 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None) -> dic
     from imupose import parallel
 
     parallel.maybe_initialize_distributed()  # multi-host runs (IMUPOSE_DISTRIBUTED=1), before any computation
+    if init_from is not None and not checkpoint.ckpt_dir(workdir).is_dir():
+        checkpoint.load_model(init_from)  # a bad --init-from fails before anything is written to WORKDIR
     source = data_lib.make_source(cfg, data)
     return train_and_evaluate(cfg, workdir, source, init_from=init_from)

@@ -312,6 +312,19 @@ def _fps_from(timestamps, fps, where: str) -> float:
     return float(1.0 / np.median(dt))
 
 
+def _check_rate(timestamps, fps, where: str) -> None:
+    """A file that states both a frame rate and timestamps must agree with itself (2% tolerance)."""
+    if timestamps is None or fps is None or len(timestamps) < 3:
+        return
+    dt = np.diff(np.asarray(timestamps, np.float64))
+    if not (np.all(np.isfinite(dt)) and np.all(dt > 0)):
+        return  # `Recording` reports these
+    implied = 1.0 / float(np.median(dt))
+    if abs(implied - fps) > 0.02 * fps:
+        raise InputError(f"{where}: mismatched frame rates: the timestamps imply {implied:.4g} Hz but the file "
+                         f"states fps={fps:g}; fix one of them")
+
+
 def load_npz_arrays(path) -> dict[str, np.ndarray]:
     """All arrays of an .npz with `allow_pickle=False`; any corruption is an `InputError`."""
     where = str(path)
@@ -341,10 +354,17 @@ def read_npz(path, fps: float | None = None) -> Recording:
     if "sensor_names" in data and tuple(str(s) for s in np.atleast_1d(data["sensor_names"])) != SENSOR_NAMES:
         raise InputError(f"{where}: sensor_names must be {list(SENSOR_NAMES)}, got {list(data['sensor_names'])}")
     ts = data.get("timestamps")
-    if fps is None and "fps" in data:
-        fps = float(np.asarray(data["fps"]).reshape(()))
-    calibrated = _parse_bool(data["calibrated"].reshape(()), where) if "calibrated" in data else True
-    acc_frame = str(data["acc_frame"].reshape(())) if "acc_frame" in data else ("world" if calibrated else "sensor")
+    try:
+        if fps is None and "fps" in data:
+            fps = float(np.asarray(data["fps"]).reshape(()))
+            _check_rate(ts, fps, where)
+        calibrated = _parse_bool(data["calibrated"].reshape(()), where) if "calibrated" in data else True
+        acc_frame = str(data["acc_frame"].reshape(())) if "acc_frame" in data else (
+            "world" if calibrated else "sensor")
+    except (TypeError, ValueError) as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(f"{where}: 'fps', 'calibrated' and 'acc_frame' must be single values ({e})") from None
     return Recording(ori=ori, fps=_fps_from(ts, fps, where), acc=data.get("acc"), gyro=data.get("gyro"),
                      mag=data.get("mag"), timestamps=ts, calibrated=calibrated, name=os.path.basename(where),
                      acc_frame=acc_frame)
@@ -432,6 +452,7 @@ def read_csv(path, fps: float | None = None) -> Recording:
             fps = float(meta["fps"])
         except ValueError:
             raise InputError(f"{where}: '# fps=' must be a number, got {meta['fps']!r}") from None
+        _check_rate(ts, fps, where)
     calibrated = _parse_bool(meta["calibrated"], where) if "calibrated" in meta else True
     acc_frame = meta.get("acc_frame", "world" if calibrated else "sensor")
     return Recording(ori=np.stack(ori, axis=1), fps=_fps_from(ts, fps, where), timestamps=ts,
