@@ -6,6 +6,7 @@ import argparse
 import json
 import signal
 import sys
+import warnings
 
 from imupose.errors import InputError
 
@@ -206,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    old_format = warnings.formatwarning
+    if not args.debug:  # library warnings (input fixed up, resampling, a damaged checkpoint skipped): one line each
+        warnings.formatwarning = lambda message, *_a, **_k: f"imupose {args.command}: warning: {message}\n"
     try:
         args.func(args)
     except KeyboardInterrupt as e:
@@ -221,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
         msg = str(e) or type(e).__name__
         print(f"imupose {args.command}: error: {msg.splitlines()[0] if msg else msg}", file=sys.stderr)
         return 2
+    finally:
+        warnings.formatwarning = old_format
     return 0
 
 
