@@ -13,7 +13,8 @@ import sys
 import tarfile
 import tempfile
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -235,10 +236,16 @@ def time_torch(cfg: configs.Config, b: int, t: int, repeats: int, warmup: int) -
     if not bench_torch.available():
         return {"torch_note": "skipped: PyTorch not installed (pip install -e '.[bench]')"}
     m = cfg.model
-    return bench_torch.time_train_and_forward(
-        batch=b, frames=t, input_dim=m.input_dim, dense=m.dense, hidden=m.hidden, num_layers=m.num_layers,
-        output_dim=m.output_dim, dropout=m.dropout, repeats=repeats, warmup=warmup,
-    )
+    kw = dict(batch=b, frames=t, input_dim=m.input_dim, dense=m.dense, hidden=m.hidden, num_layers=m.num_layers,
+              output_dim=m.output_dim, dropout=m.dropout, repeats=repeats, warmup=warmup)
+    r = bench_torch.time_train_and_forward(**kw)
+    if r["torch_threads"] > 1:
+        # One intra-op thread as well: on a loaded machine OpenMP's spinning barriers can cost PyTorch more
+        # than its second thread gains; the ratios use the default-threads numbers, this is for context.
+        one = bench_torch.time_train_and_forward(**kw, threads=1)
+        r["torch_1thread_train_step_s"] = one["torch_train_step_s"]
+        r["torch_1thread_forward_s"] = one["torch_forward_s"]
+    return r
 
 
 def bench(quick: bool = False, *, log: Callable[[str], None] | None = None, skip: tuple[str, ...] = ()) -> dict:
@@ -303,12 +310,22 @@ def _derive(r: dict) -> None:
         r["ratio_train"] = r["torch_train_step_s"] / r["train_step_s"]
         r["ratio_forward"] = r["torch_forward_s"] / r["forward_s"]
         r["ratio_train_bf16"] = r["torch_train_step_s"] / r["train_step_bf16_s"]
+        if "torch_1thread_train_step_s" in r:
+            best_t = min(r["torch_train_step_s"], r["torch_1thread_train_step_s"])
+            best_f = min(r["torch_forward_s"], r["torch_1thread_forward_s"])
+            r["ratio_train_vs_torch_best_threads"] = best_t / r["train_step_s"]
+            r["ratio_forward_vs_torch_best_threads"] = best_f / r["forward_s"]
+            r["ratio_train_bf16_vs_torch_best_threads"] = best_t / r["train_step_bf16_s"]
         if "reference_train_step_s" in r:
             r["ratio_reference_train_vs_torch"] = r["torch_train_step_s"] / r["reference_train_step_s"]
+    # Targets against the faster of PyTorch's default threads and one thread (the conservative reading).
+    def ratio(name):
+        return r.get(f"{name}_vs_torch_best_threads", r.get(name, float("nan")))
+
     r["targets"] = {
-        "train_ratio>=1.0": r.get("ratio_train", float("nan")) >= 1.0,
-        "forward_ratio>=1.0": r.get("ratio_forward", float("nan")) >= 1.0,
-        "bf16_train_ratio>=1.25": r.get("ratio_train_bf16", float("nan")) >= 1.25,
+        "train_ratio>=1.0": ratio("ratio_train") >= 1.0,
+        "forward_ratio>=1.0": ratio("ratio_forward") >= 1.0,
+        "bf16_train_ratio>=1.25": ratio("ratio_train_bf16") >= 1.25,
         "mc_vmapped>=3x_loop": r["ratio_mc_loop_vs_vmapped"] >= 3.0,
         "stream>=60poses/s_latency<=1s": (r.get("stream_poses_per_s", 0.0) >= 60.0
                                           and r.get("stream_latency_ms", 1e9) <= 1000.0),
@@ -337,6 +354,8 @@ def format_table(r: dict) -> str:
 
     row("train step float32", "train_step_s", "torch_train_step_s", "ratio_train")
     row("forward float32", "forward_s", "torch_forward_s", "ratio_forward")
+    row("train step, PyTorch 1 thread", "train_step_s", "torch_1thread_train_step_s", "ratio_train_vs_torch_best_threads")
+    row("forward, PyTorch 1 thread", "forward_s", "torch_1thread_forward_s", "ratio_forward_vs_torch_best_threads")
     row("train step bf16 matmuls", "train_step_bf16_s", "torch_train_step_s", "ratio_train_bf16")
     row("forward bf16 matmuls", "forward_bf16_s")
     row("plain Flax train step", "reference_train_step_s", "torch_train_step_s", "ratio_reference_train_vs_torch")
@@ -347,9 +366,9 @@ def format_table(r: dict) -> str:
     row("stream latency", "stream_latency_ms", unit="ms")
     row("prepare", "prepare_s")
     lines.append("")
+    torch_rate = f"; PyTorch {r['torch_train_step_gflops']:.1f} GFLOP/s" if "torch_train_step_gflops" in r else ""
     lines.append(f"train step: {r['train_step_gflop']:.1f} GFLOP, {r['train_step_gflops']:.1f} GFLOP/s "
-                 f"({100 * r['train_step_peak_fraction']:.0f}% of peak)"
-                 + (f"; PyTorch {r['torch_train_step_gflops']:.1f} GFLOP/s" if "torch_train_step_gflops" in r else ""))
+                 f"({100 * r['train_step_peak_fraction']:.0f}% of peak){torch_rate}")
     if "stream_stride" in r:
         lines.append(f"stream: window [130, 30], M=4, stride {r['stream_stride']}")
     for k in ("stream_note", "torch_note", "prepare_note"):

@@ -56,8 +56,16 @@ def time_train_and_forward(
 ) -> dict:
     """Median seconds of one train step and one no-grad forward pass, on random data."""
     torch = _torch()
+    previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
+    try:
+        return _time(torch, batch, frames, input_dim, dense, hidden, num_layers, output_dim, dropout, repeats, warmup)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _time(torch, batch, frames, input_dim, dense, hidden, num_layers, output_dim, dropout, repeats, warmup):
     torch.manual_seed(0)
     model = build(input_dim, dense, hidden, num_layers, output_dim, dropout)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)

@@ -5,8 +5,6 @@ import subprocess
 import sys
 import textwrap
 
-
-
 _SCRIPT = textwrap.dedent(
     """
     import jax, jax.numpy as jnp, numpy as np
@@ -43,6 +41,7 @@ _SCRIPT = textwrap.dedent(
 def test_two_devices_match_one():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     env.pop("IMUPOSE_DATA_PARALLEL", None)
-    r = subprocess.run([sys.executable, "-c", _SCRIPT], env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run([sys.executable, "-c", _SCRIPT], env=env, capture_output=True, text=True,
+                       timeout=300, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "OK" in r.stdout
