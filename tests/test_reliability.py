@@ -248,6 +248,25 @@ def test_damaged_metrics_file_is_named(sigterm_workdir, tmp_path):
     assert (ck / "corrupt-20").is_dir()
 
 
+def test_second_ctrl_c_stops_at_once(tmp_path, capsys):
+    class _Twice(_SignalAfter):
+        def train_epoch(self, epoch, start=0):
+            for raw in super().train_epoch(epoch, start=start):
+                if self.count == self.n:
+                    os.kill(os.getpid(), signal.SIGINT)  # the first came just before this batch
+                yield raw
+
+    real = data.make_source
+    data.make_source = lambda cfg, d: _Twice(real(cfg, d), 15, signal.SIGINT)
+    try:
+        rc = _train_in_process(tmp_path / "w")
+    finally:
+        data.make_source = real
+    assert rc == 130 and "interrupted" in capsys.readouterr().err
+    assert _steps(tmp_path / "w") == [10]  # no checkpoint of the interrupted step
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_sigterm_stops_promptly(sigterm_workdir):
     # The in-process run compiled, trained 25 steps, evaluated twice and stopped: well within a minute.
     assert sigterm_workdir[1] < 120
