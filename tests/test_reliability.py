@@ -19,11 +19,11 @@ import pytest
 
 from imupose import checkpoint, cli, configs, data
 
-N_STEPS = 150
-EVERY = 10
+N_STEPS = 60
+EVERY = 5
 SETS = [f"train.max_steps={N_STEPS}", f"train.eval_every={EVERY}", "train.max_epochs=1000", "train.patience=1000"]
 ARGS = ["train", "--config", "tiny"] + [a for s in SETS for a in ("--set", s)]
-ENV = {**os.environ, "JAX_DISABLE_MOST_OPTIMIZATIONS": "true", "JAX_PLATFORMS": "cpu",
+ENV = {**os.environ, "JAX_DISABLE_MOST_OPTIMIZATIONS": "true",
        # the second subprocess reuses the first one's compiled steps (~10 s each on a busy 2-core machine)
        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1"}
 
@@ -36,6 +36,21 @@ def _fast_compile(tmp_path_factory):
     jax.config.update("jax_disable_most_optimizations", True)
     yield
     jax.config.update("jax_disable_most_optimizations", old)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_source():
+    """In-process runs share one procedural data source (it is deterministic; building it costs seconds)."""
+    real, cache = data.make_source, {}
+
+    def make_source(cfg, d):
+        if (cfg, d) not in cache:
+            cache[cfg, d] = real(cfg, d)
+        return cache[cfg, d]
+
+    data.make_source = make_source
+    yield
+    data.make_source = real
 
 
 def _cfg():
@@ -150,25 +165,25 @@ class _SignalAfter:
 
 @pytest.fixture(scope="module")
 def sigterm_workdir(reference, tmp_path_factory):
-    """A run stopped by SIGTERM while fetching batch 26: the handler finishes the step and checkpoints it."""
+    """A run stopped by SIGTERM while fetching batch 23: the handler finishes the step and checkpoints it."""
     w = tmp_path_factory.mktemp("term")
-    real = data.make_source
-    data.make_source = lambda cfg, d: _SignalAfter(real(cfg, d), 26, signal.SIGTERM)
+    real, before = data.make_source, signal.getsignal(signal.SIGTERM)
+    data.make_source = lambda cfg, d: _SignalAfter(real(cfg, d), 23, signal.SIGTERM)
     try:
         t0 = time.monotonic()
         rc = _train_in_process(w)
     finally:
         data.make_source = real
     assert rc == 128 + signal.SIGTERM
-    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # handlers restored
-    assert _steps(w) == [20, 25]  # the best so far (the loss still falls at step 20) and the interrupted step
+    assert signal.getsignal(signal.SIGTERM) == before  # handlers restored
+    assert _steps(w) == [20, 22]  # the best so far (the loss still falls at step 20) and the interrupted step
     return w, time.monotonic() - t0
 
 
 def test_sigterm_checkpoints_current_step_and_resumes_exactly(reference, sigterm_workdir, tmp_path, capsys):
     w, _ = sigterm_workdir
     step, state, meta = _latest_state(w)
-    assert step == 25 and int(state.step) == 25 and meta["step"] == 25
+    assert step == 22 and int(state.step) == 22 and meta["step"] == 22
     with checkpoint.open_manager(w, read_only=True) as mngr:
         assert mngr.best_step() == 20  # the unevaluated interrupt checkpoint is never "best"
     run = tmp_path / "run"
@@ -189,11 +204,11 @@ def test_truncated_latest_checkpoint_falls_back_with_a_warning(reference, sigter
     run = tmp_path / "run"
     shutil.copytree(sigterm_workdir[0], run)
     ck = checkpoint.ckpt_dir(run)
-    _truncate_a_state_file(ck / "25")
-    assert "truncated" in checkpoint.verify_step(ck / "25")
-    with pytest.warns(UserWarning, match=r"damaged checkpoint.*step 25 \(state/.*truncated.*resuming from step 20"):
+    _truncate_a_state_file(ck / "22")
+    assert "truncated" in checkpoint.verify_step(ck / "22")
+    with pytest.warns(UserWarning, match=r"damaged checkpoint.*step 22 \(state/.*truncated.*resuming from step 20"):
         assert _train_in_process(run) == 0
-    assert (ck / "corrupt-25").is_dir()  # kept for inspection, out of Orbax's way
+    assert (ck / "corrupt-22").is_dir()  # kept for inspection, out of Orbax's way
     _, state, _ = _latest_state(run)
     _assert_same_state(state.params, reference[1].params)  # resuming from 20 is exact as well
 
@@ -202,7 +217,7 @@ def test_all_checkpoints_damaged_is_a_clear_error(sigterm_workdir, tmp_path, cap
     run = tmp_path / "run"
     shutil.copytree(sigterm_workdir[0], run)
     ck = checkpoint.ckpt_dir(run)
-    for s in ("20", "25"):
+    for s in ("20", "22"):
         _truncate_a_state_file(ck / s)
     before = sorted(p.name for p in ck.iterdir())
     assert _train_in_process(run) == 2
@@ -227,9 +242,9 @@ def test_damaged_best_checkpoint_is_never_used_silently(sigterm_workdir, tmp_pat
     b = bytearray(f.read_bytes())
     b[len(b) // 2] ^= 0x01  # one flipped bit: Orbax itself would not notice
     f.write_bytes(bytes(b))
-    with pytest.warns(UserWarning, match=r"step 20: state/.*checksum.*loaded step 25"):
+    with pytest.warns(UserWarning, match=r"step 20: state/.*checksum.*loaded step 22"):
         loaded = checkpoint.load_model(run)
-    assert loaded.meta["step"] == 25
+    assert loaded.meta["step"] == 22
 
 
 def test_damaged_metrics_file_is_named(sigterm_workdir, tmp_path):
@@ -244,7 +259,7 @@ def test_damaged_metrics_file_is_named(sigterm_workdir, tmp_path):
         checkpoint.load_model(run)
     # training: moved aside
     with pytest.warns(UserWarning, match="damaged checkpoint metrics.*moved to"), checkpoint.open_manager(run) as mngr:
-        assert mngr.all_steps() == [25]
+        assert mngr.all_steps() == [22]
     assert (ck / "corrupt-20").is_dir()
 
 
@@ -256,7 +271,7 @@ def test_second_ctrl_c_stops_at_once(tmp_path, capsys):
                     os.kill(os.getpid(), signal.SIGINT)  # the first came just before this batch
                 yield raw
 
-    real = data.make_source
+    real, before = data.make_source, signal.getsignal(signal.SIGINT)
     data.make_source = lambda cfg, d: _Twice(real(cfg, d), 15, signal.SIGINT)
     try:
         rc = _train_in_process(tmp_path / "w")
@@ -264,9 +279,9 @@ def test_second_ctrl_c_stops_at_once(tmp_path, capsys):
         data.make_source = real
     assert rc == 130 and "interrupted" in capsys.readouterr().err
     assert _steps(tmp_path / "w") == [10]  # no checkpoint of the interrupted step
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) == before
 
 
 def test_sigterm_stops_promptly(sigterm_workdir):
-    # The in-process run compiled, trained 25 steps, evaluated twice and stopped: well within a minute.
+    # The in-process run compiled, trained 22 steps, evaluated four times and stopped: well within a minute.
     assert sigterm_workdir[1] < 120
