@@ -1,0 +1,89 @@
+"""Domain shift and fine-tuning: hold one motion content out, evaluate on it, fine-tune on a little of it.
+
+1. Train --config on every clip except those of --content (its own train/val split), or take that
+   model from --init-from.
+2. Evaluate it offline (MC M = --mc) on the seen test split and on the held-out content's test clips,
+   both with the sigma scale fitted on the seen val split (the honest case: no unseen data to calibrate on).
+3. Fine-tune it (--init-from, --finetune-budget) on --finetune-fraction of the held-out clips, early-stopped
+   on another --val-fraction of them; evaluate again on the same held-out test clips (scale fitted on that
+   val part) and on the seen test split (forgetting).
+The held-out split (`subsets.hold_out`, seeded) is the one experiment 8 (ensemble.py) uses.
+
+    python experiments/domain_shift.py --bank runs/bank-ds2 --workdir runs/exp/domain --content run \
+        --budget 60m --finetune-budget 10m
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import common
+
+from imupose import studies, subsets
+
+
+def held_out_views(bank, a):
+    """(seen, unseen) views of experiment 6 (and 8), cut to --max-clips for evaluation."""
+    seen, unseen = subsets.hold_out(bank, a.content, a.finetune_fraction, a.val_fraction, seed=a.seed)
+    if a.max_clips:
+        unseen = subsets.limit(unseen, a.max_clips, splits=("val", "test"))
+    return seen, unseen
+
+
+def add_hold_out_args(p) -> None:
+    p.add_argument("--content", default="run", help="motion content to hold out (e.g. run, walk, wave-left-hand)")
+    p.add_argument("--finetune-fraction", type=float, default=0.2, help="share of held-out clips to fine-tune on")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="share of held-out clips to early-stop on")
+
+
+def main(argv=None) -> dict:
+    p = common.parser(__doc__, models=False)
+    add_hold_out_args(p)
+    p.add_argument("--config", default="paper6")
+    p.add_argument("--init-from", default=None, help="a model already trained on the seen contents (skips step 1)")
+    p.add_argument("--finetune-budget", default="10m", help="fine-tuning budget (" + common.BUDGET_HELP + ")")
+    p.add_argument("--finetune-lr", type=float, default=5e-4)
+    a = p.parse_args(argv)
+    bank = common.open_bank(a)
+    seen, unseen = held_out_views(bank, a)
+    if not unseen.split("train") or not unseen.split("test"):
+        raise SystemExit(f"--content {a.content}: too few clips to fine-tune and test on ({unseen.summary()})")
+    if a.init_from:
+        base_info = {"workdir": a.init_from, "trained_here": False}
+    else:
+        base_info = common.train_model(common.make_config(a.config, a, seen), seen, a, tag=f"{a.config}-no-{a.content}")
+    base = common.load(base_info)
+    ev = {"mc_samples": a.mc, "seed": a.seed}
+    before_seen, _ = studies.evaluate_model(base, seen, "test", **ev)
+    before_unseen, _ = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev)
+    limits, _ = common.parse_budget(a.finetune_budget)
+    # The base model's own model and data settings, with the fine-tuning budget and learning rate.
+    train_cfg = common.make_config(a.config, a, unseen, extra=[*limits, f"train.learning_rate={a.finetune_lr}"]).train
+    ft_cfg = dataclasses.replace(base.config, train=train_cfg)
+    ft_info = common.train_model(ft_cfg, unseen, a, tag=f"finetune-{a.content}", init_from=base_info["workdir"])
+    ft = common.load(ft_info)
+    after_unseen, _ = studies.evaluate_model(ft, unseen, "test", **ev)
+    after_seen, _ = studies.evaluate_model(ft, seen, "test", **ev)
+    cases = [("before fine-tuning", "seen test", before_seen), ("before fine-tuning", f"held-out {a.content}", before_unseen),
+             ("after fine-tuning", f"held-out {a.content}", after_unseen), ("after fine-tuning", "seen test", after_seen)]
+    rows = [[m, d, *common.mpjae_cells(r), r["sigma_mean_deg"], r["sigma_unscaled_mean_deg"], r["coverage_1sigma"],
+             r["unscaled"]["coverage_1sigma"]] for m, d, r in cases]
+    table = common.md_table(["model", "data", *common.MPJAE_HEADERS, "σ mean (deg, scaled)", "σ mean (unscaled)",
+                             "1σ cov (scaled)", "1σ cov (unscaled)"], rows)
+    ratio = before_unseen["sigma_unscaled_mean_deg"] / max(before_seen["sigma_unscaled_mean_deg"], 1e-12)
+    table += (f"\n\nHeld out: {a.content} ({len(unseen.split('train'))} fine-tune / {len(unseen.split('val'))} val / "
+              f"{len(unseen.split('test'))} test clips). Unscaled sigma on unseen / seen content: {ratio:.2f}x. "
+              f"Before fine-tuning the scale is fitted on the seen val split; after, on the held-out val clips.")
+    res = {"bank": common.bank_info(bank, a), "content": a.content, "views": {"seen": seen.summary(),
+           "unseen": unseen.summary()}, "base_model": base_info, "finetune_model": ft_info,
+           "finetune_budget": a.finetune_budget, "sigma_ratio_unseen_over_seen": ratio,
+           "results": {f"{m} / {d}": common.brief(r) for m, d, r in cases}}
+    common.write_results(a, "domain_shift", res, table)
+    return res
+
+
+if __name__ == "__main__":
+    main()

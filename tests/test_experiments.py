@@ -1,0 +1,131 @@
+"""The experiment scripts end to end on a tiny on-disk bank, with tiny models and a few training steps.
+
+The bank: procedural motions written as Bandai-style BVH names (contents walk / run / wave-left-hand),
+prepared at 30 fps. All tests share one models directory, so a config trained by one script (same
+overrides, budget and bank) is reused by the next, as the scripts do with --models-dir.
+"""
+
+import importlib.util
+import json
+import pathlib
+
+import pytest
+
+from imupose import bank as bank_lib
+from imupose import perturb, subsets, synth
+from imupose.io import bvh
+
+EXPERIMENTS = pathlib.Path(__file__).resolve().parents[1] / "experiments"
+PLAN = (("walk", "walk", 5), ("run", "turn", 4), ("wave-left-hand", "wave", 3))
+TINY = ["--budget", "3", "--mc", "2", "--set", "model.dense=16", "--set", "model.hidden=8",
+        "--set", "data.window=40", "--set", "train.batch_size=4", "--set", "train.eval_every=3"]
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experiments")
+    src = root / "bvh"
+    src.mkdir()
+    for content, kind, n in PLAN:
+        for i in range(n):
+            m = synth.generate(100 * len(content) + i, kind, 2.5, 30.0)
+            bvh.write_smpl_bvh(m, src / f"dataset-2_{content}_x_{i:03d}.bvh")
+    bank_dir = root / "bank"
+    bank_lib.prepare([str(src)], str(bank_dir), fps=30.0, split=(50, 25, 25), workers=1, progress=False)
+    return {"bank": bank_dir, "models": root / "models", "root": root}
+
+
+def _run(env, name, *extra):
+    work = env["root"] / name
+    _script(name).main(["--bank", str(env["bank"]), "--workdir", str(work), "--models-dir", str(env["models"]),
+                        *TINY, *extra])
+    res = json.loads((work / "results.json").read_text())
+    assert res["experiment"] == name and res["budget"] == "3"
+    assert (work / "table.md").read_text().count("|") > 10
+    return res, work
+
+
+def test_content_parsing_and_hold_out(env):
+    assert subsets.content_of("x.tar.xz:data/dataset-2_walk-turn-left_active_001.bvh") == "walk-turn-left"
+    assert subsets.content_of("dataset-2_run_normal_012") == "run"
+    b = bank_lib.Bank(env["bank"])
+    assert subsets.contents(b) == {"walk": 5, "run": 4, "wave-left-hand": 3}
+    seen, unseen = subsets.hold_out(b, "run", 0.2, 0.1)
+    runs = {i for i in range(len(b.names)) if subsets.content_of(b.names[i]) == "run"}
+    assert not runs & {i for s in ("train", "val", "test") for i in seen.split(s)}
+    parts = [set(unseen.split(s)) for s in ("train", "val", "test")]
+    assert set().union(*parts) == runs and sum(map(len, parts)) == len(runs) and all(parts)
+    with pytest.raises(Exception, match="not in the bank"):
+        subsets.hold_out(b, "swim")
+
+
+def test_geometry_perturbation_changes_accelerations_only(env):
+    import numpy as np
+
+    from imupose import configs, data
+
+    b = bank_lib.Bank(env["bank"])
+    cfg = configs.get_config("dip9acc", ["data.fps=30"])
+    clean = [np.asarray(x.x) for x, _ in data.make_eval_batches(cfg, b, "test")]
+    same = [np.asarray(x.x) for x, _ in perturb.make_eval_batches(cfg, b, "test")]
+    moved = [np.asarray(x.x) for x, _ in perturb.make_eval_batches(cfg, b, "test", bone_std=0.1, placement=0.25)]
+    np.testing.assert_allclose(np.concatenate(same), np.concatenate(clean), atol=1e-4)
+    ori = slice(0, 45)  # five rotmat9 sensors
+    np.testing.assert_allclose(np.concatenate(moved)[..., ori], np.concatenate(clean)[..., ori], atol=1e-5)
+    assert np.abs(np.concatenate(moved)[..., 45:] - np.concatenate(clean)[..., 45:]).max() > 1e-3
+
+
+def test_all_scripts_share_models(env):
+    """Every script once, in one process so that they share the trained models and compiled functions
+    (paper6 and dip9acc train once; experiment 6's seen-contents model is experiment 8's MC model)."""
+    res, _ = _run(env, "table1", "--configs", "paper6,dip9acc")
+    assert set(res["models"]) == {"paper6", "dip9acc"}
+    m = res["models"]["paper6"]["test"]
+    assert set(m["mpjae_deg"]) >= {"distal", "tracking", "other"} and "coverage_1sigma" in m["unscaled"]
+    assert res["status"] == "not a real budget"
+
+    res, _ = _run(env, "table3_fps", "--rates", "60,30")
+    assert set(res["rates"]) == {"60", "30"}
+    assert res["rates"]["60"]["note"] == "interpolated" and res["capture_fps"] == 30.0
+    assert res["model"]["reused"]  # table 1's paper6
+
+    res, _ = _run(env, "table4_magnetic", "--configs", "paper6")
+    assert set(res["models"]["paper6"]) >= {"none", "magnetic"}
+
+    res, work = _run(env, "window_grid", "--past", "5", "--future", "0,5")
+    assert len(res["mpjae_all_deg"]) == 1 and len(res["jerk"][0]) == 2
+    assert (work / "window_grid.png").stat().st_size > 1000
+
+    res, work = _run(env, "uncertainty")
+    assert (work / "reliability_before_after.png").stat().st_size > 1000
+    assert (work / "plots" / "sigma_bands.png").is_file()
+    assert len(res["results"]) == 2
+
+    res, _ = _run(env, "accel_robustness")
+    p6 = res["models"]["paper6"]
+    # Orientation-only inputs do not see bone lengths or sensor placement.
+    assert p6["both"]["mpjae_deg"]["all"] == pytest.approx(p6["nominal"]["mpjae_deg"]["all"], abs=1e-3)
+    assert set(res["models"]["dip9acc"]) >= {"nominal", "bone lengths", "sensor placement", "both"}
+
+    res, _ = _run(env, "domain_shift", "--finetune-budget", "3")
+    assert res["content"] == "run" and len(res["results"]) == 4
+    assert res["finetune_model"]["init_from"]
+    ens, _ = _run(env, "ensemble", "--k", "2", "--member-set", "model.hidden=8")
+    assert ens["mc_model"]["workdir"] == res["base_model"]["workdir"]  # experiment 6's model, shared
+    assert len(ens["methods"]) == 3
+
+
+def test_budget_parsing():
+    common = _script("common")
+    assert common.parse_budget("30m")[1] == {"minutes": 30.0}
+    assert common.parse_budget("2h")[1] == {"minutes": 120.0}
+    assert common.parse_budget("500steps")[1] == {"steps": 500}
+    with pytest.raises(SystemExit):
+        common.parse_budget("soon")
