@@ -172,7 +172,7 @@ def save(mngr: ocp.CheckpointManager, step: int, state, meta: dict, val_loss: fl
     )
     mngr.wait_until_finished()
     d = step_dir(mngr, step)
-    if d.is_dir():
+    if jax.process_index() == 0 and d.is_dir():  # one writer on multi-host runs (a shared file system)
         write_manifest(d)
 
 

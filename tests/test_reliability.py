@@ -19,7 +19,7 @@ import pytest
 
 from imupose import checkpoint, cli, configs, data
 
-N_STEPS = 60
+N_STEPS = 100
 EVERY = 5
 SETS = [f"train.max_steps={N_STEPS}", f"train.eval_every={EVERY}", "train.max_epochs=1000", "train.patience=1000"]
 ARGS = ["train", "--config", "tiny"] + [a for s in SETS for a in ("--set", s)]
