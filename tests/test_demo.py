@@ -24,6 +24,10 @@ def test_demo_writes_a_report(tmp_path, monkeypatch, capsys):
     assert "stand-in" in report["note"]
     for png in ("sigma_bands", "reliability", "sigma_vs_error", "per_joint_error"):
         assert (out / "offline" / f"{png}.png").stat().st_size > 1000
+    from PIL import Image
+
+    with Image.open(out / "animation.gif") as gif:
+        assert gif.n_frames > 10
 
 
 def test_demo_rejects_unknown_data(tmp_path, capsys):
