@@ -96,12 +96,7 @@ def load_motion(name: str, data: bytes, skeleton="auto", fps: float | None = Non
 def read_motion(path, skeleton="auto", fps: float | None = None) -> Motion:
     """`load_motion` for a file path (.bvh or .npz)."""
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError as e:
-        raise errors.InputError(f"{path}: cannot read ({e.strerror or e})") from None
-    return load_motion(path, data, skeleton, fps)
+    return load_motion(path, errors.read_bytes(path), skeleton, fps)
 
 
 def _work(args):

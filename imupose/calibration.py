@@ -43,7 +43,7 @@ import warnings
 import numpy as np
 
 from imupose import rotations, skeleton
-from imupose.errors import InputError
+from imupose.errors import InputError, read_json
 from imupose.io import recording as _recording
 
 SENSOR_NAMES = tuple(skeleton.SENSOR_NAMES)
@@ -219,14 +219,7 @@ class Calibration:
     @classmethod
     def load(cls, path) -> Calibration:
         where = os.fspath(path)
-        try:
-            with open(where, encoding="utf-8") as f:
-                d = json.load(f)
-        except FileNotFoundError:
-            raise InputError(f"{where}: calibration file not found") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise InputError(f"{where}: not a calibration JSON file ({e})") from None
-        return cls.from_dict(d, where)
+        return cls.from_dict(read_json(where, "a calibration JSON file"), where)
 
 
 def load(path) -> Calibration:

@@ -214,19 +214,25 @@ def make_eval_batches(
     Yields:
       (Batch, EvalBatch) pairs; the EvalBatch's `rot` is the padded ground truth at `fps`.
     """
-    from imupose.infer import bucket_length
-
     make = _eval_batch_fn(cfg.data, float(fps or bank.fps), perturb)
     key = jax.random.key(seed)
-    for i, ev in enumerate(sequence_batches(bank, split, batch_size, fps=fps, pad_multiple=1)):
+    for i, ev in enumerate(bucketed_sequence_batches(bank, split, batch_size, fps=fps)):
+        yield make(jax.random.fold_in(key, i), ev.rot, ev.mask), ev
+
+
+def bucketed_sequence_batches(bank, split: str, batch_size: int, *, fps: float | None = None) -> Iterator[EvalBatch]:
+    """`sequence_batches` with every batch padded to `batch_size` rows (copies of the first row) and
+    its length to an `infer.bucket_length` size, so that few shapes get compiled."""
+    from imupose.infer import bucket_length
+
+    for ev in sequence_batches(bank, split, batch_size, fps=fps, pad_multiple=1):
         B, T = ev.mask.shape
         T2 = bucket_length(T, 64)
         rot = np.tile(np.eye(3, dtype=np.float32), (batch_size, T2, 24, 1, 1))
         mask = np.zeros((batch_size, T2), np.float32)
         rot[:B, :T], mask[:B, :T] = ev.rot, ev.mask
         rot[B:], mask[B:] = rot[0], mask[0]
-        ev = ev._replace(rot=rot, mask=mask)
-        yield make(jax.random.fold_in(key, i), rot, mask), ev
+        yield ev._replace(rot=rot, mask=mask)
 
 
 def synthetic_bank(cfg: configs.Config, *, seed: int | None = None, n: int | None = None):

@@ -7,7 +7,6 @@ from collections.abc import Iterator
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from imupose import configs, features, sensors, skeleton
 from imupose.batch import Batch
@@ -97,16 +96,9 @@ def make_eval_batches(cfg: configs.Config, bank, split: str = "test", *, bone_st
       (Batch, data.EvalBatch) pairs, rows padded to `batch_size` and frames to `infer.bucket_length`.
     """
     from imupose import data
-    from imupose.infer import bucket_length
 
     make = _batch_fn(cfg.data, float(bank.fps))
     strength = {"bone_std": jnp.float32(bone_std), "placement": jnp.float32(placement)}
     key = jax.random.key(seed)
-    for i, ev in enumerate(data.sequence_batches(bank, split, batch_size, pad_multiple=1)):
-        B, T = ev.mask.shape
-        T2 = bucket_length(T, 64)
-        rot = np.tile(np.eye(3, dtype=np.float32), (batch_size, T2, 24, 1, 1))
-        mask = np.zeros((batch_size, T2), np.float32)
-        rot[:B, :T], mask[:B, :T] = ev.rot, ev.mask
-        rot[B:], mask[B:] = rot[0], mask[0]
-        yield make(jax.random.fold_in(key, i), rot, mask, **strength), ev._replace(rot=rot, mask=mask)
+    for i, ev in enumerate(data.bucketed_sequence_batches(bank, split, batch_size)):
+        yield make(jax.random.fold_in(key, i), ev.rot, ev.mask, **strength), ev

@@ -9,12 +9,11 @@ Device labels are matched case-insensitively.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 
 from imupose import skeleton
-from imupose.errors import InputError
+from imupose.errors import InputError, read_json
 
 SENSOR_NAMES: tuple[str, ...] = tuple(skeleton.SENSOR_NAMES)
 
@@ -63,12 +62,9 @@ def parse_sensor_map(spec) -> dict[str, str]:
             raise InputError("--sensor-map: empty")
         if text.lower().endswith(".json") or (os.path.isfile(text) and "=" not in text):
             try:
-                with open(text, encoding="utf-8") as f:
-                    obj = json.load(f)
-            except FileNotFoundError:
-                raise InputError(f"--sensor-map: {text}: file not found") from None
-            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-                raise InputError(f"--sensor-map: {text}: not a JSON object ({e})") from None
+                obj = read_json(text, "a JSON object")
+            except InputError as e:
+                raise InputError(f"--sensor-map: {e}") from None
             if not isinstance(obj, dict):
                 raise InputError(f"--sensor-map: {text}: expected a JSON object {{device: position}}")
             pairs = list(obj.items())

@@ -318,12 +318,7 @@ def parse_bvh(data: bytes | str, name: str = "<bvh>") -> BVHData:
 def read_bvh(path: str | os.PathLike) -> BVHData:
     """Reads and parses a BVH file (see `parse_bvh`)."""
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError as e:
-        raise errors.InputError(f"{path}: cannot read ({e.strerror or e})") from None
-    return parse_bvh(data, name=path)
+    return parse_bvh(errors.read_bytes(path), name=path)
 
 
 def read_motion(path: str | os.PathLike, skeleton="auto", fps: float | None = None):
