@@ -433,6 +433,8 @@ class Bank(_BankBase):
     def __init__(self, path):
         self.path = os.fspath(path)
         meta_path = os.path.join(self.path, "meta.json")
+        if not os.path.exists(self.path):
+            raise errors.InputError(f"{self.path}: no such motion bank (make one with `imupose prepare SRC --out {self.path}`)")
         try:
             with open(meta_path) as f:
                 self.meta = json.load(f)

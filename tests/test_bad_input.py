@@ -218,7 +218,7 @@ def test_prepare_unreadable_file(d, capsys, tmp_path):
 
 
 def test_info_bad_banks(d, banks, capsys, tmp_path):
-    _fails(capsys, ["info", d / "missing"], "missing", "not a motion bank")
+    _fails(capsys, ["info", d / "missing"], "missing", "no such motion bank")
     _fails(capsys, ["info", d / "adir"], "adir", "not a motion bank")
     _fails(capsys, ["info", d / "afile"], "afile")
     b = _copy_bank(banks["b60"], tmp_path / "badjson")

@@ -191,7 +191,7 @@ def test_cli_prepare_and_info(tmp_path, capsys):
     assert "sequences" in text and "train" in text
     assert cli.main(["info", str(tmp_path / "nobank")]) == 2
     err = capsys.readouterr().err
-    assert "not a motion bank" in err and err.count("\n") == 1
+    assert "no such motion bank" in err and err.count("\n") == 1
 
 
 def test_host_resampling_matches_rotations(src=30.0, dst=60.0):
