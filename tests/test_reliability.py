@@ -100,6 +100,26 @@ def _wait_for(pred, proc, what, timeout=240.0):
         time.sleep(0.02)
 
 
+def _train_subprocess(workdir) -> int:
+    p = _start(workdir)
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err[-2000:]
+    return p.returncode
+
+
+@pytest.fixture(scope="module")
+def reference_subprocess(tmp_path_factory):
+    """An uninterrupted run in a fresh process, like the interrupted ones: (workdir, final TrainState).
+
+    Fresh processes compile alike whatever global JAX state earlier tests in this pytest worker left.
+    """
+    w = tmp_path_factory.mktemp("ref-subprocess")
+    _train_subprocess(w)
+    step, state, _ = _latest_state(w)
+    assert step == N_STEPS
+    return w, state
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted run: (workdir, final TrainState)."""
@@ -110,7 +130,7 @@ def reference(tmp_path_factory):
     return w, state
 
 
-def test_sigkill_then_sigint_then_resume_equals_uninterrupted(reference, tmp_path, capsys):
+def test_sigkill_then_sigint_then_resume_equals_uninterrupted(reference_subprocess, tmp_path, capsys):
     w = tmp_path / "w"
     # 1. SIGKILL once at least one checkpoint is committed: nothing gets a chance to clean up.
     p = _start(w)
@@ -139,11 +159,11 @@ def test_sigkill_then_sigint_then_resume_equals_uninterrupted(reference, tmp_pat
     assert int(state.step) == meta["step"] == interrupted_at
 
     # 3. Run to completion: bit-identical to the uninterrupted run (params and optimizer state).
-    assert _train_in_process(w) == 0
+    _train_subprocess(w)
     step, state, _ = _latest_state(w)
     assert step == N_STEPS
-    _assert_same_state(state.params, reference[1].params)
-    _assert_same_state(state.opt_state, reference[1].opt_state)
+    _assert_same_state(state.params, reference_subprocess[1].params)
+    _assert_same_state(state.opt_state, reference_subprocess[1].opt_state)
 
 
 class _SignalAfter:
