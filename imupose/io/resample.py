@@ -67,24 +67,26 @@ def resample_times(num_frames: int, src_fps: float, dst_fps: float) -> np.ndarra
     return np.minimum(np.arange(n) * (src_fps / dst_fps), num_frames - 1)
 
 
+def _neighbours(num_frames: int, src_fps: float, dst_fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each resampled frame: the source frame before it (i0, < T-1) and the fraction t toward i0+1."""
+    s = resample_times(num_frames, src_fps, dst_fps)
+    i0 = np.minimum(np.floor(s).astype(np.int64), num_frames - 2)
+    return i0, s - i0
+
+
 def resample_quats(q: np.ndarray, src_fps: float, dst_fps: float) -> np.ndarray:
     """(T, ..., 4) quaternions at src_fps -> (T', ..., 4) at dst_fps by slerp."""
-    T = q.shape[0]
-    if T == 1 or abs(src_fps - dst_fps) < 1e-9:
+    if q.shape[0] == 1 or abs(src_fps - dst_fps) < 1e-9:
         return q.copy()
-    s = resample_times(T, src_fps, dst_fps)
-    i0 = np.minimum(np.floor(s).astype(np.int64), T - 2)
-    t = (s - i0).reshape((-1,) + (1,) * (q.ndim - 2))
-    t = np.broadcast_to(t, (len(s),) + q.shape[1:-1])
+    i0, t = _neighbours(q.shape[0], src_fps, dst_fps)
+    t = np.broadcast_to(t.reshape((-1,) + (1,) * (q.ndim - 2)), (len(t),) + q.shape[1:-1])
     return quat_slerp(q[i0], q[i0 + 1], t)
 
 
 def resample_linear(x: np.ndarray, src_fps: float, dst_fps: float) -> np.ndarray:
     """(T, ...) values at src_fps -> (T', ...) by linear interpolation."""
-    T = x.shape[0]
-    if T == 1 or abs(src_fps - dst_fps) < 1e-9:
+    if x.shape[0] == 1 or abs(src_fps - dst_fps) < 1e-9:
         return x.copy()
-    s = resample_times(T, src_fps, dst_fps)
-    i0 = np.minimum(np.floor(s).astype(np.int64), T - 2)
-    t = (s - i0).reshape((-1,) + (1,) * (x.ndim - 1))
+    i0, t = _neighbours(x.shape[0], src_fps, dst_fps)
+    t = t.reshape((-1,) + (1,) * (x.ndim - 1))
     return (1 - t) * x[i0] + t * x[i0 + 1]
