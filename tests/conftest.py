@@ -4,6 +4,7 @@ import os
 import pathlib
 
 import jax
+import numpy as np
 import pytest
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -19,3 +20,27 @@ def shared_data() -> pathlib.Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data not found at {SHARED_DATA} (set IMUPOSE_SHARED_DATA)")
     return SHARED_DATA
+
+
+@pytest.fixture
+def x64():
+    """float64 for the numerical tests of rotations and encodings."""
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(scope="module")
+def fast_compile():
+    """Tiny models: XLA's optimisation passes cost more than they save (as flax lm1b's train_test)."""
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", old)
+
+
+def rand_rot(shape, seed=0):
+    """Uniform random rotations (..., 3, 3) float64 from scipy, the independent reference."""
+    from scipy.spatial.transform import Rotation
+
+    n = int(np.prod(shape)) if shape else 1
+    return Rotation.random(n, random_state=seed).as_matrix().reshape(tuple(shape) + (3, 3))

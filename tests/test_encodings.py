@@ -9,22 +9,10 @@ from scipy.spatial.transform import Rotation
 
 from imupose import encodings as enc
 from imupose import rotations as rot
+from conftest import rand_rot
 
 SHAPES = [(), (1,), (3, 1, 2)]
 KINDS = ["paper6", "zhou6", "pitchroll3", "rotmat9"]
-
-
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
-def rand_rot(shape, seed=0):
-    n = int(np.prod(shape)) if shape else 1
-    return (
-        Rotation.random(n, random_state=seed).as_matrix().reshape(tuple(shape) + (3, 3))
-    )
 
 
 def assert_rotation(R, atol=1e-12):

@@ -10,21 +10,9 @@ from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation, Slerp
 
 from imupose import rotations as rot
+from conftest import rand_rot
 
 SHAPES = [(), (1,), (3, 1, 2)]
-
-
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
-def rand_rot(shape, seed=0):
-    n = int(np.prod(shape)) if shape else 1
-    return (
-        Rotation.random(n, random_state=seed).as_matrix().reshape(tuple(shape) + (3, 3))
-    )
 
 
 def rand_rotvec(shape, seed=0, scale=1.0):

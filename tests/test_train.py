@@ -60,13 +60,7 @@ class FakeSource:
         return self.val
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _fast_compile():
-    """Tiny models: XLA's optimisation passes cost more than they save (as flax lm1b's train_test)."""
-    old = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", old)
+pytestmark = pytest.mark.usefixtures("fast_compile")
 
 
 @pytest.fixture(scope="module")
