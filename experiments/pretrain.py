@@ -8,6 +8,11 @@ One short script (bank, config, checkpoint out) that runs the same on a 2-core C
 
 Each phase resumes from its own workdir after an interruption (re-run the same command); a phase whose
 `result.json` exists is skipped. Progress goes to WORKDIR/PHASE/metrics.jsonl.
+
+With `--export`, the best fine-tuned checkpoint is written as half-precision weights, then evaluated on
+the bank's test split (offline, MC dropout M=--mc, sigma scale fitted on val and stored with the
+weights); the fp16 weights are compared with the fp32 checkpoint (dropout off), and the model card
+(README.md: data, licence, training, measured metrics) and test_metrics.json are written next to them.
 """
 
 from __future__ import annotations
@@ -15,9 +20,10 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import sys
 import time
 
-from imupose import checkpoint, configs, data, train
+from imupose import __version__, bench, checkpoint, configs, data, studies, subsets, train
 
 # Sensor and motion augmentation of the fine-tuning phase (paper: Gaussian noise, impulses, yaw drift;
 # plus mounting offsets and mirroring to widen the training distribution).
@@ -28,8 +34,11 @@ FINETUNE_AUGMENT = [
     "data.augment.drift_deg_per_s=0.5",
     "data.augment.mounting_deg=3.0",
     "data.augment.mirror_prob=0.5",
+    "data.augment.heading=true",
+    "data.augment.time_warp=0.2",
 ]
-CLEAN_AUGMENT = ["data.augment.mirror_prob=0.5"]  # mirroring is motion-side, valid for clean data too
+# Motion-side augmentations widen the motion distribution and are valid for clean sensors too.
+CLEAN_AUGMENT = ["data.augment.mirror_prob=0.5", "data.augment.heading=true", "data.augment.time_warp=0.2"]
 
 
 def _phase(name, cfg, workdir, bank, init_from=None) -> dict:
@@ -60,6 +69,8 @@ def main(argv=None):
     p.add_argument("--eval-every", type=int, default=250, help="steps between validation passes")
     p.add_argument("--set", action="append", default=[], help="extra config overrides (both phases)")
     p.add_argument("--export", default=None, help="write fp16 weights + model card here")
+    p.add_argument("--mc", type=int, default=20, help="MC-dropout samples of the test evaluation")
+    p.add_argument("--val-clips", type=int, default=200, help="val clips for fitting the sigma scale")
     a = p.parse_args(argv)
 
     bank = data.open_bank(a.bank)
@@ -75,7 +86,103 @@ def main(argv=None):
                       "finetune": {k: r2[k] for k in ("best_step", "best_val_loss")}}, indent=2))
     if a.export:
         out = checkpoint.export_weights(pathlib.Path(a.workdir) / "finetune", a.export, dtype="float16")
-        print(f"exported weights to {out}")
+        print(f"exported weights to {out}", flush=True)
+        evaluate_and_card(out, pathlib.Path(a.workdir), bank, a, {"clean": r1, "finetune": r2})
+
+
+def _row(res: dict) -> str:
+    g, c = res["mpjae_deg"], res["mpjae_component_deg"]
+    return (f"| {g['distal']:.2f} | {g['tracking']:.2f} | {g['other']:.2f} | {c['distal']:.2f} | "
+            f"{c['tracking']:.2f} | {c['other']:.2f} | {res['coverage_1sigma']:.3f} | "
+            f"{res['unscaled']['coverage_1sigma']:.3f} | {res['ece']:.3f} |")
+
+
+def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases: dict) -> dict:
+    """Measures the shipped weights on the test split and writes test_metrics.json and the model card."""
+    shipped = checkpoint.load_model(out)
+    val = bank.split("val")
+    val_bank = subsets.BankView(getattr(bank, "base", bank), {**{k: bank.split(k) for k in ("train", "test")},
+                                "val": val[:: max(1, len(val) // a.val_clips)]}, "val subsample")
+    print(f"[eval] test split, offline, MC M={a.mc}; sigma scale from {a.val_clips} val clips", flush=True)
+    res, _ = studies.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc)
+    checkpoint.save_sigma_scale(out, res["sigma_scale"])
+    print("[eval] fp16 weights vs fp32 checkpoint, dropout off", flush=True)
+    det16, _ = studies.evaluate_model(shipped, bank, "test", mc_samples=1, fit_scale=False)
+    det32, _ = studies.evaluate_model(checkpoint.load_model(workdir / "finetune"), bank, "test", mc_samples=1,
+                                      fit_scale=False)
+    delta = {g: det16["mpjae_deg"][g] - det32["mpjae_deg"][g] for g in det16["mpjae_deg"]}
+    train_min = sum(p.get("wall_minutes_this_run", 0.0) for p in phases.values())
+    steps = {k: p.get("steps") for k, p in phases.items()}
+    report = {"test_offline_mc": res, "fp16_minus_fp32_dropout_off_deg": delta,
+              "fp32_dropout_off": det32["mpjae_deg"], "fp16_dropout_off": det16["mpjae_deg"],
+              "training": {"phases": phases, "wall_minutes": train_min, "machine": bench.machine_info()},
+              "command": " ".join(["python", *sys.argv]), "bank": str(a.bank), "bank_summary": bank.summary()
+              if hasattr(bank, "summary") else None}
+    (out / "test_metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=str))
+    cfg = shipped.config
+    m = report["training"]["machine"]
+    card = MODEL_CARD.format(
+        name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
+        layers=cfg.model.num_layers, fps=bank.fps, window=cfg.data.window, input_kind=cfg.data.input_kind,
+        output_kind=cfg.data.output_kind, num_params=f'{json.loads((out / "meta.json").read_text())["num_params"]:,}',
+        overrides=", ".join(f"`{s}`" for s in a.set) or "none", clean_min=a.clean_minutes,
+        fine_min=a.finetune_minutes, steps=steps, train_min=train_min, cpu=m["cpu"], cores=m["cores"],
+        backend=m["backend"], command=report["command"], mc=a.mc, val_clips=a.val_clips,
+        row=_row(res), frames=res["frames"], seqs=res["sequences"], scale=res["sigma_scale"],
+        d_distal=delta["distal"], d_tracking=delta["tracking"], d_other=delta["other"],
+        augment=", ".join(f"`{s}`" for s in FINETUNE_AUGMENT),
+        width_note="" if cfg.model.hidden == 512 else
+        " (the paper uses 512; the smaller width lets the model train on a 2-core CPU in a session)",
+    )
+    (out / "README.md").write_text(card)
+    print(card, flush=True)
+    return report
+
+
+MODEL_CARD = """# imupose shipped model `{name}`
+
+BiRAE (Butt et al., IEEE Access 2021) as implemented by imupose {version}: config `{config}`, inputs
+`{input_kind}`, outputs `{output_kind}` with a per-component sigma (aleatoric head) and MC dropout.
+Load it by name: `imupose predict --checkpoint {name} ...`, `checkpoint.load_model("{name}")`.
+
+## Licence and training data (read this first)
+
+Trained on the **Bandai Namco Research Motiondataset-2** (2,902 optical motion-capture clips of three
+professional actors: walk, walk-turn-left/right, run, wave-*-hand(s), raise-up-*-hand, 7 styles each),
+which is licensed **CC BY-NC 4.0**. These weights are derived from it and are therefore for
+**non-commercial use only**, under the same licence. Attribution: "Bandai Namco Research Motiondataset,
+(c) 2022 Bandai Namco Research Inc., Kobayashi et al. 2023, arXiv:2306.08861".
+
+The model has only seen this motion vocabulary (no sitting, lying, jumping, crawling, sports): expect
+larger errors, and larger sigma, on anything else (experiment 6 in `experiments/README.md` measures how
+much on a held-out motion type).
+
+## Architecture and training
+
+- Dense {dense}, {layers}-layer bidirectional LSTM, hidden **{hidden}** per direction{width_note},
+  {num_params} parameters, stored as float16 (loaded as float32).
+- Data: `imupose prepare ../shared/data/bandai-namco-ds2/ds2_bvh.tar.xz --out runs/bank-ds2` (default
+  settings: {fps:g} Hz, interpolated from the 30 fps capture; the fixed train/val/test split of that
+  command), virtual IMUs synthesised on the fly, training windows of {window} frames.
+- Clean phase ({clean_min:g} min budget: mirroring, random heading, time warping +-20%), then fine-tuning
+  with sensor noise ({fine_min:g} min budget, learning rate 5e-4: {augment}). Steps per phase: {steps};
+  {train_min:.0f} minutes of training in all on {cpu} ({cores} cores, JAX {backend}).
+- Extra overrides: {overrides}.
+- Command: `{command}`
+
+## Measured on the ds2 test split ({seqs} clips, {frames} frames), offline, MC dropout M={mc}
+
+MPJAE in degrees (geo: geodesic angle per joint; comp: mean absolute exp-map component, see
+`docs/interpretation.md`); coverage is the fraction of errors within 1 sigma after sigma-scaling
+(scale {scale:.3f}, fitted on {val_clips} val clips and stored in calibration.json), and before it.
+
+| distal (geo) | tracking (geo) | other (geo) | distal (comp) | tracking (comp) | other (comp) | 1σ coverage | 1σ coverage unscaled | ECE |
+|---|---|---|---|---|---|---|---|---|
+{row}
+
+Half precision: fp16 minus fp32 weights, dropout off, MPJAE (geo) distal {d_distal:+.3f}, tracking
+{d_tracking:+.3f}, other {d_other:+.3f} degrees. All numbers: `test_metrics.json` next to this file.
+"""
 
 
 if __name__ == "__main__":

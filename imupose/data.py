@@ -42,7 +42,7 @@ def batch_from_motion(
       data_cfg: encodings and augmentation settings.
       fps: frame rate of `rot` (Hz), for rates, accelerations and drift.
       augment_sensors: apply the sensor noise of `data_cfg.augment`.
-      augment_motion: apply mirroring and random heading of `data_cfg.augment`.
+      augment_motion: apply mirroring, random heading and time warping of `data_cfg.augment`.
       perturb: "none" | "noise" | "magnetic": test-time perturbations (evaluation studies).
 
     Returns:
@@ -57,6 +57,10 @@ def batch_from_motion(
         rot = jnp.where(flip[:, None, None, None, None], skeleton.mirror_local_rotations(rot), rot)
     if augment_motion and aug.heading:
         rot = jax.vmap(augment.random_heading)(jax.random.split(k_heading, rot.shape[0]), rot)
+    if augment_motion and aug.time_warp > 0:
+        # fold_in keeps the other augmentations' keys what they were before warping existed
+        rot, warped = augment.time_warp(jax.random.fold_in(key, 5), rot, fps, aug.time_warp, mask)
+        mask = warped * mask
     sd = jax.vmap(lambda r: sensors.synthesize(r, fps))(rot)
     ori, acc = sd.ori, sd.acc
     if augment_sensors:
@@ -107,7 +111,7 @@ class DataSource:
         self._augment_sensors = any(
             (aug.noise_deg, aug.impulse_prob, aug.drift_deg_per_s, aug.mounting_deg)
         )
-        self._augment_motion = bool(aug.mirror_prob or aug.heading)
+        self._augment_motion = bool(aug.mirror_prob or aug.heading or aug.time_warp)
         self._make = jax.jit(
             functools.partial(batch_from_motion, data_cfg=cfg.data, fps=self.fps),
             static_argnames=("augment_sensors", "augment_motion", "perturb"),

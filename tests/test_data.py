@@ -47,6 +47,19 @@ def test_sensor_augmentation_changes_inputs_not_targets(small_bank):
     np.testing.assert_array_equal(clean.y, noisy.y)
 
 
+def test_time_warp_changes_targets_and_masks_frames_past_the_clip(small_bank):
+    cfg = configs.get_config("tiny", ["data.augment.time_warp=0.3"])
+    src = data.DataSource(cfg, small_bank)
+    raw = next(iter(src.train_epoch(0)))
+    plain = src.make_batch(jax.random.key(0), raw, augment=False)
+    warped = src.make_batch(jax.random.key(0), raw, augment=True)
+    assert warped.y.shape == plain.y.shape
+    assert not np.allclose(np.asarray(warped.y), np.asarray(plain.y)), "warping must change the motion"
+    assert np.all(np.asarray(warped.mask) <= np.asarray(plain.mask)), "warping never adds valid frames"
+    pad = np.asarray(warped.mask) == 0
+    assert np.all(np.asarray(warped.y)[pad] == 0)
+
+
 def test_rate_config_has_aux_targets(small_bank):
     cfg = configs.get_config("tiny", ["data.input_kind=pitchroll3", "data.use_rate=true"])
     src = data.DataSource(cfg, small_bank)
