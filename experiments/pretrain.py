@@ -100,9 +100,7 @@ def _row(res: dict) -> str:
 def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases: dict) -> dict:
     """Measures the shipped weights on the test split and writes test_metrics.json and the model card."""
     shipped = checkpoint.load_model(out)
-    val = bank.split("val")
-    val_bank = subsets.BankView(getattr(bank, "base", bank), {**{k: bank.split(k) for k in ("train", "test")},
-                                "val": val[:: max(1, len(val) // a.val_clips)]}, "val subsample")
+    val_bank = subsets.limit(bank, a.val_clips, splits=("val",))
     print(f"[eval] test split, offline, MC M={a.mc}; sigma scale from {a.val_clips} val clips", flush=True)
     res, _ = studies.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc)
     checkpoint.save_sigma_scale(out, res["sigma_scale"])

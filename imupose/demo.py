@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from imupose import bank as bank_lib
-from imupose import checkpoint, configs, data, evaluate, synth
+from imupose import checkpoint, configs, data, evaluate, subsets, synth
 from imupose.errors import InputError
 
 DEMO_KINDS = ("walk", "wave", "turn", "raise", "mixed")
@@ -115,24 +115,10 @@ def _bandai(loaded, key, out: pathlib.Path, max_clips: int = 24) -> dict:
     _say(f"[demo] preparing the Bandai bank in {bank_dir} (about 2 minutes, once)...")
     bank_lib.prepare([str(tar)], str(bank_dir), fps=float(loaded.config.data.fps), progress=sys.stderr.isatty())
     bank = data_lib.open_bank(bank_dir)
-    sub = _Subset(bank, max_clips)
+    sub = subsets.limit(bank, max_clips, splits=("val", "test"))
     res, _, _, _ = _evaluate(loaded, sub, mode="offline", mc=20, key=key, perturb="none", out=out / "bandai")
-    res["clips"] = f"first {max_clips} clips of the val and test splits"
+    res["clips"] = f"{max_clips} clips of the val and test splits, evenly spread over each"
     return res
-
-
-class _Subset:
-    """The first N val and test clips of a bank (keeps the demo fast)."""
-
-    def __init__(self, bank, n: int):
-        self._bank, self.fps = bank, bank.fps
-        self._split = {s: bank.split(s)[:n] for s in ("train", "val", "test")}
-
-    def split(self, name):
-        return self._split[name]
-
-    def motion(self, i):
-        return self._bank.motion(i)
 
 
 def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float = 8.0, seed: int = 0) -> dict:

@@ -73,12 +73,26 @@ class BankView:
                 "split": {s: len(v) for s, v in self._splits.items()}, "description": self.description}
 
 
+def spread(ids, n: int) -> list[int]:
+    """`n` of `ids` evenly spaced over the list (all of them when n >= len), in their order.
+
+    Splits list clips by name, so the first N would all be one motion content; a spread keeps every
+    content in proportion.
+    """
+    ids = list(ids)
+    if n >= len(ids):
+        return ids
+    if n <= 0:
+        return []
+    return [ids[int(i)] for i in np.unique(np.round(np.linspace(0, len(ids) - 1, int(n))).astype(int))]
+
+
 def limit(bank, max_clips: int | None = None, splits=bank_lib.SPLITS) -> BankView:
-    """The first `max_clips` sequences of each named split (others unchanged); None = all."""
+    """`max_clips` sequences of each named split, evenly spread over it (others unchanged); None = all."""
     if max_clips is None:
         return bank if isinstance(bank, BankView) else BankView(bank, {s: bank.split(s) for s in bank_lib.SPLITS})
-    lists = {s: (bank.split(s)[: int(max_clips)] if s in splits else bank.split(s)) for s in bank_lib.SPLITS}
-    return BankView(getattr(bank, "base", bank), lists, f"first {max_clips} clips per split")
+    lists = {s: (spread(bank.split(s), int(max_clips)) if s in splits else bank.split(s)) for s in bank_lib.SPLITS}
+    return BankView(getattr(bank, "base", bank), lists, f"{max_clips} clips per split, evenly spread")
 
 
 def exclude_content(bank, content: str) -> BankView:

@@ -129,3 +129,11 @@ def test_budget_parsing():
     assert common.parse_budget("500steps")[1] == {"steps": 500}
     with pytest.raises(SystemExit):
         common.parse_budget("soon")
+
+
+def test_limit_spreads_clips_over_the_split():
+    names = [f"dataset-2_{c}_normal_{i:03d}" for c in ("run", "walk", "wave-left-hand") for i in range(20)]
+    assert subsets.spread(list(range(60)), 6) == [0, 12, 24, 35, 47, 59]
+    assert subsets.spread([3, 4], 5) == [3, 4] and subsets.spread([1, 2], 0) == []
+    contents = {subsets.content_of(names[i]) for i in subsets.spread(range(60), 3)}
+    assert contents == {"run", "walk", "wave-left-hand"}, "a spread must not be one content's clips"
