@@ -54,6 +54,11 @@ def _phase(name, cfg, workdir, bank, init_from=None) -> dict:
     summary = {k: v for k, v in res.items() if k in ("best_step", "best_val_loss", "steps", "epochs", "stop_reason")}
     summary["last"] = {k: float(v) for k, v in res.get("last", {}).items() if isinstance(v, (int, float))}
     summary["wall_minutes_this_run"] = (time.time() - t0) / 60
+    # A phase continued later (result.json removed, same command) adds to the earlier runs' minutes.
+    runs = out / "runs.jsonl"
+    with runs.open("a") as f:
+        f.write(json.dumps({"steps": summary.get("steps"), "wall_minutes": summary["wall_minutes_this_run"]}) + "\n")
+    summary["wall_minutes_total"] = sum(json.loads(line)["wall_minutes"] for line in runs.read_text().splitlines())
     summary["config"] = configs.to_dict(cfg)
     done.write_text(json.dumps(summary, indent=2, sort_keys=True))
     return summary
@@ -109,7 +114,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     det32, _ = studies.evaluate_model(checkpoint.load_model(workdir / "finetune"), bank, "test", mc_samples=1,
                                       fit_scale=False)
     delta = {g: det16["mpjae_deg"][g] - det32["mpjae_deg"][g] for g in det16["mpjae_deg"]}
-    train_min = sum(p.get("wall_minutes_this_run", 0.0) for p in phases.values())
+    train_min = sum(p.get("wall_minutes_total", p.get("wall_minutes_this_run", 0.0)) for p in phases.values())
     steps = {k: p.get("steps") for k, p in phases.items()}
     report = {"test_offline_mc": res, "fp16_minus_fp32_dropout_off_deg": delta,
               "fp32_dropout_off": det32["mpjae_deg"], "fp16_dropout_off": det16["mpjae_deg"],
