@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The experiment tables of experiments/README.md at the small CPU budget they were measured with:
+# models of hidden/dense 128 trained for a fixed number of optimizer steps each (steps, not minutes, so the
+# budget does not depend on machine load; A: 800, B: 400 and 150 for fine-tuning), evaluated on 60 val and
+# 60 test clips spread over each split, MC M=20.
+# Studies that need only a trained model (table 3, window grid, uncertainty) use the shipped paper6.
+#
+#   bash experiments/cpu_suite.sh A   # table 1, then table 4 and experiment 7 (reusing table 1's models)
+#   bash experiments/cpu_suite.sh B   # experiment 6 (domain shift), then 8 (ensemble, sharing 6's model)
+#   bash experiments/cpu_suite.sh C   # table 3, window grid, uncertainty on the shipped paper6
+# A and B can run at the same time. Results: runs/exp/*/table.md and results.json.
+set -euo pipefail
+BANK=${BANK:-runs/bank-ds2}
+EXP=${EXP:-runs/exp}
+SMALL=(--bank "$BANK" --models-dir "$EXP/models" --max-clips 60 --mc 20
+       --set model.hidden=128 --set model.dense=128)
+case "${1:?usage: cpu_suite.sh A|B|C}" in
+  A)
+    SMALL+=(--budget 800steps)
+    python experiments/table1.py "${SMALL[@]}" --workdir "$EXP/table1"
+    python experiments/table4_magnetic.py "${SMALL[@]}" --workdir "$EXP/table4"
+    python experiments/accel_robustness.py "${SMALL[@]}" --workdir "$EXP/accel"
+    ;;
+  B)
+    SMALL+=(--budget 400steps)
+    python experiments/domain_shift.py "${SMALL[@]}" --workdir "$EXP/domain" --content run \
+      --finetune-budget 150steps
+    python experiments/ensemble.py "${SMALL[@]}" --workdir "$EXP/ensemble" --content run --k 5 \
+      --member-set model.hidden=64 --member-set model.dense=64
+    ;;
+  C)
+    python experiments/table3_fps.py --bank "$BANK" --workdir "$EXP/table3" --checkpoint paper6 --max-clips 100
+    python experiments/window_grid.py --bank "$BANK" --workdir "$EXP/window" --checkpoint paper6 --max-clips 40 \
+      --mc 4
+    python experiments/uncertainty.py --bank "$BANK" --workdir "$EXP/uncertainty" --checkpoint paper6
+    ;;
+  *) echo "usage: cpu_suite.sh A|B|C" >&2; exit 2 ;;
+esac
