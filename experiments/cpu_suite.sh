@@ -30,8 +30,8 @@ case "${1:?usage: cpu_suite.sh A|B|C}" in
     ;;
   C)
     python experiments/table3_fps.py --bank "$BANK" --workdir "$EXP/table3" --checkpoint paper6 --max-clips 100
-    python experiments/window_grid.py --bank "$BANK" --workdir "$EXP/window" --checkpoint paper6 --max-clips 40 \
-      --mc 4
+    python experiments/window_grid.py --bank "$BANK" --workdir "$EXP/window" --checkpoint paper6 --max-clips 20 \
+      --mc 4 --past 10,30,130 --future 0,10,30
     python experiments/uncertainty.py --bank "$BANK" --workdir "$EXP/uncertainty" --checkpoint paper6
     ;;
   *) echo "usage: cpu_suite.sh A|B|C" >&2; exit 2 ;;

@@ -58,7 +58,9 @@ def _phase(name, cfg, workdir, bank, init_from=None) -> dict:
     runs = out / "runs.jsonl"
     with runs.open("a") as f:
         f.write(json.dumps({"steps": summary.get("steps"), "wall_minutes": summary["wall_minutes_this_run"]}) + "\n")
-    summary["wall_minutes_total"] = sum(json.loads(line)["wall_minutes"] for line in runs.read_text().splitlines())
+    lines = [json.loads(line) for line in runs.read_text().splitlines()]
+    summary["wall_minutes_total"] = sum(r["wall_minutes"] for r in lines)
+    summary["runs"] = len(lines)
     summary["config"] = configs.to_dict(cfg)
     done.write_text(json.dumps(summary, indent=2, sort_keys=True))
     return summary
@@ -116,6 +118,9 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     delta = {g: det16["mpjae_deg"][g] - det32["mpjae_deg"][g] for g in det16["mpjae_deg"]}
     train_min = sum(p.get("wall_minutes_total", p.get("wall_minutes_this_run", 0.0)) for p in phases.values())
     steps = {k: p.get("steps") for k, p in phases.items()}
+    minutes = ", ".join(
+        f"{k} {p.get('wall_minutes_total', p.get('wall_minutes_this_run', 0.0)):.0f}"
+        + (f" (in {p['runs']} runs)" if p.get("runs", 1) > 1 else "") for k, p in phases.items())
     report = {"test_offline_mc": res, "fp16_minus_fp32_dropout_off_deg": delta,
               "fp32_dropout_off": det32["mpjae_deg"], "fp16_dropout_off": det16["mpjae_deg"],
               "training": {"phases": phases, "wall_minutes": train_min, "machine": bench.machine_info()},
@@ -128,8 +133,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
         layers=cfg.model.num_layers, fps=bank.fps, window=cfg.data.window, input_kind=cfg.data.input_kind,
         output_kind=cfg.data.output_kind, num_params=f'{json.loads((out / "meta.json").read_text())["num_params"]:,}',
-        overrides=", ".join(f"`{s}`" for s in a.set) or "none", clean_min=a.clean_minutes,
-        fine_min=a.finetune_minutes, steps=steps, train_min=train_min, cpu=m["cpu"], cores=m["cores"],
+        overrides=", ".join(f"`{s}`" for s in a.set) or "none", minutes=minutes, steps=steps, train_min=train_min, cpu=m["cpu"], cores=m["cores"],
         backend=m["backend"], command=report["command"], mc=a.mc, val_clips=a.val_clips,
         row=_row(res), frames=res["frames"], seqs=res["sequences"], scale=res["sigma_scale"],
         d_distal=delta["distal"], d_tracking=delta["tracking"], d_other=delta["other"],
@@ -167,9 +171,9 @@ much on a held-out motion type).
 - Data: `imupose prepare ../shared/data/bandai-namco-ds2/ds2_bvh.tar.xz --out runs/bank-ds2` (default
   settings: {fps:g} Hz, interpolated from the 30 fps capture; the fixed train/val/test split of that
   command), virtual IMUs synthesised on the fly, training windows of {window} frames.
-- Clean phase ({clean_min:g} min budget: mirroring, random heading, time warping +-20%), then fine-tuning
-  with sensor noise ({fine_min:g} min budget, learning rate 5e-4: {augment}). Steps per phase: {steps};
-  {train_min:.0f} minutes of training in all on {cpu} ({cores} cores, JAX {backend}).
+- Clean phase (mirroring, random heading, time warping +-20%), then fine-tuning with sensor noise
+  (learning rate 5e-4: {augment}). Wall-clock minutes per phase: {minutes}; steps per phase: {steps};
+  {train_min:.0f} minutes of training in all on {cpu} ({cores} cores, JAX {backend}, other jobs running).
 - Extra overrides: {overrides}.
 - Command: `{command}`
 
