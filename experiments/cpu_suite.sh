@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # The experiment tables of experiments/README.md at the small CPU budget they were measured with:
 # models of hidden/dense 128 trained for a fixed number of optimizer steps each (steps, not minutes, so the
-# budget does not depend on machine load; A: 800, B: 400 and 150 for fine-tuning), evaluated on 60 val and
+# budget does not depend on machine load; A and experiment 6: 800, fine-tuning 150, ensemble 400), evaluated on 60 val and
 # 60 test clips spread over each split, MC M=20.
 # Studies that need only a trained model (table 3, window grid, uncertainty) use the shipped paper6.
 #
 #   bash experiments/cpu_suite.sh A   # table 1, then table 4 and experiment 7 (reusing table 1's models)
-#   bash experiments/cpu_suite.sh B   # experiment 6 (domain shift), then 8 (ensemble, sharing 6's model)
+#   bash experiments/cpu_suite.sh B   # experiment 6 (domain shift, without and with motion augmentation), 8 (ensemble)
 #   bash experiments/cpu_suite.sh C   # table 3, window grid, uncertainty on the shipped paper6
 # A and B can run at the same time. Results: runs/exp/*/table.md and results.json.
 set -euo pipefail
@@ -22,17 +22,19 @@ case "${1:?usage: cpu_suite.sh A|B|C}" in
     python experiments/accel_robustness.py "${SMALL[@]}" --workdir "$EXP/accel"
     ;;
   B)
-    SMALL+=(--budget 400steps)
-    python experiments/domain_shift.py "${SMALL[@]}" --workdir "$EXP/domain" --content run \
+    python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800" --content run \
       --finetune-budget 150steps
-    python experiments/ensemble.py "${SMALL[@]}" --workdir "$EXP/ensemble" --content run --k 5 \
+    python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug" --content run \
+      --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
+      --set data.augment.time_warp=0.2
+    python experiments/ensemble.py "${SMALL[@]}" --budget 400steps --workdir "$EXP/ensemble" --content run --k 5 \
       --member-set model.hidden=64 --member-set model.dense=64
     ;;
   C)
     python experiments/table3_fps.py --bank "$BANK" --workdir "$EXP/table3" --checkpoint paper6 --max-clips 100
     python experiments/window_grid.py --bank "$BANK" --workdir "$EXP/window" --checkpoint paper6 --max-clips 20 \
       --mc 4 --past 10,30,130 --future 0,10,30
-    python experiments/uncertainty.py --bank "$BANK" --workdir "$EXP/uncertainty" --checkpoint paper6
+    python experiments/uncertainty.py --bank "$BANK" --workdir "$EXP/uncertainty" --checkpoint paper6 --max-clips 100
     ;;
   *) echo "usage: cpu_suite.sh A|B|C" >&2; exit 2 ;;
 esac
