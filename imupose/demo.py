@@ -67,7 +67,11 @@ def demo_bank(seconds: float, fps: float, seed: int) -> bank_lib.MemoryBank:
     return bank_lib.MemoryBank(motions, split=(0, 50, 50), seed=seed)
 
 
-def _evaluate(loaded, bank, *, mode: str, mc: int, key, perturb: str, out: pathlib.Path | None):
+def _evaluate(loaded, bank, *, mode: str, mc: int, key, perturb: str, out: pathlib.Path | None,
+              scale: float | None = None):
+    """Metrics on the test clips; the sigma scale is fitted on the val clips unless `scale` is given."""
+    from imupose import metrics
+
     cfg = loaded.config
     kind = cfg.data.output_kind
     window = (130, 30)
@@ -76,10 +80,8 @@ def _evaluate(loaded, bank, *, mode: str, mc: int, key, perturb: str, out: pathl
         pairs = data.make_eval_batches(cfg, bank, split, perturb=perturb, seed=0)
         return evaluate.predict_split(loaded, pairs, mode=mode, window=window, mc_samples=mc, key=k)
 
-    val = run("val", jax.random.fold_in(key, 1))
-    from imupose import metrics
-
-    scale = metrics.fit_sigma_scale(*evaluate.sequence_errors(val))
+    if scale is None:
+        scale = metrics.fit_sigma_scale(*evaluate.sequence_errors(run("val", jax.random.fold_in(key, 1))))
     seqs = run("test", jax.random.fold_in(key, 2))
     res = evaluate.compute_metrics(seqs, output_kind=kind, fps=float(bank.fps), sigma_scale=scale)
     res["unscaled"] = metrics.uncertainty_metrics(*evaluate.sequence_errors(seqs))
@@ -143,9 +145,9 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     _say(f"[demo] offline prediction, MC dropout M=20 on {len(bank.split('test'))} clips of {seconds:g} s")
     offline, seqs, scale, plots = _evaluate(loaded, bank, mode="offline", mc=20, key=jax.random.fold_in(key, 0),
                                             perturb="noise", out=out / "offline")
-    _say("[demo] online prediction, window 130/30, MC dropout M=4")
+    _say("[demo] online prediction, window 130/30, MC dropout M=4 (sigma scale of the offline fit)")
     online, _, _, _ = _evaluate(loaded, bank, mode="online", mc=4, key=jax.random.fold_in(key, 1),
-                                perturb="noise", out=None)
+                                perturb="noise", out=None, scale=scale)
     anim = _animation(seqs, scale, loaded, out, fps)
     report = {
         "note": note,
@@ -162,6 +164,9 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=float))
     m = offline["mpjae_deg"]
     print(f"imupose demo ({report['seconds']:.0f} s): {note}")
+    if note.startswith("model:"):  # a trained model, not the stand-in trained on procedural motion
+        print("  (procedural motion differs from the model's training motion, so expect larger errors than its "
+              "model card's; a sigma scale above 1 means the raw sigma was too small here)")
     print(f"  offline MPJAE distal/tracking/other: {m['distal']:.1f} / {m['tracking']:.1f} / {m['other']:.1f} deg, "
           f"1-sigma coverage {offline['coverage_1sigma']:.2f} (sigma scale {scale:.2f})")
     mo = online["mpjae_deg"]

@@ -1,0 +1,47 @@
+"""The weights shipped in imupose/weights/: load by name, carry a model card and licence, predict sanely."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from imupose import bank as bank_lib
+from imupose import checkpoint, configs, data, infer, synth
+
+SHIPPED = checkpoint.available_models()
+pytestmark = pytest.mark.skipif(not SHIPPED, reason="no weights shipped in imupose/weights/")
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_card_states_licence_data_and_measured_metrics(name):
+    d = checkpoint.WEIGHTS_DIR / name
+    card = (d / "README.md").read_text()
+    assert "CC BY-NC 4.0" in card and "non-commercial" in card
+    assert "Bandai Namco Research Motiondataset" in card and "arXiv:2306.08861" in card
+    assert "TODO" not in card, "the model card stub was never filled in"
+    metrics = json.loads((d / "test_metrics.json").read_text())
+    mpjae = metrics["test_offline_mc"]["mpjae_deg"]
+    assert all(np.isfinite(mpjae[g]) and mpjae[g] > 0 for g in ("distal", "tracking", "other"))
+    assert f"{mpjae['distal']:.2f}" in card, "the card must show the measured numbers"
+    assert max(abs(v) for v in metrics["fp16_minus_fp32_dropout_off_deg"].values()) <= 0.1
+    assert (d / "params.npz").stat().st_size < 20e6, "shipped weight files stay small"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
+    loaded = checkpoint.load_model(name)
+    assert loaded.meta["sigma_scale"] > 0 and loaded.meta["sigma_scale"] != 1.0, "scale fitted and stored"
+    cfg = loaded.config
+    motion = synth.generate(0, "walk", 2.0, cfg.data.fps)
+    bank = bank_lib.MemoryBank([motion], split=(0, 0, 100), seed=0)
+    batch, _ = next(iter(data.make_eval_batches(cfg, bank, "test")))
+    pred = infer.predict_offline(loaded, batch.x, batch.mask, key=jax.random.key(0), num_samples=4)
+    mean, sigma = np.asarray(pred.mean), np.asarray(pred.sigma)
+    assert mean.shape[-1] == cfg.model.output_dim and np.all(np.isfinite(mean))
+    assert np.all(np.isfinite(sigma)) and np.all(sigma > 0)
+
+
+def test_paper6_is_the_default_for_predict_and_demo():
+    assert "paper6" in SHIPPED
+    assert configs.get_config("paper6").data.input_kind == checkpoint.load_model("paper6").config.data.input_kind
