@@ -146,13 +146,16 @@ def write_results(args, experiment: str, results: dict, table: str) -> pathlib.P
     out = pathlib.Path(args.workdir)
     out.mkdir(parents=True, exist_ok=True)
     _, budget = parse_budget(args.budget)
+    given = getattr(args, "checkpoint", None)
+    if given:
+        status, trained = "given model", f"model {given} (not trained here)"
+    else:
+        small = budget.get("steps", 0) < 2000 and budget.get("minutes", 0) < 20
+        status = "not a real budget" if small else "run"
+        trained = f"budget {args.budget} per model, overrides {args.set or 'none'}"
     payload = {"experiment": experiment, "budget": args.budget, "budget_parsed": budget, "overrides": args.set,
-               "mc_samples": args.mc, "max_clips": args.max_clips, "seed": args.seed,
-               "status": "given model" if getattr(args, "checkpoint", None) else "not a real budget"
-               if budget.get("steps", 0) < 2000 and budget.get("minutes", 0) < 20 else "run", **results}
+               "mc_samples": args.mc, "max_clips": args.max_clips, "seed": args.seed, "status": status, **results}
     (out / "results.json").write_text(json.dumps(_clean(payload), indent=2, sort_keys=True))
-    trained = (f"model {args.checkpoint} (not trained here)" if getattr(args, "checkpoint", None) else
-               f"budget {args.budget} per model, overrides {args.set or 'none'}")
     header = f"<!-- {experiment}: {trained}, MC M={args.mc}, max clips {args.max_clips or 'all'} -->\n"
     (out / "table.md").write_text(header + table + "\n")
     print(table)

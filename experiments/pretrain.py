@@ -23,7 +23,7 @@ import pathlib
 import sys
 import time
 
-from imupose import __version__, bench, checkpoint, configs, data, studies, subsets, train
+from imupose import __version__, bench, checkpoint, configs, data, model, studies, subsets, train
 
 # Sensor and motion augmentation of the fine-tuning phase (paper: Gaussian noise, impulses, yaw drift;
 # plus mounting offsets and mirroring to widen the training distribution).
@@ -116,23 +116,22 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     det32, _ = studies.evaluate_model(checkpoint.load_model(workdir / "finetune"), bank, "test", mc_samples=1,
                                       fit_scale=False)
     delta = {g: det16["mpjae_deg"][g] - det32["mpjae_deg"][g] for g in det16["mpjae_deg"]}
-    train_min = sum(p.get("wall_minutes_total", p.get("wall_minutes_this_run", 0.0)) for p in phases.values())
+    phase_min = {k: p.get("wall_minutes_total", p.get("wall_minutes_this_run", 0.0)) for k, p in phases.items()}
+    train_min = sum(phase_min.values())
     steps = {k: p.get("steps") for k, p in phases.items()}
-    minutes = ", ".join(
-        f"{k} {p.get('wall_minutes_total', p.get('wall_minutes_this_run', 0.0)):.0f}"
-        + (f" (in {p['runs']} runs)" if p.get("runs", 1) > 1 else "") for k, p in phases.items())
+    minutes = ", ".join(f"{k} {phase_min[k]:.0f}" + (f" (in {p['runs']} runs)" if p.get("runs", 1) > 1 else "")
+                        for k, p in phases.items())
     report = {"test_offline_mc": res, "fp16_minus_fp32_dropout_off_deg": delta,
               "fp32_dropout_off": det32["mpjae_deg"], "fp16_dropout_off": det16["mpjae_deg"],
               "training": {"phases": phases, "wall_minutes": train_min, "machine": bench.machine_info()},
-              "command": " ".join(["python", *sys.argv]), "bank": str(a.bank), "bank_summary": bank.summary()
-              if hasattr(bank, "summary") else None}
+              "command": " ".join(["python", *sys.argv]), "bank": str(a.bank), "bank_summary": bank.summary()}
     (out / "test_metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=str))
     cfg = shipped.config
     m = report["training"]["machine"]
     card = MODEL_CARD.format(
         name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
         layers=cfg.model.num_layers, fps=bank.fps, window=cfg.data.window, input_kind=cfg.data.input_kind,
-        output_kind=cfg.data.output_kind, num_params=f'{json.loads((out / "meta.json").read_text())["num_params"]:,}',
+        output_kind=cfg.data.output_kind, num_params=f"{model.num_params(shipped.params):,}",
         overrides=", ".join(f"`{s}`" for s in a.set) or "none", minutes=minutes, steps=steps, train_min=train_min, cpu=m["cpu"], cores=m["cores"],
         backend=m["backend"], command=report["command"], mc=a.mc, val_clips=a.val_clips,
         row=_row(res), frames=res["frames"], seqs=res["sequences"], scale=res["sigma_scale"],

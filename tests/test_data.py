@@ -35,24 +35,22 @@ def test_padded_frames_are_zero(small_bank):
     assert np.all(np.asarray(b.x)[pad] == 0) and np.all(np.asarray(b.y)[pad] == 0)
 
 
-def test_sensor_augmentation_changes_inputs_not_targets(small_bank):
-    cfg = configs.get_config("tiny", ["data.augment.noise_deg=3"])
-    src = data.DataSource(cfg, small_bank)
+def _first_batch(bank, overrides, *augment):
+    """The first training batch of the tiny config with `overrides`, made once per `augment` flag (key 0)."""
+    src = data.DataSource(configs.get_config("tiny", overrides), bank)
     raw = next(iter(src.train_epoch(0)))
-    clean = src.make_batch(jax.random.key(0), raw, augment=False)
-    noisy = src.make_batch(jax.random.key(0), raw, augment=True)
-    again = src.make_batch(jax.random.key(0), raw, augment=True)
+    return [src.make_batch(jax.random.key(0), raw, augment=a) for a in augment]
+
+
+def test_sensor_augmentation_changes_inputs_not_targets(small_bank):
+    clean, noisy, again = _first_batch(small_bank, ["data.augment.noise_deg=3"], False, True, True)
     assert not np.allclose(clean.x, noisy.x)
     np.testing.assert_array_equal(noisy.x, again.x)  # seeded
     np.testing.assert_array_equal(clean.y, noisy.y)
 
 
 def test_time_warp_changes_targets_and_masks_frames_past_the_clip(small_bank):
-    cfg = configs.get_config("tiny", ["data.augment.time_warp=0.3"])
-    src = data.DataSource(cfg, small_bank)
-    raw = next(iter(src.train_epoch(0)))
-    plain = src.make_batch(jax.random.key(0), raw, augment=False)
-    warped = src.make_batch(jax.random.key(0), raw, augment=True)
+    plain, warped = _first_batch(small_bank, ["data.augment.time_warp=0.3"], False, True)
     assert warped.y.shape == plain.y.shape
     assert not np.allclose(np.asarray(warped.y), np.asarray(plain.y)), "warping must change the motion"
     assert np.all(np.asarray(warped.mask) <= np.asarray(plain.mask)), "warping never adds valid frames"
