@@ -190,7 +190,10 @@ def brief(res: dict) -> dict:
             "sigma_mean_deg", "sigma_unscaled_mean_deg", "sigma_epistemic_mean_deg", "sigma_aleatoric_mean_deg",
             "sigma_scale", "sigma_scale_source", "frames", "sequences", "fps", "perturb", "mode", "window",
             "mc_samples", "ensemble_size", "predict_seconds", "plots")
-    return {k: res[k] for k in keep if k in res}
+    out = {k: res[k] for k in keep if k in res}
+    if "novelty" in res:
+        out["novelty"] = {k: v for k, v in res["novelty"].items() if k != "model"}
+    return out
 
 
 # ----------------------------------------------------------------------------- plots (matplotlib, Agg)

@@ -56,7 +56,7 @@ def main(argv=None) -> dict:
     else:
         base_info = common.train_model(common.make_config(a.config, a, seen), seen, a, tag=f"{a.config}-no-{a.content}")
     base = common.load(base_info)
-    ev = {"mc_samples": a.mc, "seed": a.seed}
+    ev = {"mc_samples": a.mc, "seed": a.seed, "novelty": True}
     before_seen, _ = studies.evaluate_model(base, seen, "test", **ev)
     before_unseen, _ = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev)
     limits, _ = common.parse_budget(a.finetune_budget)
@@ -70,13 +70,17 @@ def main(argv=None) -> dict:
     cases = [("before fine-tuning", "seen test", before_seen), ("before fine-tuning", f"held-out {a.content}", before_unseen),
              ("after fine-tuning", f"held-out {a.content}", after_unseen), ("after fine-tuning", "seen test", after_seen)]
     rows = [[m, d, *common.mpjae_cells(r), r["sigma_mean_deg"], r["sigma_unscaled_mean_deg"], r["coverage_1sigma"],
-             r["unscaled"]["coverage_1sigma"]] for m, d, r in cases]
+             r["unscaled"]["coverage_1sigma"], r["novelty"]["distance_median"], r["novelty"]["sigma_mean_deg"],
+             r["novelty"]["coverage_1sigma"]] for m, d, r in cases]
     table = common.md_table(["model", "data", *common.MPJAE_HEADERS, "σ mean (deg, scaled)", "σ mean (unscaled)",
-                             "1σ cov (scaled)", "1σ cov (unscaled)"], rows)
+                             "1σ cov (scaled)", "1σ cov (unscaled)", "input distance (median)",
+                             "σ mean (deg, novelty)", "1σ cov (novelty)"], rows)
     ratio = before_unseen["sigma_unscaled_mean_deg"] / max(before_seen["sigma_unscaled_mean_deg"], 1e-12)
     table += (f"\n\nHeld out: {a.content} ({len(unseen.split('train'))} fine-tune / {len(unseen.split('val'))} val / "
               f"{len(unseen.split('test'))} test clips). Unscaled sigma on unseen / seen content: {ratio:.2f}x. "
-              f"Before fine-tuning the scale is fitted on the seen val split; after, on the held-out val clips.")
+              f"Before fine-tuning the scale is fitted on the seen val split; after, on the held-out val clips. "
+              f"Novelty: sigma x max(d, 1)^alpha with the input distance d and (s, alpha) fitted on the same val "
+              f"frames (`imupose.novelty`; alpha {before_unseen['novelty']['alpha']:.2f} before fine-tuning).")
     res = {"bank": common.bank_info(bank, a), "content": a.content, "views": {"seen": seen.summary(),
            "unseen": unseen.summary()}, "base_model": base_info, "finetune_model": ft_info,
            "finetune_budget": a.finetune_budget, "sigma_ratio_unseen_over_seen": ratio,

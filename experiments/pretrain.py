@@ -10,8 +10,8 @@ Each phase resumes from its own workdir after an interruption (re-run the same c
 `result.json` exists is skipped. Progress goes to WORKDIR/PHASE/metrics.jsonl.
 
 With `--export`, the best fine-tuned checkpoint is written as half-precision weights, then evaluated on
-the bank's test split (offline, MC dropout M=--mc, sigma scale fitted on val and stored with the
-weights); the fp16 weights are compared with the fp32 checkpoint (dropout off), and the model card
+the bank's test split (offline, MC dropout M=--mc, sigma scale and the input-novelty term fitted on val
+and stored with the weights; `--recalibrate` redoes only this and what follows, keeping the weights); the fp16 weights are compared with the fp32 checkpoint (dropout off), and the model card
 (README.md: data, licence, training, measured metrics) and test_metrics.json are written next to them.
 """
 
@@ -23,7 +23,7 @@ import pathlib
 import sys
 import time
 
-from imupose import __version__, bench, checkpoint, configs, data, model, studies, subsets, train
+from imupose import __version__, bench, checkpoint, configs, data, model, novelty, studies, subsets, train
 
 # Sensor and motion augmentation of the fine-tuning phase (paper: Gaussian noise, impulses, yaw drift;
 # plus mounting offsets and mirroring to widen the training distribution).
@@ -78,7 +78,11 @@ def main(argv=None):
     p.add_argument("--export", default=None, help="write fp16 weights + model card here")
     p.add_argument("--mc", type=int, default=20, help="MC-dropout samples of the test evaluation")
     p.add_argument("--val-clips", type=int, default=200, help="val clips for fitting the sigma scale")
+    p.add_argument("--recalibrate", action="store_true",
+                   help="with --export: keep the exported weights, only re-fit the calibration and re-measure")
     a = p.parse_args(argv)
+    if a.recalibrate and not a.export:
+        p.error("--recalibrate needs --export DIR (the shipped-weights directory to recalibrate)")
 
     bank = data.open_bank(a.bank)
     common = [f"train.eval_every={a.eval_every}", *a.set]
@@ -92,8 +96,11 @@ def main(argv=None):
     print(json.dumps({"clean": {k: r1[k] for k in ("best_step", "best_val_loss")},
                       "finetune": {k: r2[k] for k in ("best_step", "best_val_loss")}}, indent=2))
     if a.export:
-        out = checkpoint.export_weights(pathlib.Path(a.workdir) / "finetune", a.export, dtype="float16")
-        print(f"exported weights to {out}", flush=True)
+        if a.recalibrate:  # weight files are replaced rarely: same weights, new calibration and metrics
+            out = pathlib.Path(a.export)
+        else:
+            out = checkpoint.export_weights(pathlib.Path(a.workdir) / "finetune", a.export, dtype="float16")
+            print(f"exported weights to {out}", flush=True)
         evaluate_and_card(out, pathlib.Path(a.workdir), bank, a, {"clean": r1, "finetune": r2})
 
 
@@ -109,8 +116,9 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     shipped = checkpoint.load_model(out)
     val_bank = subsets.limit(bank, a.val_clips, splits=("val",))
     print(f"[eval] test split, offline, MC M={a.mc}; sigma scale from {a.val_clips} val clips", flush=True)
-    res, _ = studies.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc)
-    checkpoint.save_sigma_scale(out, res["sigma_scale"])
+    res, _ = studies.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc, novelty=True)
+    nov = res["novelty"]
+    checkpoint.save_sigma_scale(out, nov["scale"], novelty=novelty.InputNovelty.from_dict(nov.pop("model")))
     print("[eval] fp16 weights vs fp32 checkpoint, dropout off", flush=True)
     det16, _ = studies.evaluate_model(shipped, bank, "test", mc_samples=1, fit_scale=False)
     det32, _ = studies.evaluate_model(checkpoint.load_model(workdir / "finetune"), bank, "test", mc_samples=1,
@@ -125,6 +133,9 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
               "fp32_dropout_off": det32["mpjae_deg"], "fp16_dropout_off": det16["mpjae_deg"],
               "training": {"phases": phases, "wall_minutes": train_min, "machine": bench.machine_info()},
               "command": " ".join(["python", *sys.argv]), "bank": str(a.bank), "bank_summary": bank.summary()}
+    if a.recalibrate and (out / "test_metrics.json").is_file():  # keep the command that trained the weights
+        report["recalibrate_command"] = report["command"]
+        report["command"] = json.loads((out / "test_metrics.json").read_text())["command"]
     (out / "test_metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=str))
     cfg = shipped.config
     m = report["training"]["machine"]
@@ -134,7 +145,11 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         output_kind=cfg.data.output_kind, num_params=f"{model.num_params(shipped.params):,}",
         overrides=", ".join(f"`{s}`" for s in a.set) or "none", minutes=minutes, steps=steps, train_min=train_min, cpu=m["cpu"], cores=m["cores"],
         backend=m["backend"], command=report["command"], mc=a.mc, val_clips=a.val_clips,
+        recal=f"\n- Calibration and metrics re-measured with: `{report['recalibrate_command']}`"
+        if "recalibrate_command" in report else "",
         row=_row(res), frames=res["frames"], seqs=res["sequences"], scale=res["sigma_scale"],
+        nov_scale=nov["scale"], alpha=nov["alpha"], nov_cov=nov["coverage_1sigma"], nov_ece=nov["ece"],
+        nov_d=nov["distance_median"],
         d_distal=delta["distal"], d_tracking=delta["tracking"], d_other=delta["other"],
         augment=", ".join(f"`{s}`" for s in FINETUNE_AUGMENT),
         width_note="" if cfg.model.hidden == 512 else
@@ -174,17 +189,23 @@ much on a held-out motion type).
   (learning rate 5e-4: {augment}). Wall-clock minutes per phase: {minutes}; steps per phase: {steps};
   {train_min:.0f} minutes of training in all on {cpu} ({cores} cores, JAX {backend}, other jobs running).
 - Extra overrides: {overrides}.
-- Command: `{command}`
+- Command: `{command}`{recal}
 
 ## Measured on the ds2 test split ({seqs} clips, {frames} frames), offline, MC dropout M={mc}
 
 MPJAE in degrees (geo: geodesic angle per joint; comp: mean absolute exp-map component, see
 `docs/interpretation.md`); coverage is the fraction of errors within 1 sigma after sigma-scaling
-(scale {scale:.3f}, fitted on {val_clips} val clips and stored in calibration.json), and before it.
+(scale {scale:.3f}, fitted on {val_clips} val clips), and before it.
 
 | distal (geo) | tracking (geo) | other (geo) | distal (comp) | tracking (comp) | other (comp) | 1σ coverage | 1σ coverage unscaled | ECE |
 |---|---|---|---|---|---|---|---|---|
 {row}
+
+Stored calibration (calibration.json, applied by `predict`, `demo` and the Python API): the input-novelty
+term of `imupose.novelty`, sigma x {nov_scale:.3f} x max(d, 1)^{alpha:.2f}, with d the input's distance from
+the same {val_clips} val clips, fitted jointly on them. On this test split (median d {nov_d:.2f}) it gives
+1σ coverage {nov_cov:.3f} (ECE {nov_ece:.3f}); on motion types never trained on, d and with it sigma grow
+(experiment 6 in `experiments/README.md`).
 
 Half precision: fp16 minus fp32 weights, dropout off, MPJAE (geo) distal {d_distal:+.3f}, tracking
 {d_tracking:+.3f}, other {d_other:+.3f} degrees. All numbers: `test_metrics.json` next to this file.

@@ -25,7 +25,7 @@ from imupose.errors import InputError
 # Layout of a training workdir:
 #   WORKDIR/config.json          the run's config (configs.to_json), also copied into ckpt/
 #   WORKDIR/metrics.jsonl        one JSON object per log/eval line
-#   WORKDIR/calibration.json     {"sigma_scale": s} once `save_sigma_scale` ran (optional)
+#   WORKDIR/calibration.json     {"sigma_scale": s[, "novelty": {...}]} once `save_sigma_scale` ran (optional)
 #   WORKDIR/ckpt/config.json     config of the checkpoints (evaluate/predict need only this directory)
 #   WORKDIR/ckpt/model.json      encodings: input/output kind, rate/acc inputs, fps, dims
 #   WORKDIR/ckpt/<step>/state    the flax TrainState (Orbax StandardSave)
@@ -46,8 +46,8 @@ SHIPPED_FORMAT = "imupose-weights-v1"
 class LoadedModel(NamedTuple):
     """A trained model ready for `model.apply(params, x, config=config.model, ...)`.
 
-    meta: dict with at least sigma_scale (float, 1.0 unless calibrated), step, format ("orbax" | "npz"),
-      path (the model directory), input_kind and output_kind.
+    meta: dict with at least sigma_scale (float, 1.0 unless calibrated), novelty (`novelty.InputNovelty` or
+      None), step, format ("orbax" | "npz"), path (the model directory), input_kind and output_kind.
     """
 
     config: configs.Config
@@ -321,13 +321,20 @@ def _read_config(*candidates: pathlib.Path) -> configs.Config:
     raise InputError(f"{candidates[0].parent}: no config.json (is this an imupose checkpoint directory?)")
 
 
-def _sigma_scale(*dirs: pathlib.Path) -> float:
+def _calibration(*dirs: pathlib.Path) -> dict:
+    """{"sigma_scale": s, "novelty": InputNovelty | None} from the first calibration.json among `dirs`."""
+    from imupose import novelty
+
     for d in dirs:
         f = d / "calibration.json"
         if f.is_file():
-            s = _read_json(f, "calibration").get("sigma_scale", 1.0)
-            return float(s)
-    return 1.0
+            data = _read_json(f, "calibration")
+            try:
+                nov = novelty.InputNovelty.from_dict(data["novelty"]) if data.get("novelty") else None
+            except (KeyError, TypeError, ValueError) as e:
+                raise InputError(f"{f}: unreadable novelty calibration ({type(e).__name__}: {e})") from None
+            return {"sigma_scale": float(data.get("sigma_scale", 1.0)), "novelty": nov}
+    return {"sigma_scale": 1.0, "novelty": None}
 
 
 def load_model(path_or_name) -> LoadedModel:
@@ -340,7 +347,7 @@ def load_model(path_or_name) -> LoadedModel:
 
     Returns:
       LoadedModel(config, params (float32), meta) with meta["sigma_scale"] from calibration.json (1.0 if
-      absent).
+      absent) and meta["novelty"] (an `imupose.novelty.InputNovelty`, or None when not calibrated).
 
     Raises:
       InputError: unknown name (the message lists shipped models), missing config, no readable checkpoint.
@@ -408,7 +415,7 @@ def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None)
     meta = {
         **info, "step": int(s), "format": "orbax", "path": str(root),
         "epoch": meta.get("epoch"), "best_val_loss": meta.get("best_val_loss"),
-        "sigma_scale": _sigma_scale(root, d),
+        **_calibration(root, d),
     }
     return LoadedModel(cfg, params, meta)
 
@@ -430,7 +437,7 @@ def _load_npz(d: pathlib.Path) -> LoadedModel:
     extra = _read_json(d / "meta.json", "model metadata") if (d / "meta.json").is_file() else {}
     meta = {
         **encoding_info(cfg), "step": extra.get("step"), "format": "npz", "path": str(d),
-        "sigma_scale": _sigma_scale(d),
+        **_calibration(d),
     }
     return LoadedModel(cfg, params, meta)
 
@@ -463,8 +470,12 @@ def _unflatten(flat: dict) -> dict:
     return out
 
 
-def save_sigma_scale(path_or_name, s: float) -> pathlib.Path:
-    """Stores a fitted sigma scale in the model directory's calibration.json; returns that file."""
+def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
+    """Stores a fitted sigma scale in the model directory's calibration.json; returns that file.
+
+    `novelty` (an `imupose.novelty.InputNovelty` fitted jointly with `s`) is stored with it; without it a
+    previously stored one is removed, since its exponent belongs to the scale it was fitted with.
+    """
     s = float(s)
     if not (math.isfinite(s) and s > 0):
         raise ValueError(f"sigma scale must be a positive finite number, got {s}")
@@ -476,6 +487,9 @@ def save_sigma_scale(path_or_name, s: float) -> pathlib.Path:
     f = d / "calibration.json"
     data = _read_json(f, "calibration") if f.is_file() else {}
     data["sigma_scale"] = s
+    data.pop("novelty", None)
+    if novelty is not None:
+        data["novelty"] = novelty.to_dict()
     _atomic_write(f, json.dumps(data, indent=2, sort_keys=True))
     return f
 

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from imupose import checkpoint, features, infer, metrics, rotations, skeleton
+from imupose import checkpoint, features, infer, metrics, novelty, rotations, skeleton
 from imupose.errors import InputError
 
 # Joints shown in the sigma-band plot (paper, Figs. 7-10 show limbs and head).
@@ -32,6 +32,7 @@ class Sequences(NamedTuple):
     sigma_aleatoric: list  # (T, O) unscaled
     y: list  # (T, O) true targets
     rot: list  # (T, 24, 3, 3) true local rotations
+    x: list  # (T, D) model inputs (for the input-novelty calibration, `imupose.novelty`)
 
 
 def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int = 20,
@@ -40,7 +41,7 @@ def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int
 
     Only the first len(ev.names) rows of each batch and the first mask.sum() frames of a row are kept.
     """
-    out = Sequences([], [], [], [], [], [], [])
+    out = Sequences([], [], [], [], [], [], [], [])
     past, future = window
     for i, (batch, ev) in enumerate(pairs):
         k = jax.random.fold_in(key, i)
@@ -64,6 +65,7 @@ def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int
                 lst.append(a)
             out.y.append(y[b, :n])
             out.rot.append(np.asarray(ev.rot)[b, :n])
+            out.x.append(x[b, :n])
     return out
 
 
@@ -74,6 +76,26 @@ def _cat(arrs) -> np.ndarray:
 def sequence_errors(seqs: Sequences) -> tuple[np.ndarray, np.ndarray]:
     """(err, unscaled sigma), both (N, O) over all frames of all sequences."""
     return _cat(seqs.mean) - _cat(seqs.y), _cat(seqs.sigma)
+
+
+def fit_novelty(val: Sequences) -> tuple[float, novelty.InputNovelty]:
+    """The input-novelty calibration (scale, `novelty.InputNovelty`) fitted on val predictions."""
+    return novelty.calibrate(_cat(val.x), *sequence_errors(val))
+
+
+def novelty_metrics(scale: float, nov: novelty.InputNovelty, seqs: Sequences) -> dict:
+    """Uncertainty metrics of `seqs` under an input-novelty calibration (`imupose.novelty`).
+
+    Returns:
+      {"scale", "alpha", "distance_median", "distance_p90" (of these frames; 1 = a median calibration
+      frame), "sigma_mean_deg", "model" (the `InputNovelty` as a dict)} plus `metrics.uncertainty_metrics`.
+    """
+    err, sigma = sequence_errors(seqs)
+    d = np.asarray(novelty.distance(nov, _cat(seqs.x)))
+    sig = scale * sigma * np.asarray(novelty.factor_from_distance(d, nov.alpha))[:, None]
+    return {"scale": float(scale), "alpha": float(nov.alpha), "distance_median": float(np.median(d)),
+            "distance_p90": float(np.percentile(d, 90)), "sigma_mean_deg": float(np.degrees(sig.mean())),
+            **metrics.uncertainty_metrics(err, sig), "model": nov.to_dict()}
 
 
 def _angles(targets: np.ndarray, output_kind: str) -> np.ndarray:
@@ -139,11 +161,15 @@ def format_table(res: dict) -> str:
         f"{'global angle (deg)':<28}{res['global_angle_deg']:>9.2f}   SIP {res['sip_deg']:.2f}",
         f"{'jerk (deg/s^3)':<28}{res['jerk']:>9.4g}   truth {res['jerk_truth']:.4g}",
         "",
-        f"{'uncertainty':<28}{'unscaled':>10}{'scaled':>10}   (sigma scale {res['sigma_scale']:.3f})",
+        f"{'uncertainty':<28}{'unscaled':>10}{'scaled':>10}{'novelty':>10}   (sigma scale {res['sigma_scale']:.3f}"
+        + (f"; novelty: scale {nov['scale']:.3f}, alpha {nov['alpha']:.2f})" if (nov := res.get("novelty")) else ")"),
     ]
     for k in _UNC_KEYS:
-        b = before.get(k, float("nan"))
-        lines.append(f"{'  ' + k:<28}{b:>10.4f}{res[k]:>10.4f}")
+        b, n = before.get(k, float("nan")), (nov or {}).get(k, float("nan"))
+        lines.append(f"{'  ' + k:<28}{b:>10.4f}{res[k]:>10.4f}{n:>10.4f}")
+    if nov:
+        lines.append(f"{'  input distance':<28}median {nov['distance_median']:.2f}, p90 {nov['distance_p90']:.2f} "
+                     "(1 = a typical val frame)")
     return "\n".join(lines)
 
 
@@ -221,8 +247,10 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
 
     The sigma scale is fitted on the val split with the same mode, window, MC samples, fps and
     perturbation (`metrics.fit_sigma_scale`); uncertainty metrics are reported unscaled
-    (`result["unscaled"]`) and scaled (top level). For a user's checkpoint directory evaluated
-    with clean inputs at the bank's rate the scale is stored with it (`checkpoint.save_sigma_scale`).
+    (`result["unscaled"]`), scaled (top level) and under the input-novelty calibration fitted on the same
+    val predictions (`result["novelty"]`, `imupose.novelty`). For a user's checkpoint directory evaluated
+    with clean inputs at the bank's rate the novelty calibration (its scale and exponent, which inference
+    then applies) is stored with it (`checkpoint.save_sigma_scale`).
 
     Args:
       checkpoint: checkpoint directory or shipped model name.
@@ -270,21 +298,25 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         val = run("val", jax.random.fold_in(key, 1))
     else:
         val = None
+    nov = None
     if val is not None:
         scale = metrics.fit_sigma_scale(*sequence_errors(val))
         scale_source = "fitted on val"
+        nov_scale, nov = fit_novelty(val)
     else:
         warnings.warn(f"{data}: no val split; using the stored sigma scale {stored:g}")
         scale, scale_source = stored, "stored"
     saved = None
     clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)
     if store_scale and val is not None and clean and _is_workdir(ckpt_name):
-        try:
-            saved = str(ckpt_lib.save_sigma_scale(ckpt_name, scale))
+        try:  # inference applies the stored calibration: the novelty term with its own jointly fitted scale
+            saved = str(ckpt_lib.save_sigma_scale(ckpt_name, nov_scale, novelty=nov))
         except OSError as e:
             warnings.warn(f"{ckpt_name}: could not store the sigma scale ({e})")
 
     res = compute_metrics(seqs, output_kind=kind, fps=rate, sigma_scale=scale)
+    if nov is not None:
+        res["novelty"] = novelty_metrics(nov_scale, nov, seqs)
     err, sigma = sequence_errors(seqs)
     res["unscaled"] = metrics.uncertainty_metrics(err, sigma)
     if stored != 1.0 or scale_source == "stored":

@@ -25,8 +25,12 @@ class Prediction(NamedTuple):
     sigma_aleatoric: (..., O) root-mean-square sigma head (eq. 8) times `sigma_scale`.
     sigma_unscaled: (..., O) total std before sigma-scaling.
     sigma_scale: the scalar applied (1.0 when none was fitted).
+    input_distance: (...) per-frame normalised Mahalanobis distance of the input from the calibration inputs
+      (`imupose.novelty`; 1 = a typical calibration frame, > 3 = unlike anything calibrated on), or None when
+      the model has no novelty calibration or `sigma_scale` was given.
 
-    sigma^2 = sigma_epistemic^2 + sigma_aleatoric^2 holds before and after scaling.
+    sigma^2 = sigma_epistemic^2 + sigma_aleatoric^2 holds before and after scaling. With a novelty
+    calibration, scaling multiplies by sigma_scale * max(input_distance, 1) ** alpha per frame.
     """
 
     mean: jax.Array
@@ -35,6 +39,7 @@ class Prediction(NamedTuple):
     sigma_aleatoric: jax.Array
     sigma_unscaled: jax.Array
     sigma_scale: float
+    input_distance: jax.Array | None = None
 
 
 def _sample(apply_fn, params, x, key, num_samples, mask):
@@ -117,26 +122,48 @@ def model_apply_fn(config: configs.ModelConfig) -> ApplyFn:
     return functools.partial(model.apply, config=config)
 
 
-def _resolve(model) -> tuple[ApplyFn, int | None, Any, float]:
-    """(apply_fn, input dim or None, params, stored sigma scale) of a model argument.
+class Calibration(NamedTuple):
+    """Stored sigma calibration of a model: scale, and the input-novelty term (None when absent)."""
+
+    scale: float = 1.0
+    novelty: Any = None  # novelty.InputNovelty
+
+
+def calibration_of(model) -> Calibration:
+    """The stored calibration of a LoadedModel (meta["sigma_scale"], meta["novelty"]); 1.0 / None otherwise."""
+    meta = (getattr(model, "meta", None) or {}) if hasattr(model, "params") else {}
+    return Calibration(float(meta.get("sigma_scale") or 1.0), meta.get("novelty"))
+
+
+def _resolve(model) -> tuple[ApplyFn, int | None, Any, Calibration]:
+    """(apply_fn, input dim or None, params, stored calibration) of a model argument.
 
     Accepts a LoadedModel, a (Config or ModelConfig, params) pair, or an (apply_fn, params)
     pair (tests, custom models; no input-size check).
     """
     if hasattr(model, "params") and hasattr(model, "config"):
-        cfg, params, meta = model.config, model.params, getattr(model, "meta", None) or {}
+        cfg, params = model.config, model.params
     else:
-        (cfg, params), meta = model, {}
-    scale = float(meta.get("sigma_scale") or 1.0)
+        cfg, params = model
+    cal = calibration_of(model)
     if callable(cfg) and not hasattr(cfg, "input_dim") and not hasattr(cfg, "model"):
-        return cfg, None, params, scale
+        return cfg, None, params, cal
     cfg = getattr(cfg, "model", cfg)
-    return model_apply_fn(cfg), cfg.input_dim, params, scale
+    return model_apply_fn(cfg), cfg.input_dim, params, cal
 
 
-def _prediction(means, sigmas, scale: float) -> Prediction:
+def _prediction(means, sigmas, cal: Calibration, sigma_scale: float | None, x) -> Prediction:
+    """Eq. 7-8 and the calibration: `sigma_scale` (when given) replaces the stored one and drops novelty."""
     mean, total, epi, ale = combine_mc(means, sigmas)
-    return Prediction(mean, scale * total, scale * epi, scale * ale, total, scale)
+    if sigma_scale is not None:
+        cal = Calibration(float(sigma_scale), None)
+    dist, f = None, cal.scale
+    if cal.novelty is not None:
+        from imupose import novelty
+
+        dist = novelty.distance(cal.novelty, x)
+        f = cal.scale * novelty.factor_from_distance(dist, cal.novelty.alpha)[..., None]
+    return Prediction(mean, f * total, f * epi, f * ale, total, cal.scale, dist)
 
 
 def _check_key(key, num_samples: int) -> None:
@@ -153,17 +180,18 @@ def predict_offline(
     """Offline mode: whole (padded, masked) sequences in one batched MC-dropout call.
 
     Args:
-      model: a `checkpoint.LoadedModel` (its meta["sigma_scale"] is applied), a (config, params)
-        pair (config a `Config` or `ModelConfig`), or an (apply_fn, params) pair.
+      model: a `checkpoint.LoadedModel` (its stored calibration is applied: meta["sigma_scale"] and, when
+        present, the input-novelty term meta["novelty"]), a (config, params) pair (config a `Config` or
+        `ModelConfig`), or an (apply_fn, params) pair.
       x: (B, T, D) inputs; mask: (B, T) valid frames (padding at the end of rows), or None.
       key: dropout key (needed when num_samples > 1).
       num_samples: MC passes M; 1 = dropout off, aleatoric only.
-      sigma_scale: overrides the stored scale (1.0 = unscaled).
+      sigma_scale: overrides the stored calibration (scale and novelty term; 1.0 = unscaled).
 
     Returns:
       `Prediction` of (B, T, O) arrays.
     """
-    apply_fn, dim, params, stored = _resolve(model)
+    apply_fn, dim, params, cal = _resolve(model)
     _check_key(key, num_samples)
     x = jnp.asarray(x, jnp.float32)
     if x.ndim != 3 or x.shape[-1] != (dim or x.shape[-1]):
@@ -171,7 +199,7 @@ def predict_offline(
     if mask is not None:
         mask = jnp.asarray(mask, jnp.float32)
     means, sigmas = mc_dropout_sample(apply_fn, params, x, key, num_samples=num_samples, mask=mask)
-    return _prediction(means, sigmas, stored if sigma_scale is None else float(sigma_scale))
+    return _prediction(means, sigmas, cal, sigma_scale, x)
 
 
 def bucket_length(n: int, minimum: int = 16) -> int:
@@ -238,7 +266,7 @@ def predict_online(
     Returns:
       `Prediction` of (T, O) arrays.
     """
-    apply_fn, dim, params, stored = _resolve(model)
+    apply_fn, dim, params, cal = _resolve(model)
     _check_key(key, num_samples)
     x = np.asarray(x, np.float32)
     if x.ndim != 2 or x.shape[-1] != (dim or x.shape[-1]) or x.shape[0] == 0:
@@ -262,4 +290,4 @@ def predict_online(
         sigmas.append(sg)
     means = jnp.concatenate(means, axis=1)[:, :T]
     sigmas = jnp.concatenate(sigmas, axis=1)[:, :T]
-    return _prediction(means, sigmas, stored if sigma_scale is None else float(sigma_scale))
+    return _prediction(means, sigmas, cal, sigma_scale, x)

@@ -29,6 +29,8 @@ class PosePrediction(NamedTuple):
     sigma_epistemic, sigma_aleatoric: (T, 15, 3) the two parts of `sigma` (eq. 7-8).
     confidence: (T,) in (0, 1], see CONFIDENCE_SIGMA_REF.
     root: (T, 3) axis-angle of the pelvis sensor's orientation R_world_pelvis (for viewing; not predicted).
+    input_distance: (T,) how unlike the model's calibration inputs each frame is (`imupose.novelty`: 1 = a
+      typical frame, > 2 rare in-domain, the sigma grows with it); NaN when the model has no novelty calibration.
     fps: frame rate of all of the above (Hz).
     """
 
@@ -38,6 +40,7 @@ class PosePrediction(NamedTuple):
     sigma_aleatoric: np.ndarray
     confidence: np.ndarray
     root: np.ndarray
+    input_distance: np.ndarray
     fps: float
 
 
@@ -130,7 +133,8 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     key = jax.random.key(seed)
     if mode == "offline":
         p = infer.predict_offline(loaded, x[None], key=key, num_samples=mc_samples)
-        p = p._replace(**{f: np.asarray(getattr(p, f))[0] for f in p._fields if f != "sigma_scale"})
+        p = p._replace(**{f: np.asarray(getattr(p, f))[0] for f in p._fields
+                          if f != "sigma_scale" and getattr(p, f) is not None})
     elif mode == "online":
         p = infer.predict_online(loaded, x, key=key, num_samples=mc_samples, past=window[0], future=window[1])
     else:
@@ -145,7 +149,8 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
                      (p.sigma, p.sigma_epistemic, p.sigma_aleatoric))
     root = np.asarray(rotations.so3_log(np.asarray(ori, np.float32)[:, skeleton.SENSOR_JOINTS.index(0)]),
                       np.float32)
-    return PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, float(fps))
+    dist = np.full(T, np.nan, np.float32) if p.input_distance is None else np.asarray(p.input_distance, np.float32)
+    return PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps))
 
 
 def _atomic(path: pathlib.Path, write) -> None:
@@ -239,11 +244,31 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     info = {"checkpoint": str(checkpoint), "input": str(input), "mode": mode, "window": list(window),
             "mc_samples": int(mc_samples), "seed": int(seed), "input_fps": float(rec.fps),
             "sigma_scale": float(loaded.meta.get("sigma_scale", 1.0)),
+            "novelty_alpha": None if loaded.meta.get("novelty") is None else float(loaded.meta["novelty"].alpha),
             "confidence": "exp(-rms(sigma) / 10 deg) per frame"}
     path = write_prediction(pred, out, info=info)
     print(f"imupose predict: {pred.pose.shape[0]} frames @ {pred.fps:g} Hz, mean confidence "
           f"{float(pred.confidence.mean()):.3f}, mean sigma {np.degrees(pred.sigma.mean()):.2f} deg -> {path}")
+    novel = novelty_summary(pred.input_distance)
+    if novel:
+        print(f"imupose predict: {novel}")
     return pred
+
+
+NOVEL_DISTANCE = 2.0  # input distance above which a frame counts as unlike the calibration data
+
+
+def novelty_summary(input_distance) -> str:
+    """One line on how unlike the calibration inputs a recording is ('' when the model has no novelty data)."""
+    d = np.asarray(input_distance, np.float64)
+    if d.size == 0 or not np.all(np.isfinite(d)):
+        return ""
+    share = float(np.mean(d > NOVEL_DISTANCE))
+    line = (f"input distance median {np.median(d):.2f} (1 = a typical calibration frame); {100 * share:.0f}% of "
+            f"frames above {NOVEL_DISTANCE:g}")
+    if share > 0.25:
+        line += ": much of this recording is unlike the training motion; sigma is widened there, expect larger errors"
+    return line
 
 
 def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride) -> dict:

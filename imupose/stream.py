@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose import configs, features, infer, rotations, skeleton
+from imupose import configs, features, infer, novelty, rotations, skeleton
 from imupose.errors import InputError
 
 # Stride scheme (real-sensors issue): every `stride` frames one window of past + stride + future frames runs
@@ -55,32 +55,32 @@ class StreamResult(NamedTuple):
     window: tuple[int, int]
 
 
-def _resolve(model) -> tuple[configs.Config, Any, float]:
-    """(full config, params, sigma scale) of a LoadedModel or a (Config, params) pair."""
+def _resolve(model) -> tuple[configs.Config, Any, infer.Calibration]:
+    """(full config, params, stored calibration) of a LoadedModel or a (Config, params) pair."""
     if hasattr(model, "params") and hasattr(model, "config"):
-        cfg, params, meta = model.config, model.params, getattr(model, "meta", None) or {}
+        cfg, params = model.config, model.params
     else:
-        (cfg, params), meta = model, {}
+        cfg, params = model
     if not isinstance(cfg, configs.Config):
         raise TypeError("streaming needs the full configs.Config (its data section builds the inputs), "
                         f"got {type(cfg).__name__}")
-    return cfg, params, float(meta.get("sigma_scale") or 1.0)
+    return cfg, params, infer.calibration_of(model)
 
 
 @functools.cache
 def _window_fn(cfg: configs.Config, length: int, stride: int, num_samples: int):
     """(jitted window function, trace counter) for one fixed window shape; cached so it compiles once.
 
-    fn(params, ori (L, 6, 3, 3), acc (L, 6, 3) | None, n_valid, offset, key, scale) -> pose (S, 24, 3) and
-    sigma (S, O) of the window rows [offset, offset + S). Rows >= n_valid are padding (copies of the last valid
-    frame) and are masked out of the model.
+    fn(params, ori (L, 6, 3, 3), acc (L, 6, 3) | None, n_valid, offset, key, scale, novelty) -> pose (S, 24, 3)
+    and sigma (S, O) of the window rows [offset, offset + S). Rows >= n_valid are padding (copies of the last
+    valid frame) and are masked out of the model. `novelty` (an `InputNovelty` or None) widens sigma per frame.
     """
     data, apply_fn = cfg.data, infer.model_apply_fn(cfg.model)
     rates = features.rate_slice(data)
     counter = {"traces": 0}
     predicted = jnp.asarray(skeleton.PREDICTED_JOINTS)
 
-    def fn(params, ori, acc, n_valid, offset, key, scale):
+    def fn(params, ori, acc, n_valid, offset, key, scale, nov):
         counter["traces"] += 1  # runs at trace time only
         x = features.model_inputs(ori, data, data.fps, acc=acc)  # (L, D)
         t = jnp.arange(length, dtype=jnp.int32)
@@ -95,6 +95,8 @@ def _window_fn(cfg: configs.Config, length: int, stride: int, num_samples: int):
         mean, sigma, _, _ = infer.combine_mc(means, sigmas)  # (1, L, O), eq. 7-8
         mean = jax.lax.dynamic_slice_in_dim(mean[0], offset, stride, axis=0)
         sigma = jax.lax.dynamic_slice_in_dim(sigma[0], offset, stride, axis=0) * scale
+        if nov is not None:
+            sigma = sigma * jax.lax.dynamic_slice_in_dim(novelty.factor(nov, x), offset, stride)[:, None]
         r15 = features.targets_to_rotations(mean, data.output_kind)  # (S, 15, 3, 3)
         pose = jnp.zeros((stride, skeleton.NUM_JOINTS, 3), jnp.float32).at[:, predicted].set(rotations.so3_log(r15))
         return pose, sigma
@@ -110,7 +112,8 @@ class StreamingPredictor:
     `stride` poses in its middle are returned; `flush` emits the rest at the end of the stream.
 
     Args:
-      model: a `checkpoint.LoadedModel` (its meta["sigma_scale"] scales sigma) or a (configs.Config, params) pair.
+      model: a `checkpoint.LoadedModel` (its stored calibration scales sigma: meta["sigma_scale"] and the
+        input-novelty term meta["novelty"]) or a (configs.Config, params) pair.
       past, future: context frames before / after each emitted pose (paper: 130, 30).
       stride: poses per window (default `DEFAULT_STRIDE`); latency grows with it, compute per pose falls.
       mc_samples: MC dropout passes M (1 = dropout off, deterministic, aleatoric sigma only).
@@ -121,7 +124,7 @@ class StreamingPredictor:
 
     def __init__(self, model, *, past: int = 130, future: int = 30, stride: int | None = None,
                  mc_samples: int = 4, key: jax.Array | None = None):
-        self.config, self.params, self.sigma_scale = _resolve(model)
+        self.config, self.params, self.calibration = _resolve(model)
         stride = DEFAULT_STRIDE if stride is None else int(stride)
         if past < 0 or future < 0 or stride < 1:
             raise ValueError(f"need past >= 0, future >= 0, stride >= 1; got {past}, {future}, {stride}")
@@ -217,7 +220,7 @@ class StreamingPredictor:
         key = jax.random.fold_in(self._key, self._windows)
         t0 = time.perf_counter()
         pose, sigma = self._fn(self.params, ori, acc, np.int32(n), np.int32(first - start), key,
-                               np.float32(self.sigma_scale))
+                               np.float32(self.calibration.scale), self.calibration.novelty)
         pose, sigma = np.asarray(pose), np.asarray(sigma)
         dt = time.perf_counter() - t0
         self.compute_s_total += dt
@@ -399,14 +402,14 @@ def measure(model, *, seconds: float = 10.0, fps: float = 60.0, past: int = 130,
     """
     from imupose import sensors, synth
 
-    cfg, params, scale = _resolve(model)
+    cfg, params, cal = _resolve(model)
     n = max(round(seconds * fps), 1)
     motion = synth.generate(seed, "mixed", n / fps + 1.0, fps)
     data = sensors.synthesize(motion.rot, fps)
     ori, acc = np.asarray(data.ori, np.float32), np.asarray(data.acc, np.float32)
     pred = StreamingPredictor((cfg, params), past=past, future=future, stride=stride, mc_samples=mc_samples,
                               key=jax.random.key(seed))
-    pred.sigma_scale = scale
+    pred.calibration = cal
     for t in range(pred.stride + future):  # warm-up: compile and run one window
         pred.push(ori[t], acc[t])
     pred.reset()

@@ -32,7 +32,7 @@ def predict_split_ensemble(models: Sequence, pairs) -> evaluate.Sequences:
       models: LoadedModels with equal data configs.
       pairs: (Batch, EvalBatch) pairs.
     """
-    out = evaluate.Sequences([], [], [], [], [], [], [])
+    out = evaluate.Sequences([], [], [], [], [], [], [], [])
     for batch, ev in pairs:
         x, y, mask = (np.asarray(a) for a in (batch.x, batch.y, batch.mask))
         preds = [infer.predict_offline(m, x, mask, num_samples=1, sigma_scale=1.0) for m in models]
@@ -46,6 +46,7 @@ def predict_split_ensemble(models: Sequence, pairs) -> evaluate.Sequences:
                 lst.append(a[b, :n])
             out.y.append(y[b, :n])
             out.rot.append(np.asarray(ev.rot)[b, :n])
+            out.x.append(x[b, :n])
     return out
 
 
@@ -65,7 +66,7 @@ def _predict(model, pairs, *, mode, window, mc_samples, key) -> evaluate.Sequenc
 def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str = "offline",
                    window=(130, 30), mc_samples: int = 20, fps: float | None = None, perturb: str = "none",
                    seed: int = 0, pairs_fn: PairsFn | None = None, sigma_scale: float | None = None,
-                   fit_scale: bool = True, plots=None) -> tuple[dict, evaluate.Sequences]:
+                   fit_scale: bool = True, novelty: bool = False, plots=None) -> tuple[dict, evaluate.Sequences]:
     """`evaluate.run_evaluate` for bank objects: metrics of a model (or an ensemble) on one split.
 
     The sigma scale is `sigma_scale` when given, else fitted (`metrics.fit_sigma_scale`) on the val
@@ -79,6 +80,9 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
       mode, window, mc_samples, fps, perturb, seed: as in `evaluate.run_evaluate`.
       pairs_fn: builds the (Batch, EvalBatch) pairs (default: `default_pairs(fps, perturb, seed)`), e.g.
         `perturb.make_eval_batches` for other bodies.
+      novelty: also fit the input-novelty calibration (`novelty.calibrate`: input statistics and the
+        joint (s, alpha) fit) on the same val predictions and report the test uncertainty under it in
+        result["novelty"] (accuracy is unchanged by it).
       plots: write the evaluation PNGs into this folder.
 
     Returns:
@@ -90,11 +94,12 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
     pairs_fn = pairs_fn or default_pairs(fps=fps, perturb=perturb, seed=seed)
     key = jax.random.key(seed)
     settings = {"mode": mode, "window": tuple(window), "mc_samples": mc_samples}
-    source = "given"
+    source, val = "given", None
+    vb = val_bank if val_bank is not None else bank
+    if (sigma_scale is None and fit_scale or novelty) and vb.split("val"):
+        val = _predict(model, pairs_fn(cfg, vb, "val"), key=jax.random.fold_in(key, 1), **settings)
     if sigma_scale is None:
-        vb = val_bank if val_bank is not None else bank
-        if fit_scale and vb.split("val"):
-            val = _predict(model, pairs_fn(cfg, vb, "val"), key=jax.random.fold_in(key, 1), **settings)
+        if fit_scale and val is not None:
             sigma_scale, source = metrics.fit_sigma_scale(*evaluate.sequence_errors(val)), "fitted on val"
         else:
             sigma_scale, source = 1.0, "none"
@@ -110,7 +115,10 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                ensemble_size=len(model) if _is_ensemble(model) else None,
                fps=rate, perturb=perturb, seed=int(seed), config=cfg.name, sigma_scale=float(sigma_scale),
                sigma_scale_source=source, predict_seconds=seconds)
+    if novelty and val is not None:
+        res["novelty"] = evaluate.novelty_metrics(*evaluate.fit_novelty(val), seqs)
     if plots:
         res["plots"] = [str(p) for p in evaluate.write_plots(plots, seqs, res, output_kind=cfg.data.output_kind,
                                                              fps=rate, sigma_scale=sigma_scale)]
     return res, seqs
+

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_train import FakeSource
 
-from imupose import checkpoint, configs, model, train
+from imupose import checkpoint, configs, model, novelty, train
 from imupose.errors import InputError
 
 
@@ -58,6 +58,27 @@ def test_sigma_scale_roundtrip(trained, tmp_path):
     assert checkpoint.load_model(copy).meta["sigma_scale"] == pytest.approx(1.7)
     with pytest.raises(ValueError):
         checkpoint.save_sigma_scale(copy, -1.0)
+
+
+def test_novelty_calibration_roundtrip(trained, tmp_path):
+    """The novelty term is stored with its scale, loaded into meta, and dropped when a plain scale replaces it."""
+    cfg, wd, _ = trained
+    copy = tmp_path / "run"
+    shutil.copytree(wd, copy)
+    assert checkpoint.load_model(copy).meta["novelty"] is None
+    x = np.random.default_rng(0).normal(size=(300, cfg.model.input_dim))
+    _, nov = novelty.calibrate(x, np.ones((300, 2)), np.ones((300, 2)))
+    checkpoint.save_sigma_scale(copy, 1.3, novelty=nov)
+    meta = checkpoint.load_model(copy).meta
+    assert meta["sigma_scale"] == pytest.approx(1.3)
+    np.testing.assert_allclose(meta["novelty"].precision, nov.precision, rtol=1e-6)
+    checkpoint.save_sigma_scale(copy, 1.1)
+    assert checkpoint.load_model(copy).meta["novelty"] is None
+    cal = json.loads((copy / "calibration.json").read_text())
+    cal["novelty"] = {"mean": [0.0], "precision": [[1.0], [2.0]], "median": 1.0, "alpha": 0.1}
+    (copy / "calibration.json").write_text(json.dumps(cal))
+    with pytest.raises(InputError, match="novelty"):
+        checkpoint.load_model(copy)
 
 
 def test_export_and_load_shipped(trained, tmp_path):

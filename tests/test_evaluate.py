@@ -58,10 +58,19 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     assert res["sigma_scale"] > 0 and np.isfinite(res["nll"])
     # After sigma-scaling on val the stored file exists and coverage moved towards 0.683.
     assert (model_dir / "calibration.json").is_file()
-    assert json.loads((model_dir / "calibration.json").read_text())["sigma_scale"] == pytest.approx(res["sigma_scale"])
+    # What is stored is the input-novelty calibration (its jointly fitted scale and exponent), which
+    # inference then applies; the plain scale is reported next to it.
+    stored = json.loads((model_dir / "calibration.json").read_text())
+    assert stored["sigma_scale"] == pytest.approx(res["novelty"]["scale"])
+    assert stored["novelty"]["alpha"] == pytest.approx(res["novelty"]["alpha"])
+    assert 0 <= res["novelty"]["coverage_1sigma"] <= 1 and res["novelty"]["distance_median"] > 0
+    from imupose import checkpoint
+
+    assert checkpoint.load_model(model_dir).meta["novelty"] is not None
     for name in ("sigma_bands.png", "reliability.png", "sigma_vs_error.png", "per_joint_error.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 1000
-    assert "MPJAE" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "MPJAE" in printed and "input distance" in printed
 
 
 def test_evaluate_online_and_fps(model_dir, small_bank):

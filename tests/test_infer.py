@@ -135,3 +135,44 @@ def test_no_retrace_for_same_config(fake):
     n = infer.mc_dropout_sample._cache_size()
     infer.predict_offline((dataclasses.replace(cfg), params), x + 1.0, key=jax.random.key(2), num_samples=2)
     assert infer.mc_dropout_sample._cache_size() == n
+
+
+def _novelty_for(x, alpha=1.0):
+    from imupose import novelty
+
+    stats = novelty.fit_stats(np.random.default_rng(0).normal(size=(200, x.shape[-1])))
+    return dataclasses.replace(stats, alpha=np.float32(alpha))
+
+
+def test_stored_novelty_widens_sigma_per_frame(fake):
+    """A stored input-novelty calibration multiplies sigma by scale * max(d, 1)^alpha per frame; an explicit
+    sigma_scale replaces the whole stored calibration."""
+    from imupose import novelty
+
+    params, x = fake
+    x = x.at[1, 4:].multiply(5.0)  # some frames far from the calibration inputs
+
+    @dataclasses.dataclass
+    class Loaded:
+        config: object
+        params: dict
+        meta: dict
+
+    nov = _novelty_for(x)
+    loaded = Loaded(fake_apply, params, {"sigma_scale": 2.0, "novelty": nov})
+    base = infer.predict_offline((fake_apply, params), x, num_samples=1)
+    got = infer.predict_offline(loaded, x, num_samples=1)
+    d = np.asarray(novelty.distance(nov, x))
+    assert got.input_distance.shape == x.shape[:2]
+    np.testing.assert_allclose(got.input_distance, d, rtol=1e-6)
+    assert d[1, 4:].min() > 3 > d[0].max() / 2  # the scaled frames are far
+    f = 2.0 * np.maximum(d, 1.0)
+    np.testing.assert_allclose(got.sigma, f[..., None] * base.sigma, rtol=1e-5)
+    np.testing.assert_allclose(got.sigma_aleatoric, f[..., None] * base.sigma_aleatoric, rtol=1e-5)
+    override = infer.predict_offline(loaded, x, num_samples=1, sigma_scale=1.0)
+    assert override.input_distance is None
+    np.testing.assert_allclose(override.sigma, base.sigma, rtol=1e-6)
+    online = infer.predict_online(loaded, x[1], num_samples=1, past=3, future=2)
+    np.testing.assert_allclose(online.input_distance, d[1], rtol=1e-6)
+    np.testing.assert_allclose(online.sigma / online.sigma_unscaled, np.broadcast_to(f[1][:, None], online.sigma.shape),
+                               rtol=1e-5)

@@ -1,5 +1,6 @@
 """Streaming predictor: bounded buffer, frame order, equivalence with direct model calls, line streams."""
 
+import dataclasses
 import functools
 import io
 import json
@@ -219,3 +220,25 @@ def test_measure_reports_rates(tiny):
     r = stream.measure(tiny, seconds=0.5, past=4, future=2, stride=3, mc_samples=2)
     assert r["stride"] == 3 and r["poses_per_s"] > 0 and r["compute_ms_per_window"] > 0
     assert r["latency_ms_max"] >= r["latency_ms_mean"] >= 1e3 * 5 / 60
+
+
+def test_stored_novelty_widens_streamed_sigma(tiny, frames):
+    """A LoadedModel's novelty term multiplies each streamed sigma by max(d, 1)^alpha of that frame's input."""
+    from imupose import novelty
+
+    cfg, params = tiny
+    T = 30
+    x = np.asarray(features.model_inputs(jnp.asarray(frames[:T]), cfg.data, cfg.data.fps))
+    stats = novelty.fit_stats(np.random.default_rng(0).normal(size=(200, x.shape[-1])) * 0.1 + x.mean(0))
+    nov = dataclasses.replace(stats, alpha=np.float32(0.7))
+    plain = checkpoint.LoadedModel(cfg, params, {"sigma_scale": 1.5})
+    widened = checkpoint.LoadedModel(cfg, params, {"sigma_scale": 1.5, "novelty": nov})
+    def sigmas(model):
+        live, tail = _stream(stream.StreamingPredictor(model, past=6, future=3, stride=4, mc_samples=1), frames[:T])
+        return [r.sigma for r in live + tail]
+
+    a, b = sigmas(plain), sigmas(widened)
+    f = np.asarray(novelty.factor(nov, x))
+    assert f.max() > 1.5  # the test is not vacuous
+    for t in range(T):
+        np.testing.assert_allclose(b[t], f[t] * a[t], rtol=1e-5)

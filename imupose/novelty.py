@@ -1,0 +1,125 @@
+"""Input novelty: sigma that grows when the sensor input is unlike the data the model was calibrated on.
+
+MC dropout and the aleatoric head barely react to motion the model has never seen (experiment 6: the
+unscaled sigma on held-out `run` clips was 0.96x that on seen contents while the error doubled). The input
+itself does tell: the Mahalanobis distance of a frame's input vector from the calibration inputs is ~1.7x
+larger on unseen motion and correlates with |error| / sigma in-domain too. So the calibrated sigma is
+
+    sigma_cal = s * sigma * max(d, 1) ** alpha,   d = sqrt(z^T P z / D) / median_d,   z = x - mean
+
+with mean and P (shrunk inverse covariance) of the calibration inputs x (D per frame), median_d the median
+of the unnormalised distance over them (so d = 1 is a typical frame), and s, alpha fitted jointly by
+Gaussian NLL on the same (in-domain, held-out from training) frames. alpha = 0 is plain sigma-scaling.
+Nothing from unseen content is used: the growth with d is learnt from in-domain variation and extrapolated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ALPHA_GRID = np.round(np.arange(0.0, 3.0001, 0.01), 4)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class InputNovelty:
+    """Statistics of the calibration inputs and the fitted exponent.
+
+    mean: (D,) input mean; precision: (D, D) shrunk inverse covariance; median: median unnormalised
+    distance over the calibration frames; alpha: exponent of the sigma factor (0 = no novelty term).
+    """
+
+    mean: jax.Array
+    precision: jax.Array
+    median: jax.Array
+    alpha: jax.Array
+
+    def to_dict(self) -> dict:
+        """JSON-ready lists (float32 precision)."""
+        return {"mean": np.asarray(self.mean, np.float32).tolist(),
+                "precision": np.asarray(self.precision, np.float32).tolist(),
+                "median": float(self.median), "alpha": float(self.alpha)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> InputNovelty:
+        mean, precision = np.asarray(d["mean"], np.float32), np.asarray(d["precision"], np.float32)
+        if mean.ndim != 1 or precision.shape != (mean.size, mean.size):
+            raise ValueError(f"novelty: mean {mean.shape} and precision {precision.shape} do not match")
+        return cls(mean, precision, np.float32(d["median"]), np.float32(d["alpha"]))
+
+
+def _raw_distance(mean, precision, x, xp=jnp):
+    z = x - xp.reshape(mean, (1,) * (x.ndim - 1) + (-1,))
+    q = xp.einsum("...i,ij,...j->...", z, precision, z)
+    return xp.sqrt(xp.maximum(q, 0.0) / mean.shape[-1])
+
+
+def fit_stats(x, shrinkage: float = 1e-3) -> InputNovelty:
+    """Mean, shrunk precision and median distance of calibration inputs (alpha = 0).
+
+    Args:
+      x: (N, D) input frames (valid frames only).
+      shrinkage: ridge added to the covariance, relative to its mean variance (input components that
+        never vary, e.g. a root sensor expressed in its own frame, would make it singular).
+    """
+    x = np.asarray(x, np.float64)
+    if x.ndim != 2 or x.shape[0] <= x.shape[1]:
+        raise ValueError(f"fit_stats: need (N, D) frames with N > D, got {x.shape}")
+    mean = x.mean(axis=0)
+    cov = np.cov(x - mean, rowvar=False).reshape(x.shape[1], x.shape[1])
+    cov += shrinkage * max(np.trace(cov) / cov.shape[0], 1e-12) * np.eye(cov.shape[0])
+    precision = np.linalg.inv(cov)
+    med = float(np.median(_raw_distance(mean, precision, x, xp=np)))
+    return InputNovelty(mean.astype(np.float32), precision.astype(np.float32), np.float32(med), np.float32(0.0))
+
+
+def distance(nov: InputNovelty, x) -> jax.Array:
+    """(...) normalised Mahalanobis distance of (..., D) input frames; 1 = a median calibration frame."""
+    x = jnp.asarray(x, jnp.float32)
+    return _raw_distance(jnp.asarray(nov.mean), jnp.asarray(nov.precision), x) / jnp.asarray(nov.median)
+
+
+def factor_from_distance(d, alpha) -> jax.Array:
+    """max(d, 1) ** alpha: 1 for typical frames, growing with the distance."""
+    return jnp.maximum(jnp.asarray(d, jnp.float32), 1.0) ** jnp.asarray(alpha, jnp.float32)
+
+
+def factor(nov: InputNovelty, x) -> jax.Array:
+    """(...) sigma factor of (..., D) input frames."""
+    return factor_from_distance(distance(nov, x), nov.alpha)
+
+
+def fit_calibration(err, sigma, d, alphas=ALPHA_GRID) -> tuple[float, float]:
+    """(s, alpha) minimising the Gaussian NLL of err under s * sigma * max(d, 1) ** alpha.
+
+    For a fixed alpha the best s is closed-form (s^2 = mean(err^2 / (sigma f)^2)), so the joint fit is a
+    1-D search over `alphas`: NLL(alpha) = log s(alpha) + mean(log f) + const.
+
+    Args:
+      err, sigma: (N, O) errors and unscaled sigmas (radians).
+      d: (N,) per-frame normalised distances.
+    """
+    err, sigma, d = (np.asarray(a, np.float64) for a in (err, sigma, d))
+    if err.shape != sigma.shape or err.shape[:1] != d.shape:
+        raise ValueError(f"fit_calibration: err {err.shape}, sigma {sigma.shape}, d {d.shape} do not match")
+    q = np.mean((err / sigma) ** 2, axis=tuple(range(1, err.ndim)))  # (N,)
+    logd = np.log(np.maximum(d, 1.0))
+    best = None
+    for a in alphas:
+        f2 = np.exp(2.0 * a * logd)
+        s = np.sqrt(np.mean(q / f2))
+        nll = np.log(s) + a * logd.mean()
+        if best is None or nll < best[0]:
+            best = (nll, float(s), float(a))
+    return best[1], best[2]
+
+
+def calibrate(x, err, sigma, shrinkage: float = 1e-3) -> tuple[float, InputNovelty]:
+    """Input statistics of (N, D) frames `x` and the joint (s, alpha) fit on their errors and sigmas."""
+    stats = fit_stats(x, shrinkage)
+    s, alpha = fit_calibration(err, sigma, np.asarray(distance(stats, x)))
+    return s, dataclasses.replace(stats, alpha=np.float32(alpha))
