@@ -56,14 +56,18 @@ def main(argv=None) -> dict:
     for label, (m, mc, train_s, params) in methods.items():
         out[label] = {"train_seconds": train_s, "params": params}
         for dname, view in (("seen test", seen), (f"held-out {a.content}", unseen)):
-            res, _ = studies.evaluate_model(m, view, "test", val_bank=seen, mc_samples=mc, seed=a.seed)
+            res, _ = studies.evaluate_model(m, view, "test", val_bank=seen, mc_samples=mc, seed=a.seed, novelty=True)
             out[label][dname] = common.brief(res)
+            nov = res["novelty"]
             rows.append([label, dname, *common.mpjae_cells(res)[:3], res["coverage_1sigma"], res["ece"],
-                         res["spearman_sigma_error"], res["sigma_mean_deg"], train_s, res["predict_seconds"], params])
+                         res["spearman_sigma_error"], res["sigma_mean_deg"], nov["coverage_1sigma"], nov["ece"],
+                         nov["sigma_mean_deg"], train_s, res["predict_seconds"], params])
     table = common.md_table(["method", "data", "distal", "tracking", "other", "1σ cov", "ECE", "Spearman",
-                             "σ mean (deg)", "train s", "predict s", "params"], rows)
-    table += ("\n\nMPJAE in degrees (geodesic). Sigma scale fitted on the seen val split. Predict seconds include "
-              "compilation. Members: " + " ".join(member_set) + ".")
+                             "σ mean (deg)", "1σ cov (novelty)", "ECE (novelty)", "σ mean (novelty)", "train s",
+                             "predict s", "params"], rows)
+    table += ("\n\nMPJAE in degrees (geodesic). Sigma scale, and the input-novelty calibration (`imupose.novelty`), "
+              "fitted on the seen val split. Predict seconds include compilation. Members: "
+              + " ".join(member_set) + ".")
     res = {"bank": common.bank_info(bank, a), "content": a.content, "k": a.k, "member_set": member_set,
            "views": {"seen": seen.summary(), "unseen": unseen.summary()}, "mc_model": mc_info,
            "members": members_info, "methods": out}

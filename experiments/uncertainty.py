@@ -30,9 +30,11 @@ def main(argv=None) -> dict:
     out, rows, curves = {}, [], []
     for label, m in ((f"MC dropout M={a.mc}", a.mc), ("dropout off (M=1)", 1)):
         plots = wd / "plots" if m == a.mc else None
-        res, seqs = studies.evaluate_model(loaded, bank, "test", mc_samples=m, seed=a.seed, plots=plots)
+        res, seqs = studies.evaluate_model(loaded, bank, "test", mc_samples=m, seed=a.seed, plots=plots, novelty=True)
         out[label] = common.brief(res)
-        for when, u, s in (("before", res["unscaled"], 1.0), ("after", res, res["sigma_scale"])):
+        nov = res["novelty"]
+        for when, u, s in (("before", res["unscaled"], 1.0), ("after", res, res["sigma_scale"]),
+                           (f"after, with novelty (α {nov['alpha']:.2f})", nov, nov["scale"])):
             rows.append([label, when, s, *(u[k] for k in KEYS)])
         if m == a.mc:
             err, sigma = evaluate.sequence_errors(seqs)
@@ -43,7 +45,8 @@ def main(argv=None) -> dict:
                              ylabel="observed coverage", title="reliability, test split", diagonal=True)
     table = common.md_table(["prediction", "sigma-scaling", "scale", "1σ cov", "2σ cov", "ECE", "NLL",
                              "Spearman", "AUSE (deg)"], rows)
-    table += "\n\nIdeal: 1σ coverage 0.683, 2σ 0.954, ECE 0. Sigma scale fitted on val."
+    table += ("\n\nIdeal: 1σ coverage 0.683, 2σ 0.954, ECE 0. Sigma scale fitted on val; \"with novelty\": the "
+              "input-novelty calibration (`imupose.novelty`, sigma x s x max(d, 1)^α) fitted on the same val clips.")
     common.write_results(a, "uncertainty", {"bank": common.bank_info(bank, a), "model": info, "results": out,
                                             "reliability_plot": str(png)}, table)
     return out

@@ -490,7 +490,10 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     data.pop("novelty", None)
     if novelty is not None:
         data["novelty"] = novelty.to_dict()
-    _atomic_write(f, json.dumps(data, indent=2, sort_keys=True))
+    # One line per key: the novelty statistics (a D x D matrix) stay on one line instead of D*D.
+    keys = sorted(data, key=lambda k: (k != "sigma_scale", k))  # the scale first, for a reader
+    body = ",\n".join(f"  {json.dumps(k)}: {json.dumps(data[k])}" for k in keys)
+    _atomic_write(f, "{\n" + body + "\n}\n")
     return f
 
 

@@ -87,6 +87,9 @@ def _evaluate(loaded, bank, *, mode: str, mc: int, key, perturb: str, out: pathl
     res["unscaled"] = metrics.uncertainty_metrics(*evaluate.sequence_errors(seqs))
     res.update(mode=mode, mc_samples=mc, sigma_scale=float(scale), perturb=perturb,
                window=list(window) if mode == "online" else None)
+    if loaded.meta.get("novelty") is not None:  # the model's own calibration, as `predict` applies it
+        stored = evaluate.novelty_metrics(loaded.meta["sigma_scale"], loaded.meta["novelty"], seqs)
+        res["stored_calibration"] = {k: v for k, v in stored.items() if k != "model"}
     plots = []
     if out is not None:
         plots = evaluate.write_plots(out, seqs, res, output_kind=kind, fps=float(bank.fps), sigma_scale=scale)
@@ -164,11 +167,17 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=float))
     m = offline["mpjae_deg"]
     print(f"imupose demo ({report['seconds']:.0f} s): {note}")
-    if note.startswith("model:"):  # a trained model, not the stand-in trained on procedural motion
-        print("  (procedural motion differs from the model's training motion, so expect larger errors than its "
-              "model card's; a sigma scale above 1 means the raw sigma was too small here)")
     print(f"  offline MPJAE distal/tracking/other: {m['distal']:.1f} / {m['tracking']:.1f} / {m['other']:.1f} deg, "
-          f"1-sigma coverage {offline['coverage_1sigma']:.2f} (sigma scale {scale:.2f})")
+          f"1-sigma coverage {offline['coverage_1sigma']:.2f} (sigma scale {scale:.2f}, re-fitted on the demo's "
+          "val clips)")
+    if (st := offline.get("stored_calibration")) is not None:
+        print(f"  with the model's stored calibration (fitted on its training data's val split): input distance "
+              f"median {st['distance_median']:.2f} (1 = typical), mean sigma {st['sigma_mean_deg']:.1f} deg, "
+              f"1-sigma coverage {st['coverage_1sigma']:.2f}")
+        if st["distance_median"] > 1.5:
+            print("  (the procedural motion is unlike the model's training motion, so expect larger errors than its "
+                  "model card's; the stored calibration widens sigma with the input distance, and where its "
+                  "coverage stays below 0.68 it does not widen enough)")
     mo = online["mpjae_deg"]
     print(f"  online  MPJAE distal/tracking/other: {mo['distal']:.1f} / {mo['tracking']:.1f} / {mo['other']:.1f} deg")
     if "bandai" in report:

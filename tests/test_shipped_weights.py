@@ -40,6 +40,15 @@ def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
     mean, sigma = np.asarray(pred.mean), np.asarray(pred.sigma)
     assert mean.shape[-1] == cfg.model.output_dim and np.all(np.isfinite(mean))
     assert np.all(np.isfinite(sigma)) and np.all(sigma > 0)
+    # The stored calibration has the input-novelty term; it reports a distance per frame and only widens.
+    nov = loaded.meta["novelty"]
+    assert nov is not None and nov.mean.shape == (cfg.model.input_dim,) and 0 < float(nov.alpha) < 3
+    d = np.asarray(pred.input_distance)
+    assert d.shape == batch.mask.shape and np.all(np.isfinite(d)) and np.all(d >= 0)
+    ratio = sigma / (loaded.meta["sigma_scale"] * np.asarray(pred.sigma_unscaled))
+    assert np.all(ratio >= 1 - 1e-5)
+    metrics = json.loads((checkpoint.WEIGHTS_DIR / name / "test_metrics.json").read_text())["test_offline_mc"]
+    assert abs(metrics["novelty"]["coverage_1sigma"] - 0.683) <= 0.03, "in-domain calibration kept"
 
 
 def test_paper6_is_the_default_for_predict_and_demo():
