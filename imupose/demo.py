@@ -8,7 +8,6 @@ import pathlib
 import sys
 import time
 
-import jax
 import numpy as np
 
 from imupose import bank as bank_lib
@@ -67,33 +66,18 @@ def demo_bank(seconds: float, fps: float, seed: int) -> bank_lib.MemoryBank:
     return bank_lib.MemoryBank(motions, split=(0, 50, 50), seed=seed)
 
 
-def _evaluate(loaded, bank, *, mode: str, mc: int, key, perturb: str, out: pathlib.Path | None,
+def _evaluate(loaded, bank, *, mode: str, mc: int, seed: int, perturb: str, out: pathlib.Path | None,
               scale: float | None = None):
-    """Metrics on the test clips; the sigma scale is fitted on the val clips unless `scale` is given."""
-    from imupose import metrics
+    """`studies.evaluate_model` on the test clips (sigma scale fitted on the val clips unless `scale` is
+    given), plus the test uncertainty under the model's own stored calibration when it has a novelty term."""
+    from imupose import studies
 
-    cfg = loaded.config
-    kind = cfg.data.output_kind
-    window = (130, 30)
-
-    def run(split, k):
-        pairs = data.make_eval_batches(cfg, bank, split, perturb=perturb, seed=0)
-        return evaluate.predict_split(loaded, pairs, mode=mode, window=window, mc_samples=mc, key=k)
-
-    if scale is None:
-        scale = metrics.fit_sigma_scale(*evaluate.sequence_errors(run("val", jax.random.fold_in(key, 1))))
-    seqs = run("test", jax.random.fold_in(key, 2))
-    res = evaluate.compute_metrics(seqs, output_kind=kind, fps=float(bank.fps), sigma_scale=scale)
-    res["unscaled"] = metrics.uncertainty_metrics(*evaluate.sequence_errors(seqs))
-    res.update(mode=mode, mc_samples=mc, sigma_scale=float(scale), perturb=perturb,
-               window=list(window) if mode == "online" else None)
+    res, seqs = studies.evaluate_model(loaded, bank, "test", mode=mode, mc_samples=mc, perturb=perturb, seed=seed,
+                                       sigma_scale=scale, plots=out)
     if loaded.meta.get("novelty") is not None:  # the model's own calibration, as `predict` applies it
         stored = evaluate.novelty_metrics(loaded.meta["sigma_scale"], loaded.meta["novelty"], seqs)
         res["stored_calibration"] = {k: v for k, v in stored.items() if k != "model"}
-    plots = []
-    if out is not None:
-        plots = evaluate.write_plots(out, seqs, res, output_kind=kind, fps=float(bank.fps), sigma_scale=scale)
-    return res, seqs, scale, plots
+    return res, seqs, res["sigma_scale"], res.get("plots", [])
 
 
 def _animation(seqs, scale: float, loaded, out: pathlib.Path, fps: float) -> pathlib.Path | None:
@@ -108,7 +92,7 @@ def _animation(seqs, scale: float, loaded, out: pathlib.Path, fps: float) -> pat
     )
 
 
-def _bandai(loaded, key, out: pathlib.Path, max_clips: int = 24) -> dict:
+def _bandai(loaded, seed: int, out: pathlib.Path, max_clips: int = 24) -> dict:
     """Held-out Bandai clips (test split of the default `imupose prepare` bank), if the data is here."""
     from imupose import data as data_lib
 
@@ -121,7 +105,7 @@ def _bandai(loaded, key, out: pathlib.Path, max_clips: int = 24) -> dict:
     bank_lib.prepare([str(tar)], str(bank_dir), fps=float(loaded.config.data.fps), progress=sys.stderr.isatty())
     bank = data_lib.open_bank(bank_dir)
     sub = subsets.limit(bank, max_clips, splits=("val", "test"))
-    res, _, _, _ = _evaluate(loaded, sub, mode="offline", mc=20, key=key, perturb="none", out=out / "bandai")
+    res, _, _, _ = _evaluate(loaded, sub, mode="offline", mc=20, seed=seed, perturb="none", out=out / "bandai")
     res["clips"] = f"{max_clips} clips of the val and test splits, evenly spread over each"
     return res
 
@@ -144,13 +128,12 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     out.mkdir(parents=True, exist_ok=True)
     fps = float(loaded.config.data.fps)
     bank = demo_bank(seconds, fps, seed)
-    key = jax.random.key(seed)
     _say(f"[demo] offline prediction, MC dropout M=20 on {len(bank.split('test'))} clips of {seconds:g} s")
-    offline, seqs, scale, plots = _evaluate(loaded, bank, mode="offline", mc=20, key=jax.random.fold_in(key, 0),
-                                            perturb="noise", out=out / "offline")
+    offline, seqs, scale, plots = _evaluate(loaded, bank, mode="offline", mc=20, seed=seed, perturb="noise",
+                                            out=out / "offline")
     _say("[demo] online prediction, window 130/30, MC dropout M=4 (sigma scale of the offline fit)")
-    online, _, _, _ = _evaluate(loaded, bank, mode="online", mc=4, key=jax.random.fold_in(key, 1),
-                                perturb="noise", out=None, scale=scale)
+    online, _, _, _ = _evaluate(loaded, bank, mode="online", mc=4, seed=seed, perturb="noise", out=None,
+                                scale=scale)
     anim = _animation(seqs, scale, loaded, out, fps)
     report = {
         "note": note,
@@ -162,7 +145,7 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
         "online": online,
     }
     if data == "bandai":
-        report["bandai"] = _bandai(loaded, jax.random.fold_in(key, 2), out)
+        report["bandai"] = _bandai(loaded, seed, out)
     report["seconds"] = time.time() - t0
     (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=float))
     m = offline["mpjae_deg"]
