@@ -8,13 +8,14 @@
 #   bash experiments/cpu_suite.sh A   # table 1, then table 4 and experiment 7 (reusing table 1's models)
 #   bash experiments/cpu_suite.sh B   # experiment 6 (domain shift, without and with motion augmentation), 8 (ensemble)
 #   bash experiments/cpu_suite.sh C   # table 3, window grid, uncertainty on the shipped paper6
+#   bash experiments/cpu_suite.sh D   # float32 vs bfloat16 training (issue 8), seeds 0 and 1
 # A and B can run at the same time. Results: runs/exp/*/table.md and results.json.
 set -euo pipefail
 BANK=${BANK:-runs/bank-ds2}
 EXP=${EXP:-runs/exp}
 SMALL=(--bank "$BANK" --models-dir "$EXP/models" --max-clips 60 --mc 20
        --set model.hidden=128 --set model.dense=128)
-case "${1:?usage: cpu_suite.sh A|B|C}" in
+case "${1:?usage: cpu_suite.sh A|B|C|D}" in
   A)
     SMALL+=(--budget 800steps)
     python experiments/table1.py "${SMALL[@]}" --workdir "$EXP/table1"
@@ -36,5 +37,11 @@ case "${1:?usage: cpu_suite.sh A|B|C}" in
       --mc 4 --past 10,30,130 --future 0,10,30
     python experiments/uncertainty.py --bank "$BANK" --workdir "$EXP/uncertainty" --checkpoint paper6 --max-clips 100
     ;;
-  *) echo "usage: cpu_suite.sh A|B|C" >&2; exit 2 ;;
+  D)
+    SMALL+=(--budget 800steps)
+    for seed in 0 1; do
+      python experiments/bf16_accuracy.py "${SMALL[@]}" --workdir "$EXP/bf16$([ $seed = 0 ] || echo -seed$seed)" --seed $seed
+    done
+    ;;
+  *) echo "usage: cpu_suite.sh A|B|C|D" >&2; exit 2 ;;
 esac
