@@ -87,6 +87,7 @@ def test_all_scripts_share_models(env):
     (paper6 and dip9acc train once; experiment 6's seen-contents model is experiment 8's MC model)."""
     res, _ = _run(env, "table1", "--configs", "paper6,dip9acc")
     assert set(res["models"]) == {"paper6", "dip9acc"}
+    res_t1_paper6 = res["models"]["paper6"]["train"]["workdir"]
     m = res["models"]["paper6"]["test"]
     assert set(m["mpjae_deg"]) >= {"distal", "tracking", "other"} and "coverage_1sigma" in m["unscaled"]
     assert res["status"] == "not a real budget"
@@ -117,9 +118,15 @@ def test_all_scripts_share_models(env):
     res, _ = _run(env, "domain_shift", "--finetune-budget", "3")
     assert res["content"] == "run" and len(res["results"]) == 4
     assert res["finetune_model"]["init_from"]
+    held = res["results"]["before fine-tuning / held-out run"]["novelty"]
+    assert 0 <= held["coverage_1sigma"] <= 1 and held["alpha"] >= 0 and held["distance_median"] > 0
     ens, _ = _run(env, "ensemble", "--k", "2", "--member-set", "model.hidden=8")
     assert ens["mc_model"]["workdir"] == res["base_model"]["workdir"]  # experiment 6's model, shared
     assert len(ens["methods"]) == 3
+
+    bf, _ = _run(env, "bf16_accuracy")
+    assert bf["models"]["float32"]["train"]["workdir"] == res_t1_paper6  # table 1's float32 paper6, shared
+    assert set(bf["bf16_minus_fp32_deg"]["dropout off"]) == {"distal", "tracking", "other", "all"}
 
 
 def test_budget_parsing():
