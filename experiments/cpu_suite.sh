@@ -6,7 +6,7 @@
 # Studies that need only a trained model (table 3, window grid, uncertainty) use the shipped paper6.
 #
 #   bash experiments/cpu_suite.sh A   # table 1, then table 4 and experiment 7 (reusing table 1's models)
-#   bash experiments/cpu_suite.sh B   # experiment 6 (domain shift, without and with motion augmentation), 8 (ensemble)
+#   bash experiments/cpu_suite.sh B   # experiment 6 (domain shift: run without and with motion augmentation, walk), 8 (ensemble)
 #   bash experiments/cpu_suite.sh C   # table 3, window grid, uncertainty on the shipped paper6
 #   bash experiments/cpu_suite.sh D   # float32 vs bfloat16 training (issue 8), seeds 0 and 1
 # A and B can run at the same time. Results: runs/exp/*/table.md and results.json.
@@ -26,6 +26,9 @@ case "${1:?usage: cpu_suite.sh A|B|C|D}" in
     python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800" --content run \
       --finetune-budget 150steps
     python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug" --content run \
+      --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
+      --set data.augment.time_warp=0.2
+    python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug-walk" --content walk \
       --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
       --set data.augment.time_warp=0.2
     python experiments/ensemble.py "${SMALL[@]}" --budget 400steps --workdir "$EXP/ensemble" --content run --k 5 \
