@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import platform
@@ -322,10 +323,13 @@ def _derive(r: dict) -> None:
     def ratio(name):
         return r.get(f"{name}_vs_torch_best_threads", r.get(name, float("nan")))
 
+    def at_least(v, t):  # None = not measured (no PyTorch in this install)
+        return None if math.isnan(v) else bool(v >= t)
+
     r["targets"] = {
-        "train_ratio>=1.0": ratio("ratio_train") >= 1.0,
-        "forward_ratio>=1.0": ratio("ratio_forward") >= 1.0,
-        "bf16_train_ratio>=1.25": ratio("ratio_train_bf16") >= 1.25,
+        "train_ratio>=1.0": at_least(ratio("ratio_train"), 1.0),
+        "forward_ratio>=1.0": at_least(ratio("ratio_forward"), 1.0),
+        "bf16_train_ratio>=1.25": at_least(ratio("ratio_train_bf16"), 1.25),
         "mc_vmapped>=3x_loop": r["ratio_mc_loop_vs_vmapped"] >= 3.0,
         "stream>=60poses/s_latency<=1s": (r.get("stream_poses_per_s", 0.0) >= 60.0
                                           and r.get("stream_latency_ms", 1e9) <= 1000.0),
@@ -374,7 +378,8 @@ def format_table(r: dict) -> str:
     for k in ("stream_note", "torch_note", "prepare_note"):
         if k in r:
             lines.append(f"{k}: {r[k]}")
-    lines.append("targets: " + ", ".join(f"{k} {'met' if v else 'NOT met'}" for k, v in r["targets"].items()))
+    state = {True: "met", False: "NOT met", None: "not measured"}
+    lines.append("targets: " + ", ".join(f"{k} {state[v]}" for k, v in r["targets"].items()))
     return "\n".join(lines)
 
 

@@ -22,6 +22,9 @@ def test_run_bench_quick(tmp_path, capsys):
     assert ("stream_poses_per_s" in saved) or ("stream_note" in saved)
     assert ("prepare_s" in saved) or ("prepare_note" in saved)
     assert ("ratio_train" in saved) or ("torch_note" in saved)
+    # Without PyTorch the PyTorch-relative targets are "not measured" (null), never "not met".
+    torch_targets = ("train_ratio>=1.0", "forward_ratio>=1.0", "bf16_train_ratio>=1.25")
+    assert all((saved["targets"][k] is None) == ("ratio_train" not in saved) for k in torch_targets)
     assert r["train_step_s"] == saved["train_step_s"]
     assert "train step float32" in capsys.readouterr().out
 
