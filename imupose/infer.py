@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose import configs
+from imupose import configs, novelty
 
 # apply_fn(params, x (B, T, D), *, deterministic, key=None, mask=None) -> object with .mean, .sigma
 ApplyFn = Callable[..., Any]
@@ -159,8 +159,6 @@ def _prediction(means, sigmas, cal: Calibration, sigma_scale: float | None, x) -
         cal = Calibration(float(sigma_scale), None)
     dist, f = None, cal.scale
     if cal.novelty is not None:
-        from imupose import novelty
-
         dist = novelty.distance(cal.novelty, x)
         f = cal.scale * novelty.factor_from_distance(dist, cal.novelty.alpha)[..., None]
     return Prediction(mean, f * total, f * epi, f * ale, total, cal.scale, dist)
