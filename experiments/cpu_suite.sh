@@ -31,6 +31,10 @@ case "${1:?usage: cpu_suite.sh A|B|C|D}" in
     python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug-walk" --content walk \
       --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
       --set data.augment.time_warp=0.2
+    # the shipped width (hidden 256, dense 512; later --set overrides win)
+    python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug-h256" --content run \
+      --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
+      --set data.augment.time_warp=0.2 --set model.hidden=256 --set model.dense=512
     python experiments/ensemble.py "${SMALL[@]}" --budget 400steps --workdir "$EXP/ensemble" --content run --k 5 \
       --member-set model.hidden=64 --member-set model.dense=64
     ;;
