@@ -26,7 +26,7 @@ class Prediction(NamedTuple):
     sigma_unscaled: (..., O) total std before sigma-scaling.
     sigma_scale: the scalar applied (1.0 when none was fitted).
     input_distance: (...) per-frame normalised Mahalanobis distance of the input from the calibration inputs
-      (`imupose.novelty`; 1 = a typical calibration frame, > 3 = unlike anything calibrated on), or None when
+      (`imupose.novelty`; 1 = a typical calibration frame, above 2 rare in-domain), or None when
       the model has no novelty calibration or `sigma_scale` was given.
 
     sigma^2 = sigma_epistemic^2 + sigma_aleatoric^2 holds before and after scaling. With a novelty
