@@ -11,8 +11,9 @@ Each phase resumes from its own workdir after an interruption (re-run the same c
 
 With `--export`, the best fine-tuned checkpoint is written as half-precision weights, then evaluated on
 the bank's test split (offline, MC dropout M=--mc, sigma scale and the input-novelty term fitted on val
-and stored with the weights; `--recalibrate` redoes only this and what follows, keeping the weights); the fp16 weights are compared with the fp32 checkpoint (dropout off), and the model card
-(README.md: data, licence, training, measured metrics) and test_metrics.json are written next to them.
+and stored with the weights; `--recalibrate` redoes only this and what follows, keeping the weights); the
+fp16 weights are compared with the fp32 checkpoint (dropout off), and the model card (README.md: data,
+licence, training, measured metrics) and test_metrics.json are written next to them.
 """
 
 from __future__ import annotations
@@ -143,7 +144,8 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
         layers=cfg.model.num_layers, fps=bank.fps, window=cfg.data.window, input_kind=cfg.data.input_kind,
         output_kind=cfg.data.output_kind, num_params=f"{model.num_params(shipped.params):,}",
-        overrides=", ".join(f"`{s}`" for s in a.set) or "none", minutes=minutes, steps=steps, train_min=train_min, cpu=m["cpu"], cores=m["cores"],
+        overrides=", ".join(f"`{s}`" for s in a.set) or "none", minutes=minutes, steps=steps, train_min=train_min,
+        cpu=m["cpu"], cores=m["cores"],
         backend=m["backend"], command=report["command"], mc=a.mc, val_clips=a.val_clips,
         recal=f"\n- Calibration and metrics re-measured with: `{report['recalibrate_command']}`"
         if "recalibrate_command" in report else "",

@@ -121,4 +121,3 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
         res["plots"] = [str(p) for p in evaluate.write_plots(plots, seqs, res, output_kind=cfg.data.output_kind,
                                                              fps=rate, sigma_scale=sigma_scale)]
     return res, seqs
-
