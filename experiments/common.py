@@ -191,8 +191,9 @@ def brief(res: dict) -> dict:
             "sigma_scale", "sigma_scale_source", "frames", "sequences", "fps", "perturb", "mode", "window",
             "mc_samples", "ensemble_size", "predict_seconds", "plots")
     out = {k: res[k] for k in keep if k in res}
-    if "novelty" in res:
-        out["novelty"] = {k: v for k, v in res["novelty"].items() if k != "model"}
+    for key in ("novelty", "novelty_cross"):
+        if key in res:
+            out[key] = {k: v for k, v in res[key].items() if k != "model"}
     return out
 
 

@@ -8,6 +8,11 @@
    on another --val-fraction of them; evaluate again on the same held-out test clips (scale fitted on that
    val part) and on the seen test split (forgetting).
 The held-out split (`subsets.hold_out`, seeded) is the one experiment 8 (ensemble.py) uses.
+With --calibration-holdouts (e.g. `wave,walk`), the novelty exponent is also estimated by cross-content
+calibration, without the held-out content: for each content family F, a model of the same config and
+budget is trained on the seen contents minus F; alpha_F is the exponent that best predicts its errors on
+F's clips (`studies.transfer_alpha`); the base model is then evaluated again with alpha = mean(alpha_F)
+and only the scale fitted on its seen val split.
 
     python experiments/domain_shift.py --bank runs/bank-ds2 --workdir runs/exp/domain --content run \
         --budget 60m --finetune-budget 10m
@@ -21,6 +26,7 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
+import numpy as np
 
 from imupose import studies, subsets
 
@@ -31,6 +37,20 @@ def held_out_views(bank, a):
     if a.max_clips:
         unseen = subsets.limit(unseen, a.max_clips, splits=("val", "test"))
     return seen, unseen
+
+
+def cross_content(a, seen) -> dict:
+    """Cross-content novelty exponent: one model per --calibration-holdouts family (see the docstring)."""
+    families = {}
+    for fam in [f.strip() for f in a.calibration_holdouts.split(",") if f.strip()]:
+        names = subsets.family(seen, fam)
+        sub = subsets.exclude_contents(seen, names)
+        info = common.train_model(common.make_config(a.config, a, sub), sub, a, tag=f"{a.config}-no-{a.content}-no-{fam}")
+        clips = subsets.content_clips(seen, names, a.max_clips)
+        families[fam] = {"contents": names, "model": info,
+                         **studies.transfer_alpha(common.load(info), sub, clips, mc_samples=a.mc, seed=a.seed)}
+        common.say(f"cross-content alpha without {fam}: {families[fam]['alpha']:.2f}")
+    return {"alpha": float(np.mean([f["alpha"] for f in families.values()])), "families": families}
 
 
 def add_hold_out_args(p) -> None:
@@ -46,6 +66,9 @@ def main(argv=None) -> dict:
     p.add_argument("--init-from", default=None, help="a model already trained on the seen contents (skips step 1)")
     p.add_argument("--finetune-budget", default="10m", help="fine-tuning budget (" + common.BUDGET_HELP + ")")
     p.add_argument("--finetune-lr", type=float, default=5e-4)
+    p.add_argument("--calibration-holdouts", default="",
+                   help="comma-separated content families (a content or its prefix, e.g. wave,walk) for the "
+                        "cross-content novelty exponent; one extra model each")
     a = p.parse_args(argv)
     bank = common.open_bank(a)
     seen, unseen = held_out_views(bank, a)
@@ -59,6 +82,11 @@ def main(argv=None) -> dict:
     ev = {"mc_samples": a.mc, "seed": a.seed, "novelty": True}
     before_seen, _ = studies.evaluate_model(base, seen, "test", **ev)
     before_unseen, _ = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev)
+    cross = cross_content(a, seen) if a.calibration_holdouts else None
+    if cross:
+        ev_x = {**ev, "novelty_alpha": cross["alpha"]}
+        before_seen["novelty_cross"] = studies.evaluate_model(base, seen, "test", **ev_x)[0]["novelty"]
+        before_unseen["novelty_cross"] = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev_x)[0]["novelty"]
     limits, _ = common.parse_budget(a.finetune_budget)
     # The base model's own model and data settings, with the fine-tuning budget and learning rate.
     train_cfg = common.make_config(a.config, a, unseen, extra=[*limits, f"train.learning_rate={a.finetune_lr}"]).train
@@ -72,18 +100,31 @@ def main(argv=None) -> dict:
     rows = [[m, d, *common.mpjae_cells(r), r["sigma_mean_deg"], r["sigma_unscaled_mean_deg"], r["coverage_1sigma"],
              r["unscaled"]["coverage_1sigma"], r["novelty"]["distance_median"], r["novelty"]["sigma_mean_deg"],
              r["novelty"]["coverage_1sigma"]] for m, d, r in cases]
-    table = common.md_table(["model", "data", *common.MPJAE_HEADERS, "σ mean (deg, scaled)", "σ mean (unscaled)",
-                             "1σ cov (scaled)", "1σ cov (unscaled)", "input distance (median)",
-                             "σ mean (deg, novelty)", "1σ cov (novelty)"], rows)
+    headers = ["model", "data", *common.MPJAE_HEADERS, "σ mean (deg, scaled)", "σ mean (unscaled)",
+               "1σ cov (scaled)", "1σ cov (unscaled)", "input distance (median)", "σ mean (deg, novelty)",
+               "1σ cov (novelty)"]
+    if cross:
+        headers += ["σ mean (deg, cross-content α)", "1σ cov (cross-content α)"]
+        for row, (_, _, r) in zip(rows, cases):
+            x = r.get("novelty_cross")
+            row += [x["sigma_mean_deg"], x["coverage_1sigma"]] if x else ["–", "–"]
+    table = common.md_table(headers, rows)
     ratio = before_unseen["sigma_unscaled_mean_deg"] / max(before_seen["sigma_unscaled_mean_deg"], 1e-12)
     table += (f"\n\nHeld out: {a.content} ({len(unseen.split('train'))} fine-tune / {len(unseen.split('val'))} val / "
               f"{len(unseen.split('test'))} test clips). Unscaled sigma on unseen / seen content: {ratio:.2f}x. "
               f"Before fine-tuning the scale is fitted on the seen val split; after, on the held-out val clips. "
               f"Novelty: sigma x max(d, 1)^alpha with the input distance d and (s, alpha) fitted on the same val "
               f"frames (`imupose.novelty`; alpha {before_unseen['novelty']['alpha']:.2f} before fine-tuning).")
+    if cross:
+        per = ", ".join(f"{f} {c['alpha']:.2f} (input distance {c['distance_median_unseen']:.2f}, coverage "
+                        f"{c['coverage_1sigma_unseen_plain']:.2f} -> {c['coverage_1sigma_unseen']:.2f})"
+                        for f, c in cross["families"].items())
+        table += (f" Cross-content α {cross['alpha']:.2f}: the mean over models trained without {a.content} and "
+                  f"without one more family each, fitted on that family's clips: {per}; the scale is refitted "
+                  f"on the seen val split. {a.content} itself is never used to calibrate.")
     res = {"bank": common.bank_info(bank, a), "content": a.content, "views": {"seen": seen.summary(),
            "unseen": unseen.summary()}, "base_model": base_info, "finetune_model": ft_info,
-           "finetune_budget": a.finetune_budget, "sigma_ratio_unseen_over_seen": ratio,
+           "finetune_budget": a.finetune_budget, "sigma_ratio_unseen_over_seen": ratio, "cross_content": cross,
            "results": {f"{m} / {d}": common.brief(r) for m, d, r in cases}}
     common.write_results(a, "domain_shift", res, table)
     return res

@@ -84,7 +84,7 @@ def _cmd_evaluate(a):
     evaluate.run_evaluate(
         checkpoint=a.checkpoint, data=a.data, split=a.split, mode=a.mode, window=a.window,
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
-        seed=a.seed,
+        seed=a.seed, novelty_alpha=a.novelty_alpha,
     )
 
 
@@ -170,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", default=None, metavar="OUT", help="write metrics JSON here")
     s.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots here")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--novelty-alpha", type=float, default=None, metavar="A",
+                   help="fix the input-novelty exponent (e.g. from cross-content calibration) instead of "
+                        "fitting it on val; the scale is still fitted")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording")

@@ -78,9 +78,17 @@ def sequence_errors(seqs: Sequences) -> tuple[np.ndarray, np.ndarray]:
     return _cat(seqs.mean) - _cat(seqs.y), _cat(seqs.sigma)
 
 
-def fit_novelty(val: Sequences) -> tuple[float, novelty.InputNovelty]:
-    """The input-novelty calibration (scale, `novelty.InputNovelty`) fitted on val predictions."""
-    return novelty.calibrate(_cat(val.x), *sequence_errors(val))
+def fit_novelty(val: Sequences, alpha: float | None = None) -> tuple[float, novelty.InputNovelty]:
+    """The input-novelty calibration (scale, `novelty.InputNovelty`) fitted on val predictions.
+
+    alpha: a fixed exponent (e.g. from cross-content calibration); None fits it jointly with the scale.
+    """
+    return novelty.calibrate(_cat(val.x), *sequence_errors(val), alpha=alpha)
+
+
+def novelty_triple(seqs: Sequences, nov: novelty.InputNovelty) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(err, unscaled sigma, normalised input distance) of all frames, for `novelty.fit_transfer_alpha`."""
+    return (*sequence_errors(seqs), np.asarray(novelty.distance(nov, _cat(seqs.x))))
 
 
 def novelty_metrics(scale: float, nov: novelty.InputNovelty, seqs: Sequences) -> dict:
@@ -241,8 +249,8 @@ def _is_workdir(ckpt) -> bool:
 
 
 def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=(130, 30), mc_samples=20,
-                 fps=None, perturb="none", json_out=None, plots=None, seed=0, *, store_scale: bool = True,
-                 quiet: bool = False) -> dict:
+                 fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
+                 store_scale: bool = True, quiet: bool = False) -> dict:
     """Evaluates a checkpoint on a bank split; prints a table, writes JSON and plots; returns the result.
 
     The sigma scale is fitted on the val split with the same mode, window, MC samples, fps and
@@ -262,6 +270,8 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
       perturb: "none" | "noise" | "magnetic" test-time sensor perturbation (seeded).
       json_out: write the result here; plots: write PNGs into this folder.
       seed: dropout and perturbation seed.
+      novelty_alpha: fix the novelty exponent instead of fitting it on val (e.g. a cross-content estimate,
+        `novelty.fit_transfer_alpha`); the scale is still fitted.
       store_scale: allow storing the fitted scale; quiet: do not print the table.
     """
     from imupose import checkpoint as ckpt_lib
@@ -302,7 +312,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     if val is not None:
         scale = metrics.fit_sigma_scale(*sequence_errors(val))
         scale_source = "fitted on val"
-        nov_scale, nov = fit_novelty(val)
+        nov_scale, nov = fit_novelty(val, novelty_alpha)
     else:
         warnings.warn(f"{data}: no val split; using the stored sigma scale {stored:g}")
         scale, scale_source = stored, "stored"

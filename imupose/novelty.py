@@ -93,6 +93,42 @@ def factor(nov: InputNovelty, x) -> jax.Array:
     return factor_from_distance(distance(nov, x), nov.alpha)
 
 
+def _check(err, sigma, d, who):
+    err, sigma, d = (np.asarray(a, np.float64) for a in (err, sigma, d))
+    if err.shape != sigma.shape or err.shape[:1] != d.shape:
+        raise ValueError(f"{who}: err {err.shape}, sigma {sigma.shape}, d {d.shape} do not match")
+    q = np.mean((err / sigma) ** 2, axis=tuple(range(1, err.ndim)))  # (N,) mean squared z per frame
+    return q, np.log(np.maximum(d, 1.0))
+
+
+def scale_for_alpha(err, sigma, d, alpha: float) -> float:
+    """The NLL-optimal s for a fixed alpha: s^2 = mean(err^2 / (sigma max(d, 1)^alpha)^2)."""
+    q, logd = _check(err, sigma, d, "scale_for_alpha")
+    return float(np.sqrt(np.mean(q * np.exp(-2.0 * alpha * logd))))
+
+
+def fit_transfer_alpha(val, unseen, alphas=ALPHA_GRID) -> float:
+    """The alpha that best predicts errors on unseen content when s is fitted on in-domain val frames.
+
+    For each alpha, s(alpha) = `scale_for_alpha` on `val`; the choice minimises the Gaussian NLL of the
+    `unseen` frames under s(alpha) * sigma * max(d, 1)^alpha. This is how the alpha is then used: s is
+    refitted on a model's own val split, alpha comes from models that were shown unseen motion
+    (cross-content calibration, `experiments/domain_shift.py --calibration-holdouts`).
+
+    Args:
+      val, unseen: (err, sigma, d) triples as in `fit_calibration` (radians; d normalised distances).
+    """
+    qv, lv = _check(*val, "fit_transfer_alpha (val)")
+    qu, lu = _check(*unseen, "fit_transfer_alpha (unseen)")
+    best = None
+    for a in alphas:
+        s2 = np.mean(qv * np.exp(-2.0 * a * lv))
+        nll = 0.5 * np.log(s2) + a * lu.mean() + 0.5 * np.mean(qu * np.exp(-2.0 * a * lu)) / s2
+        if best is None or nll < best[0]:
+            best = (nll, float(a))
+    return best[1]
+
+
 def fit_calibration(err, sigma, d, alphas=ALPHA_GRID) -> tuple[float, float]:
     """(s, alpha) minimising the Gaussian NLL of err under s * sigma * max(d, 1) ** alpha.
 
@@ -103,11 +139,7 @@ def fit_calibration(err, sigma, d, alphas=ALPHA_GRID) -> tuple[float, float]:
       err, sigma: (N, O) errors and unscaled sigmas (radians).
       d: (N,) per-frame normalised distances.
     """
-    err, sigma, d = (np.asarray(a, np.float64) for a in (err, sigma, d))
-    if err.shape != sigma.shape or err.shape[:1] != d.shape:
-        raise ValueError(f"fit_calibration: err {err.shape}, sigma {sigma.shape}, d {d.shape} do not match")
-    q = np.mean((err / sigma) ** 2, axis=tuple(range(1, err.ndim)))  # (N,)
-    logd = np.log(np.maximum(d, 1.0))
+    q, logd = _check(err, sigma, d, "fit_calibration")
     best = None
     for a in alphas:
         f2 = np.exp(2.0 * a * logd)
@@ -118,8 +150,15 @@ def fit_calibration(err, sigma, d, alphas=ALPHA_GRID) -> tuple[float, float]:
     return best[1], best[2]
 
 
-def calibrate(x, err, sigma, shrinkage: float = 1e-3) -> tuple[float, InputNovelty]:
-    """Input statistics of (N, D) frames `x` and the joint (s, alpha) fit on their errors and sigmas."""
+def calibrate(x, err, sigma, shrinkage: float = 1e-3, alpha: float | None = None) -> tuple[float, InputNovelty]:
+    """Input statistics of (N, D) frames `x` and the joint (s, alpha) fit on their errors and sigmas.
+
+    With `alpha` given (e.g. from `fit_transfer_alpha`), only s is fitted (`scale_for_alpha`).
+    """
     stats = fit_stats(x, shrinkage)
-    s, alpha = fit_calibration(err, sigma, np.asarray(distance(stats, x)))
+    d = np.asarray(distance(stats, x))
+    if alpha is None:
+        s, alpha = fit_calibration(err, sigma, d)
+    else:
+        s = scale_for_alpha(err, sigma, d, float(alpha))
     return s, dataclasses.replace(stats, alpha=np.float32(alpha))

@@ -8,7 +8,8 @@ from collections.abc import Callable, Sequence
 import jax
 import numpy as np
 
-from imupose import evaluate, infer, metrics
+from imupose import evaluate, infer, metrics, novelty
+from imupose.errors import InputError
 
 # pairs_fn(config, bank, split) -> iterable of (Batch, data.EvalBatch)
 PairsFn = Callable
@@ -66,7 +67,8 @@ def _predict(model, pairs, *, mode, window, mc_samples, key) -> evaluate.Sequenc
 def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str = "offline",
                    window=(130, 30), mc_samples: int = 20, fps: float | None = None, perturb: str = "none",
                    seed: int = 0, pairs_fn: PairsFn | None = None, sigma_scale: float | None = None,
-                   fit_scale: bool = True, novelty: bool = False, plots=None) -> tuple[dict, evaluate.Sequences]:
+                   fit_scale: bool = True, novelty: bool = False, novelty_alpha: float | None = None,
+                   plots=None) -> tuple[dict, evaluate.Sequences]:
     """`evaluate.run_evaluate` for bank objects: metrics of a model (or an ensemble) on one split.
 
     The sigma scale is `sigma_scale` when given, else fitted (`metrics.fit_sigma_scale`) on the val
@@ -83,6 +85,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
       novelty: also fit the input-novelty calibration (`novelty.calibrate`: input statistics and the
         joint (s, alpha) fit) on the same val predictions and report the test uncertainty under it in
         result["novelty"] (accuracy is unchanged by it).
+      novelty_alpha: fix the novelty exponent (e.g. a cross-content `novelty.fit_transfer_alpha`) and fit
+        only the scale.
       plots: write the evaluation PNGs into this folder.
 
     Returns:
@@ -116,8 +120,39 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                fps=rate, perturb=perturb, seed=int(seed), config=cfg.name, sigma_scale=float(sigma_scale),
                sigma_scale_source=source, predict_seconds=seconds)
     if novelty and val is not None:
-        res["novelty"] = evaluate.novelty_metrics(*evaluate.fit_novelty(val), seqs)
+        res["novelty"] = evaluate.novelty_metrics(*evaluate.fit_novelty(val, novelty_alpha), seqs)
     if plots:
         res["plots"] = [str(p) for p in evaluate.write_plots(plots, seqs, res, output_kind=cfg.data.output_kind,
                                                              fps=rate, sigma_scale=sigma_scale)]
     return res, seqs
+
+
+def transfer_alpha(model, in_domain, unseen, *, mc_samples: int = 20, seed: int = 0) -> dict:
+    """One cross-content estimate of the novelty exponent (`novelty.fit_transfer_alpha`).
+
+    `model` was trained without the contents of `unseen`: the input statistics and the scale come from its
+    predictions on `in_domain`'s val split, alpha is the one that best predicts its errors on `unseen`'s
+    test split. Offline, MC dropout.
+
+    Returns:
+      {"alpha", "val_frames", "unseen_frames", "unseen_clips", "distance_median_unseen",
+       "coverage_1sigma_unseen" (under that alpha), "coverage_1sigma_unseen_plain" (alpha 0)}.
+    """
+    if not in_domain.split("val") or not unseen.split("test"):
+        raise InputError(f"transfer_alpha: need in-domain val clips ({len(in_domain.split('val'))}) and unseen "
+                         f"test clips ({len(unseen.split('test'))})")
+    settings = {"mode": "offline", "window": (130, 30), "mc_samples": mc_samples}
+    pairs_fn, key = default_pairs(seed=seed), jax.random.key(seed)
+    val = _predict(model, pairs_fn(model.config, in_domain, "val"), key=jax.random.fold_in(key, 1), **settings)
+    un = _predict(model, pairs_fn(model.config, unseen, "test"), key=jax.random.fold_in(key, 3), **settings)
+    stats = novelty.fit_stats(np.concatenate(val.x))
+    v, u = evaluate.novelty_triple(val, stats), evaluate.novelty_triple(un, stats)
+    alpha = novelty.fit_transfer_alpha(v, u)
+
+    def coverage(a):
+        f = np.asarray(novelty.factor_from_distance(u[2], a))[:, None]
+        return float(np.mean(np.abs(u[0]) < novelty.scale_for_alpha(*v, a) * u[1] * f))
+
+    return {"alpha": alpha, "val_frames": len(v[2]), "unseen_frames": len(u[2]),
+            "unseen_clips": len(un.names), "distance_median_unseen": float(np.median(u[2])),
+            "coverage_1sigma_unseen": coverage(alpha), "coverage_1sigma_unseen_plain": coverage(0.0)}

@@ -97,8 +97,41 @@ def limit(bank, max_clips: int | None = None, splits=bank_lib.SPLITS) -> BankVie
 
 def exclude_content(bank, content: str) -> BankView:
     """The bank's own splits without any sequence of `content` (the "seen" training data)."""
-    keep = {s: [i for i in bank.split(s) if content_of(bank.names[i]) != content] for s in bank_lib.SPLITS}
-    return BankView(getattr(bank, "base", bank), keep, f"all contents except {content!r}")
+    return exclude_contents(bank, [content])
+
+
+def exclude_contents(bank, names) -> BankView:
+    """The bank's own splits without any sequence whose content is in `names`."""
+    names = set(names)
+    keep = {s: [i for i in bank.split(s) if content_of(bank.names[i]) not in names] for s in bank_lib.SPLITS}
+    what = ", ".join(repr(n) for n in sorted(names))
+    return BankView(getattr(bank, "base", bank), keep, f"all contents except {what}")
+
+
+def content_clips(bank, names, max_clips: int | None = None) -> BankView:
+    """Every sequence of the contents `names`, from all of the bank's splits, as a view's test split.
+
+    For a model trained on `exclude_contents(bank, names)` none of them was seen in training.
+    max_clips: keep this many, evenly spread (None = all).
+    """
+    names = set(names)
+    ids = sorted(i for s in bank_lib.SPLITS for i in bank.split(s) if content_of(bank.names[i]) in names)
+    if max_clips is not None:
+        ids = spread(ids, int(max_clips))
+    what = ", ".join(repr(n) for n in sorted(names))
+    return BankView(getattr(bank, "base", bank), {"test": ids}, f"clips of {what}")
+
+
+def family(bank, prefix: str) -> list[str]:
+    """The bank's contents equal to `prefix` or starting with `prefix-`, e.g. "wave" -> wave-left-hand, ...
+
+    Raises:
+      InputError: no content matches.
+    """
+    found = [c for c in contents(bank) if c == prefix or c.startswith(prefix + "-")]
+    if not found:
+        raise InputError(f"no content {prefix!r} or {prefix}-* in the bank; it has {', '.join(contents(bank)) or 'none'}")
+    return sorted(found)
 
 
 def hold_out(bank, content: str, finetune_fraction: float = 0.2, val_fraction: float = 0.1,

@@ -73,6 +73,15 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     assert "MPJAE" in printed and "input distance" in printed
 
 
+def test_evaluate_with_a_fixed_novelty_alpha(model_dir, small_bank, tmp_path):
+    out = tmp_path / "res.json"
+    assert cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mc-samples", "2",
+                     "--novelty-alpha", "0.7", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["novelty"]["alpha"] == pytest.approx(0.7)
+    assert json.loads((model_dir / "calibration.json").read_text())["novelty"]["alpha"] == pytest.approx(0.7)
+
+
 def test_evaluate_online_and_fps(model_dir, small_bank):
     from imupose import evaluate
 

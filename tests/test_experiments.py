@@ -66,6 +66,20 @@ def test_content_parsing_and_hold_out(env):
         subsets.hold_out(b, "swim")
 
 
+def test_content_families_and_clips(env):
+    b = bank_lib.Bank(env["bank"])
+    assert subsets.family(b, "wave") == ["wave-left-hand"] and subsets.family(b, "walk") == ["walk"]
+    assert subsets.family(b, "wave-left-hand") == ["wave-left-hand"]
+    with pytest.raises(Exception, match="no content 'wav'"):
+        subsets.family(b, "wav")  # a prefix must end at a hyphen
+    rest = subsets.exclude_contents(b, ["run", "wave-left-hand"])
+    kept = {subsets.content_of(b.names[i]) for s in ("train", "val", "test") for i in rest.split(s)}
+    assert kept == {"walk"}
+    clips = subsets.content_clips(b, ["wave-left-hand"])
+    assert not clips.split("train") and not clips.split("val") and len(clips.split("test")) == 3
+    assert len(subsets.content_clips(b, ["walk"], max_clips=2).split("test")) == 2
+
+
 def test_geometry_perturbation_changes_accelerations_only(env):
     import numpy as np
 
@@ -115,11 +129,17 @@ def test_all_scripts_share_models(env):
     assert p6["both"]["mpjae_deg"]["all"] == pytest.approx(p6["nominal"]["mpjae_deg"]["all"], abs=1e-3)
     assert set(res["models"]["dip9acc"]) >= {"nominal", "bone lengths", "sensor placement", "both"}
 
-    res, _ = _run(env, "domain_shift", "--finetune-budget", "3")
+    res, work = _run(env, "domain_shift", "--finetune-budget", "3", "--calibration-holdouts", "walk")
     assert res["content"] == "run" and len(res["results"]) == 4
     assert res["finetune_model"]["init_from"]
     held = res["results"]["before fine-tuning / held-out run"]["novelty"]
     assert 0 <= held["coverage_1sigma"] <= 1 and held["alpha"] >= 0 and held["distance_median"] > 0
+    cross = res["cross_content"]
+    assert cross["families"]["walk"]["contents"] == ["walk"] and cross["families"]["walk"]["unseen_clips"] == 5
+    assert "no-run-no-walk" in cross["families"]["walk"]["model"]["workdir"]
+    held_x = res["results"]["before fine-tuning / held-out run"]["novelty_cross"]
+    assert held_x["alpha"] == pytest.approx(cross["alpha"], abs=1e-6)
+    assert "cross-content α" in (work / "table.md").read_text()
     ens, _ = _run(env, "ensemble", "--k", "2", "--member-set", "model.hidden=8")
     assert ens["mc_model"]["workdir"] == res["base_model"]["workdir"]  # experiment 6's model, shared
     assert len(ens["methods"]) == 3

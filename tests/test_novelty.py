@@ -53,6 +53,38 @@ def test_fit_recovers_scale_and_exponent():
     assert a0 <= 0.03 and s0 == pytest.approx(0.5, rel=0.03)
 
 
+def test_transfer_alpha_learns_the_off_domain_growth_the_val_split_cannot_show():
+    """In-domain errors independent of d, unseen errors growing as d^1: the joint val fit says alpha 0,
+    the transfer fit (s from val, alpha scored on the unseen frames) finds the growth."""
+    rng = np.random.default_rng(3)
+    sigma_v, sigma_u = np.full((20000, 2), 0.1), np.full((8000, 2), 0.1)
+    d_v = np.exp(rng.normal(0.0, 0.2, size=20000))
+    d_u = np.exp(rng.normal(0.6, 0.2, size=8000))
+    err_v = rng.normal(size=sigma_v.shape) * 0.8 * sigma_v
+    err_u = rng.normal(size=sigma_u.shape) * 0.8 * sigma_u * np.maximum(d_u, 1.0)[:, None]
+    assert novelty.fit_calibration(err_v, sigma_v, d_v)[1] <= 0.05
+    alpha = novelty.fit_transfer_alpha((err_v, sigma_v, d_v), (err_u, sigma_u, d_u))
+    assert alpha > 0.7
+    s = novelty.scale_for_alpha(err_v, sigma_v, d_v, alpha)
+    cov = np.mean(np.abs(err_u) < s * sigma_u * np.maximum(d_u, 1.0)[:, None] ** alpha)
+    assert cov == pytest.approx(0.683, abs=0.05)
+    # scale_for_alpha is the s of the joint fit at its own alpha
+    s_j, a_j = novelty.fit_calibration(err_u, sigma_u, d_u)
+    assert novelty.scale_for_alpha(err_u, sigma_u, d_u, a_j) == pytest.approx(s_j, rel=1e-9)
+    with pytest.raises(ValueError, match="do not match"):
+        novelty.fit_transfer_alpha((err_v, sigma_v, d_v), (err_u, sigma_u, d_u[:-1]))
+
+
+def test_calibrate_with_a_fixed_alpha_fits_only_the_scale():
+    x = _frames()
+    rng = np.random.default_rng(4)
+    err, sigma = rng.normal(size=(len(x), 2)) * 0.3, np.ones((len(x), 2))
+    s, nov = novelty.calibrate(x, err, sigma, alpha=0.7)
+    assert float(nov.alpha) == pytest.approx(0.7)
+    assert s == pytest.approx(novelty.scale_for_alpha(err, sigma, np.asarray(novelty.distance(nov, x)), 0.7))
+    assert s < novelty.calibrate(x, err, sigma, alpha=0.0)[0]  # a growing factor needs a smaller scale
+
+
 def test_novelty_term_restores_coverage_on_shifted_inputs():
     """Error that grows with the input's distance: in-domain fit, coverage held on shifted inputs."""
     rng = np.random.default_rng(2)
