@@ -27,14 +27,15 @@ case "${1:?usage: cpu_suite.sh A|B|C|D}" in
       --finetune-budget 150steps
     python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug" --content run \
       --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
-      --set data.augment.time_warp=0.2
+      --set data.augment.time_warp=0.2 --calibration-holdouts wave,walk
     python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug-walk" --content walk \
       --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
       --set data.augment.time_warp=0.2
-    # the shipped width (hidden 256, dense 512; later --set overrides win)
+    # the shipped width (hidden 256, dense 512; later --set overrides win), with cross-content calibration
+    # of the novelty exponent (two more models: without run and wave-*, without run and walk*)
     python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug-h256" --content run \
       --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
-      --set data.augment.time_warp=0.2 --set model.hidden=256 --set model.dense=512
+      --set data.augment.time_warp=0.2 --set model.hidden=256 --set model.dense=512 --calibration-holdouts wave,walk
     python experiments/ensemble.py "${SMALL[@]}" --budget 400steps --workdir "$EXP/ensemble" --content run --k 5 \
       --member-set model.hidden=64 --member-set model.dense=64
     ;;

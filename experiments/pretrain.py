@@ -79,6 +79,9 @@ def main(argv=None):
     p.add_argument("--export", default=None, help="write fp16 weights + model card here")
     p.add_argument("--mc", type=int, default=20, help="MC-dropout samples of the test evaluation")
     p.add_argument("--val-clips", type=int, default=200, help="val clips for fitting the sigma scale")
+    p.add_argument("--novelty-alpha", type=float, default=None, metavar="A",
+                   help="fix the input-novelty exponent (e.g. experiment 6's cross-content estimate) instead of "
+                        "fitting it on val")
     p.add_argument("--recalibrate", action="store_true",
                    help="with --export: keep the exported weights, only re-fit the calibration and re-measure")
     a = p.parse_args(argv)
@@ -117,7 +120,8 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     shipped = checkpoint.load_model(out)
     val_bank = subsets.limit(bank, a.val_clips, splits=("val",))
     print(f"[eval] test split, offline, MC M={a.mc}; sigma scale from {a.val_clips} val clips", flush=True)
-    res, _ = studies.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc, novelty=True)
+    res, _ = studies.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc, novelty=True,
+                                    novelty_alpha=a.novelty_alpha)
     nov = res["novelty"]
     checkpoint.save_sigma_scale(out, nov["scale"], novelty=novelty.InputNovelty.from_dict(nov.pop("model")))
     print("[eval] fp16 weights vs fp32 checkpoint, dropout off", flush=True)
@@ -151,7 +155,9 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         if "recalibrate_command" in report else "",
         row=_row(res), frames=res["frames"], seqs=res["sequences"], scale=res["sigma_scale"],
         nov_scale=nov["scale"], alpha=nov["alpha"], nov_cov=nov["coverage_1sigma"], nov_ece=nov["ece"],
-        nov_d=nov["distance_median"],
+        nov_d=nov["distance_median"], alpha_how="Both fitted jointly on them." if a.novelty_alpha is None else
+        "The scale is fitted on them; the exponent is fixed from cross-content calibration\n(experiment 6d in "
+        "`experiments/README.md`: models of this width trained without one motion family\neach, scored on it).",
         d_distal=delta["distal"], d_tracking=delta["tracking"], d_other=delta["other"],
         augment=", ".join(f"`{s}`" for s in FINETUNE_AUGMENT),
         width_note="" if cfg.model.hidden == 512 else
@@ -205,9 +211,9 @@ MPJAE in degrees (geo: geodesic angle per joint; comp: mean absolute exp-map com
 
 Stored calibration (calibration.json, applied by `predict`, `demo` and the Python API): the input-novelty
 term of `imupose.novelty`, sigma x {nov_scale:.3f} x max(d, 1)^{alpha:.2f}, with d the input's distance from
-the same {val_clips} val clips, fitted jointly on them. On this test split (median d {nov_d:.2f}) it gives
-1σ coverage {nov_cov:.3f} (ECE {nov_ece:.3f}); on motion types never trained on, d and with it sigma grow
-(experiment 6 in `experiments/README.md`).
+the same {val_clips} val clips. {alpha_how}
+On this test split (median d {nov_d:.2f}) it gives 1σ coverage {nov_cov:.3f} (ECE {nov_ece:.3f}); on motion types
+never trained on, d and with it sigma grow (experiment 6 in `experiments/README.md`).
 
 Half precision: fp16 minus fp32 weights, dropout off, MPJAE (geo) distal {d_distal:+.3f}, tracking
 {d_tracking:+.3f}, other {d_other:+.3f} degrees. All numbers: `test_metrics.json` next to this file.

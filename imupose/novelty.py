@@ -11,6 +11,12 @@ with mean and P (shrunk inverse covariance) of the calibration inputs x (D per f
 of the unnormalised distance over them (so d = 1 is a typical frame), and s, alpha fitted jointly by
 Gaussian NLL on the same (in-domain, held-out from training) frames. alpha = 0 is plain sigma-scaling.
 Nothing from unseen content is used: the growth with d is learnt from in-domain variation and extrapolated.
+
+That extrapolation is timid: in-domain, error grows little with d, while on unseen motion even frames at
+typical distances are worse. Cross-content calibration (`fit_transfer_alpha`) estimates alpha where the
+growth is visible: models trained without one content family each are scored on that family, with s
+fitted on their in-domain val; the mean alpha is then fixed (`calibrate(..., alpha=)`) and only s is
+fitted for the model in use (`experiments/domain_shift.py --calibration-holdouts`).
 """
 
 from __future__ import annotations
