@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from imupose import checkpoint, configs, data, subsets, train
+from imupose import checkpoint, configs, data, studies, subsets, train
 
 BUDGET_HELP = ("training budget per model: minutes ('30m', '1.5h') or optimizer steps ('500', '500steps'); "
                "stated in the results")
@@ -110,6 +110,22 @@ def train_model(cfg: configs.Config, bank, args, *, tag: str | None = None, init
     done.write_text(json.dumps(info, indent=2, sort_keys=True))
     info["reused"] = False
     return info
+
+
+def cross_content_alpha(args, bank, families: str, tag: str) -> dict:
+    """Cross-content novelty exponent for --config: per content family (a content or its prefix, e.g.
+    "wave"; comma-separated), a model trained on `bank` without it (TAG-no-FAMILY) is scored on the family's
+    clips (`studies.transfer_alpha`). Returns {"alpha": the mean, "families": {family: details}}."""
+    out = {}
+    for fam in [f.strip() for f in families.split(",") if f.strip()]:
+        names = subsets.family(bank, fam)
+        sub = subsets.exclude_contents(bank, names)
+        info = train_model(make_config(args.config, args, sub), sub, args, tag=f"{tag}-no-{fam}")
+        clips = subsets.content_clips(bank, names, args.max_clips)
+        out[fam] = {"contents": names, "model": info,
+                    **studies.transfer_alpha(load(info), sub, clips, mc_samples=args.mc, seed=args.seed)}
+        say(f"cross-content alpha without {fam}: {out[fam]['alpha']:.2f}")
+    return {"alpha": float(np.mean([f["alpha"] for f in out.values()])), "families": out}
 
 
 def load(info_or_path):

@@ -26,7 +26,6 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
-import numpy as np
 
 from imupose import studies, subsets
 
@@ -37,20 +36,6 @@ def held_out_views(bank, a):
     if a.max_clips:
         unseen = subsets.limit(unseen, a.max_clips, splits=("val", "test"))
     return seen, unseen
-
-
-def cross_content(a, seen) -> dict:
-    """Cross-content novelty exponent: one model per --calibration-holdouts family (see the docstring)."""
-    families = {}
-    for fam in [f.strip() for f in a.calibration_holdouts.split(",") if f.strip()]:
-        names = subsets.family(seen, fam)
-        sub = subsets.exclude_contents(seen, names)
-        info = common.train_model(common.make_config(a.config, a, sub), sub, a, tag=f"{a.config}-no-{a.content}-no-{fam}")
-        clips = subsets.content_clips(seen, names, a.max_clips)
-        families[fam] = {"contents": names, "model": info,
-                         **studies.transfer_alpha(common.load(info), sub, clips, mc_samples=a.mc, seed=a.seed)}
-        common.say(f"cross-content alpha without {fam}: {families[fam]['alpha']:.2f}")
-    return {"alpha": float(np.mean([f["alpha"] for f in families.values()])), "families": families}
 
 
 def add_hold_out_args(p) -> None:
@@ -82,7 +67,8 @@ def main(argv=None) -> dict:
     ev = {"mc_samples": a.mc, "seed": a.seed, "novelty": True}
     before_seen, _ = studies.evaluate_model(base, seen, "test", **ev)
     before_unseen, _ = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev)
-    cross = cross_content(a, seen) if a.calibration_holdouts else None
+    cross = common.cross_content_alpha(a, seen, a.calibration_holdouts, f"{a.config}-no-{a.content}") \
+        if a.calibration_holdouts else None
     if cross:
         ev_x = {**ev, "novelty_alpha": cross["alpha"]}
         before_seen["novelty_cross"] = studies.evaluate_model(base, seen, "test", **ev_x)[0]["novelty"]

@@ -140,6 +140,11 @@ def test_all_scripts_share_models(env):
     held_x = res["results"]["before fine-tuning / held-out run"]["novelty_cross"]
     assert held_x["alpha"] == pytest.approx(cross["alpha"], abs=1e-6)
     assert "cross-content α" in (work / "table.md").read_text()
+    cc, _ = _run(env, "cross_content", "--families", "wave")
+    fam = cc["cross_content"]["families"]["wave"]
+    assert fam["contents"] == ["wave-left-hand"] and fam["unseen_clips"] == 3
+    assert cc["cross_content"]["alpha"] == pytest.approx(fam["alpha"]) and 0 <= fam["alpha"] <= 3
+    assert 0 <= fam["coverage_1sigma_unseen"] <= 1
     ens, _ = _run(env, "ensemble", "--k", "2", "--member-set", "model.hidden=8")
     assert ens["mc_model"]["workdir"] == res["base_model"]["workdir"]  # experiment 6's model, shared
     assert len(ens["methods"]) == 3
