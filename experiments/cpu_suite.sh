@@ -36,6 +36,10 @@ case "${1:?usage: cpu_suite.sh A|B|C|D}" in
     python experiments/domain_shift.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/domain800-aug-h256" --content run \
       --finetune-budget 150steps --set data.augment.mirror_prob=0.5 --set data.augment.heading=true \
       --set data.augment.time_warp=0.2 --set model.hidden=256 --set model.dense=512 --calibration-holdouts wave,walk
+    # 6x: the cross-content exponent stored with the shipped pitchroll3 (models trained on all but one family)
+    python experiments/cross_content.py "${SMALL[@]}" --budget 800steps --workdir "$EXP/cross-pitchroll3" --config pitchroll3 \
+      --families wave,walk --set model.hidden=256 --set model.dense=512 --set data.augment.mirror_prob=0.5 \
+      --set data.augment.heading=true --set data.augment.time_warp=0.2
     python experiments/ensemble.py "${SMALL[@]}" --budget 400steps --workdir "$EXP/ensemble" --content run --k 5 \
       --member-set model.hidden=64 --member-set model.dense=64
     ;;

@@ -156,8 +156,9 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         row=_row(res), frames=res["frames"], seqs=res["sequences"], scale=res["sigma_scale"],
         nov_scale=nov["scale"], alpha=nov["alpha"], nov_cov=nov["coverage_1sigma"], nov_ece=nov["ece"],
         nov_d=nov["distance_median"], alpha_how="Both fitted jointly on them." if a.novelty_alpha is None else
-        "The scale is fitted on them; the exponent is fixed from cross-content calibration\n(experiment 6d in "
-        "`experiments/README.md`: models of this width trained without one motion family\neach, scored on it).",
+        "The scale is fitted on them; the exponent is fixed (`--novelty-alpha`) from cross-content\ncalibration: "
+        "models of this config and width trained without one motion family each, scored on it\n(experiments 6d "
+        "and 6x in `experiments/README.md`).",
         d_distal=delta["distal"], d_tracking=delta["tracking"], d_other=delta["other"],
         augment=", ".join(f"`{s}`" for s in FINETUNE_AUGMENT),
         width_note="" if cfg.model.hidden == 512 else

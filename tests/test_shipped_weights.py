@@ -48,7 +48,9 @@ def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
     ratio = sigma / (loaded.meta["sigma_scale"] * np.asarray(pred.sigma_unscaled))
     assert np.all(ratio >= 1 - 1e-5)
     metrics = json.loads((checkpoint.WEIGHTS_DIR / name / "test_metrics.json").read_text())["test_offline_mc"]
-    assert abs(metrics["novelty"]["coverage_1sigma"] - 0.683) <= 0.03, "in-domain calibration kept"
+    # In-domain the stored calibration must not under-cover; the cross-content exponent (experiments 6d, 6x)
+    # may over-cover a little there (sigma wider than needed on seen motion) in exchange for widening on unseen.
+    assert 0.653 <= metrics["novelty"]["coverage_1sigma"] <= 0.733, "in-domain calibration kept"
 
 
 def test_paper6_is_the_default_for_predict_and_demo():
