@@ -98,8 +98,7 @@ def novelty_metrics(scale: float, nov: novelty.InputNovelty, seqs: Sequences) ->
       {"scale", "alpha", "distance_median", "distance_p90" (of these frames; 1 = a median calibration
       frame), "sigma_mean_deg", "model" (the `InputNovelty` as a dict)} plus `metrics.uncertainty_metrics`.
     """
-    err, sigma = sequence_errors(seqs)
-    d = np.asarray(novelty.distance(nov, _cat(seqs.x)))
+    err, sigma, d = novelty_triple(seqs, nov)
     sig = scale * sigma * np.asarray(novelty.factor_from_distance(d, nov.alpha))[:, None]
     return {"scale": float(scale), "alpha": float(nov.alpha), "distance_median": float(np.median(d)),
             "distance_p90": float(np.percentile(d, 90)), "sigma_mean_deg": float(np.degrees(sig.mean())),

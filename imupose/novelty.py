@@ -107,10 +107,15 @@ def _check(err, sigma, d, who):
     return q, np.log(np.maximum(d, 1.0))
 
 
+def _mean_sq_z(q, logd, alpha):
+    """mean(err^2 / (sigma max(d, 1)^alpha)^2): s^2 of the NLL-optimal scale at this alpha."""
+    return np.mean(q * np.exp(-2.0 * alpha * logd))
+
+
 def scale_for_alpha(err, sigma, d, alpha: float) -> float:
     """The NLL-optimal s for a fixed alpha: s^2 = mean(err^2 / (sigma max(d, 1)^alpha)^2)."""
     q, logd = _check(err, sigma, d, "scale_for_alpha")
-    return float(np.sqrt(np.mean(q * np.exp(-2.0 * alpha * logd))))
+    return float(np.sqrt(_mean_sq_z(q, logd, alpha)))
 
 
 def fit_transfer_alpha(val, unseen, alphas=ALPHA_GRID) -> float:
@@ -128,8 +133,8 @@ def fit_transfer_alpha(val, unseen, alphas=ALPHA_GRID) -> float:
     qu, lu = _check(*unseen, "fit_transfer_alpha (unseen)")
     best = None
     for a in alphas:
-        s2 = np.mean(qv * np.exp(-2.0 * a * lv))
-        nll = 0.5 * np.log(s2) + a * lu.mean() + 0.5 * np.mean(qu * np.exp(-2.0 * a * lu)) / s2
+        s2 = _mean_sq_z(qv, lv, a)
+        nll = 0.5 * np.log(s2) + a * lu.mean() + 0.5 * _mean_sq_z(qu, lu, a) / s2
         if best is None or nll < best[0]:
             best = (nll, float(a))
     return best[1]
@@ -148,8 +153,7 @@ def fit_calibration(err, sigma, d, alphas=ALPHA_GRID) -> tuple[float, float]:
     q, logd = _check(err, sigma, d, "fit_calibration")
     best = None
     for a in alphas:
-        f2 = np.exp(2.0 * a * logd)
-        s = np.sqrt(np.mean(q / f2))
+        s = np.sqrt(_mean_sq_z(q, logd, a))
         nll = np.log(s) + a * logd.mean()
         if best is None or nll < best[0]:
             best = (nll, float(s), float(a))

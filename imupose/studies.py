@@ -151,7 +151,7 @@ def transfer_alpha(model, in_domain, unseen, *, mc_samples: int = 20, seed: int 
 
     def coverage(a):
         f = np.asarray(novelty.factor_from_distance(u[2], a))[:, None]
-        return float(np.mean(np.abs(u[0]) < novelty.scale_for_alpha(*v, a) * u[1] * f))
+        return metrics.coverage(u[0], novelty.scale_for_alpha(*v, a) * u[1] * f)
 
     return {"alpha": alpha, "val_frames": len(v[2]), "unseen_frames": len(u[2]),
             "unseen_clips": len(un.names), "distance_median_unseen": float(np.median(u[2])),
