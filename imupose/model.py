@@ -103,14 +103,31 @@ def _time_reverse(x_tb: jax.Array, rev_idx: jax.Array | None) -> jax.Array:
     return jnp.take_along_axis(x_tb, idx, axis=0)
 
 
+def _gate_coefs(hidden: int) -> tuple[np.ndarray, np.ndarray]:
+    """(1, 1, 4H) pre-activation scale and (1, 1, 4H) derivative factor for one tanh over all four gates.
+
+    sigmoid(x) = (1 + tanh(x / 2)) / 2, so t = tanh(scale * gates) gives every activation in one
+    elementwise op over the contiguous (..., 4H) vector (gate order i, f, g, o; scale 1/2 for the sigmoid
+    gates, 1 for g); d activation / d gate = dfac * (1 - t^2), dfac 1/4 for sigmoid gates, 1 for g. On
+    XLA's CPU backend this is ~5x faster than separate logistic/tanh ops on the four slices
+    (benchmarks/README.md, "One tanh for all gates").
+    """
+    gate = np.repeat(np.array([0.5, 0.5, 1.0, 0.5], np.float32), hidden).reshape(1, 1, 4 * hidden)
+    return gate, gate * gate
+
+
 def _cell(gx, h, c, w_hh, dtype):
-    """One LSTM step for both directions: gx (2, B, 4H) input pre-activations, h/c (2, B, H)."""
+    """One LSTM step for both directions: gx (2, B, 4H) input pre-activations, h/c (2, B, H).
+
+    Returns (h, c, t) with t = tanh(scale * gates) (2, B, 4H), from which the backward pass recovers the
+    activations (i = (1 + t_i) / 2, ..., g = t_g)."""
+    scale, _ = _gate_coefs(h.shape[-1])
     gates = gx + jnp.einsum("dbh,dhg->dbg", h.astype(dtype), w_hh, preferred_element_type=jnp.float32)
-    i, f, g, o = jnp.split(gates, 4, axis=-1)
-    i, f, g, o = jax.nn.sigmoid(i), jax.nn.sigmoid(f), jnp.tanh(g), jax.nn.sigmoid(o)
-    c = f * c + i * g
-    h = o * jnp.tanh(c)
-    return h, c, (i, f, g, o)
+    t = jnp.tanh(gates * scale)
+    ti, tf, g, to = jnp.split(t, 4, axis=-1)
+    c = (0.5 + 0.5 * tf) * c + (0.5 + 0.5 * ti) * g
+    h = (0.5 + 0.5 * to) * jnp.tanh(c)
+    return h, c, t
 
 
 def _recurrence_plain(xs, w_hh, dtype, unroll):
@@ -136,38 +153,41 @@ def _recurrence_fwd(xs, w_hh, dtype, unroll):
     zeros = jnp.zeros(xs.shape[1:3] + (w_hh.shape[1],), jnp.float32)
 
     def step(carry, gx):
-        h, c, acts = _cell(gx, *carry, w, dtype)
-        return (h, c), (h, c, jnp.concatenate(acts, axis=-1))
+        h, c, t = _cell(gx, *carry, w, dtype)
+        return (h, c), (h, c, t)
 
-    _, (hs, cs, acts) = jax.lax.scan(step, (zeros, zeros), xs, unroll=unroll)
-    return hs, (w_hh, hs, cs, acts)
+    _, (hs, cs, ts) = jax.lax.scan(step, (zeros, zeros), xs, unroll=unroll)
+    return hs, (w_hh, hs, cs, ts)
 
 
 def _recurrence_bwd(dtype, unroll, res, dhs):
     """Backward scan computes only the gate gradients and dh (the sequential part); the recurrent-weight
     gradient is then one (2H x T*B) x (T*B x 4H) matmul over all frames instead of T small ones
     accumulated in the scan carry (autodiff's default), as cuDNN does."""
-    w_hh, hs, cs, acts = res
-    w = w_hh.astype(dtype)
+    w_hh, hs, cs, ts = res
+    # W_hh^T (2, 4H, H) materialised once: the per-step dh matmul then reads its contracted axis
+    # contiguously (~1.8x faster per step on XLA's CPU backend than contracting W_hh's last axis in place;
+    # the barrier stops XLA from folding the transpose back into the dot).
+    w_t = jax.lax.optimization_barrier(jnp.swapaxes(w_hh.astype(dtype), 1, 2))
+    _, dfac = _gate_coefs(hs.shape[-1])
     zeros = jnp.zeros_like(hs[0])
     h_prev = jnp.concatenate([zeros[None], hs[:-1]], axis=0)
     c_prev = jnp.concatenate([zeros[None], cs[:-1]], axis=0)
 
     def step(carry, inp):
         dh_next, dc_next = carry
-        dh_t, c, cp, a = inp
-        i, f, g, o = jnp.split(a, 4, axis=-1)
+        dh_t, c, cp, t = inp
+        ti, tf, g, to = jnp.split(t, 4, axis=-1)
+        i, f, o = 0.5 + 0.5 * ti, 0.5 + 0.5 * tf, 0.5 + 0.5 * to
         tc = jnp.tanh(c)
         dh = dh_t + dh_next
         dc = dc_next + dh * o * (1.0 - tc * tc)
-        dgates = jnp.concatenate(
-            [dc * g * i * (1.0 - i), dc * cp * f * (1.0 - f), dc * i * (1.0 - g * g), dh * tc * o * (1.0 - o)],
-            axis=-1,
-        )
-        dh_prev = jnp.einsum("dbg,dhg->dbh", dgates.astype(dtype), w, preferred_element_type=jnp.float32)
+        dact = jnp.concatenate([dc * g, dc * cp, dc * i, dh * tc], axis=-1)  # d loss / d (i, f, g, o)
+        dgates = dact * dfac * (1.0 - t * t)
+        dh_prev = jnp.einsum("dbg,dgh->dbh", dgates.astype(dtype), w_t, preferred_element_type=jnp.float32)
         return (dh_prev, dc * f), dgates
 
-    _, dxs = jax.lax.scan(step, (zeros, zeros), (dhs, cs, c_prev, acts), reverse=True, unroll=unroll)
+    _, dxs = jax.lax.scan(step, (zeros, zeros), (dhs, cs, c_prev, ts), reverse=True, unroll=unroll)
     dw = jnp.einsum("tdbh,tdbg->dhg", h_prev.astype(dtype), dxs.astype(dtype), preferred_element_type=jnp.float32)
     return dxs, dw.astype(w_hh.dtype)
 
