@@ -45,9 +45,33 @@ class ModelOutput(NamedTuple):
     aux: jax.Array | None
 
 
-def _mm(subscripts: str, a: jax.Array, b: jax.Array, dtype) -> jax.Array:
-    """einsum with inputs cast to `dtype` and float32 accumulation/output."""
-    return jnp.einsum(subscripts, a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+def _matmul(x: jax.Array, w: jax.Array, dtype) -> jax.Array:
+    """x (..., F) @ w (F, G) -> (..., G) float32, inputs cast to `dtype` (float32 accumulation)."""
+    if dtype == jnp.float32:
+        return jnp.einsum("...f,fg->...g", x, w, preferred_element_type=jnp.float32)
+    return _matmul_low(x, w, dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _matmul_low(x, w, dtype):
+    return jnp.einsum("...f,fg->...g", x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
+
+
+def _matmul_low_fwd(x, w, dtype):
+    return _matmul_low(x, w, dtype), (x, w)
+
+
+def _matmul_low_bwd(dtype, res, g):
+    """dx with the cotangent cast to `dtype` too (autodiff would multiply the float32 cotangent by the
+    float32 weight, and XLA's CPU backend runs that (N, G) x (G, F) product at float32 speed); dw stays
+    float32 (XLA converts a bfloat16 weight-gradient product of these shapes back to float32 anyway)."""
+    x, w = res
+    dx = jnp.einsum("...g,fg->...f", g.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
+    dw = jnp.einsum("...f,...g->fg", x.astype(dtype).astype(jnp.float32), g, preferred_element_type=jnp.float32)
+    return dx.astype(x.dtype), dw.astype(w.dtype)
+
+
+_matmul_low.defvjp(_matmul_low_fwd, _matmul_low_bwd)
 
 
 class _Linear(nn.Module):
@@ -60,7 +84,7 @@ class _Linear(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        y = _mm("...d,df->...f", x, kernel, self.matmul_dtype)
+        y = _matmul(x, kernel, self.matmul_dtype)
         return y + jnp.reshape(bias, (1,) * (y.ndim - 1) + (-1,))
 
 
@@ -230,7 +254,7 @@ def bilstm_scan(
     """
     t_len, batch, _ = x_tb.shape
     hidden = w_hh.shape[1]
-    proj = _mm("tbf,fg->tbg", x_tb, w_ih, matmul_dtype)  # (T, B, 8H)
+    proj = _matmul(x_tb, w_ih, matmul_dtype)  # (T, B, 8H)
     proj = proj.reshape(t_len, batch, 2, 4 * hidden)
     proj = proj + jnp.reshape(b, (1, 1, 2, 4 * hidden))
     fwd = proj[:, :, 0]

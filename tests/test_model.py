@@ -168,3 +168,22 @@ def test_custom_backward_matches_autodiff(params):
     g_custom = jax.jit(jax.grad(f, argnums=(0, 1)), static_argnums=2)(x, layer, True)
     g_auto = jax.jit(jax.grad(f, argnums=(0, 1)), static_argnums=2)(x, layer, False)
     chex.assert_trees_all_close(g_custom, g_auto, atol=1e-5)
+
+
+def test_bfloat16_matmul_gradients_close_to_float32():
+    """The bf16 matmul's hand-written backward (cotangent cast to bf16 for dx, dw in float32) stays within
+    bf16 rounding of the float32 gradients, and the float32 path is plain autodiff."""
+    x = jax.random.normal(jax.random.key(3), (4, 6, 64))
+    w = jax.random.normal(jax.random.key(4), (64, 32)) / 8.0
+    ct = jax.random.normal(jax.random.key(5), (4, 6, 32))
+
+    def grads(dtype):
+        return jax.grad(lambda x, w: jnp.sum(model._matmul(x, w, dtype) * ct), argnums=(0, 1))(x, w)
+
+    dx32, dw32 = grads(jnp.float32)
+    dx16, dw16 = grads(jnp.bfloat16)
+    np.testing.assert_allclose(dx32, ct @ w.T, rtol=1e-5, atol=1e-5)
+    assert dx16.dtype == dw16.dtype == jnp.float32
+    for g16, g32 in ((dx16, dx32), (dw16, dw32)):
+        rel = float(jnp.linalg.norm(g16 - g32) / jnp.linalg.norm(g32))
+        assert 1e-5 < rel < 2e-2  # bf16 rounding: not exact, not far
