@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose import configs, infer, model, train
+from imupose import configs, hugepages, infer, model, train
 from imupose.batch import Batch
 
 # Paper shapes (Butt et al. 2021): batch 16 subsequences of 300 frames, paper6 input (D=30), 2 x BiLSTM(512).
@@ -74,7 +74,8 @@ def machine_info() -> dict:
         "cpu": cpu or platform.processor() or platform.machine(), "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
         "jax": jax.__version__, "jaxlib": getattr(jax.lib, "__version__", None) or _jaxlib_version(),
         "devices": [str(d) for d in jax.devices()], "backend": jax.default_backend(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+        "thp_mode": hugepages.thp_mode(),
         "avx512_bf16": "avx512_bf16" in flags.split(), "amx_bf16": "amx_bf16" in flags.split(),
     }
     try:
@@ -344,6 +345,7 @@ def format_table(r: dict) -> str:
         f"D={s['input_dim']} hidden={s['hidden']}, median of {s['repeats']}",
         f"machine: {m['cpu']}, {m['cores']} cores, jax {m['jax']}, torch {m['torch']}, "
         f"loadavg {r['loadavg_start']} -> {r['loadavg_end']}",
+        f"THP mode {m.get('thp_mode') or '?'}, GLIBC_TUNABLES={m.get('glibc_tunables') or '(unset)'}",
         f"matmul peak: {r['matmul_peak_gflops']:.1f} GFLOP/s float32, {r['matmul_peak_bf16_gflops']:.1f} bfloat16",
         "",
         f"{'measure':34s} {'JAX':>10s} {'PyTorch':>10s} {'ratio':>7s}",
@@ -405,4 +407,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from imupose import hugepages
+
+    hugepages.maybe_reexec()
     sys.exit(main())

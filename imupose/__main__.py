@@ -1,0 +1,16 @@
+"""`imupose` console entry point and `python -m imupose`: huge pages for XLA's buffers, then the CLI."""
+
+import sys
+
+
+def console_main() -> int:
+    from imupose import hugepages
+
+    hugepages.maybe_reexec()  # before JAX is imported: see imupose/hugepages.py
+    from imupose import cli
+
+    return cli.main()
+
+
+if __name__ == "__main__":
+    sys.exit(console_main())
