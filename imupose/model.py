@@ -133,8 +133,8 @@ def _gate_coefs(hidden: int) -> tuple[np.ndarray, np.ndarray]:
     sigmoid(x) = (1 + tanh(x / 2)) / 2, so t = tanh(scale * gates) gives every activation in one
     elementwise op over the contiguous (..., 4H) vector (gate order i, f, g, o; scale 1/2 for the sigmoid
     gates, 1 for g); d activation / d gate = dfac * (1 - t^2), dfac 1/4 for sigmoid gates, 1 for g. On
-    XLA's CPU backend this is ~5x faster than separate logistic/tanh ops on the four slices
-    (benchmarks/README.md, "One tanh for all gates").
+    XLA's CPU backend the elementwise part of a step is ~6x faster this way than as logistic/tanh ops on
+    the four slices (benchmarks/README.md, "One tanh for all gates").
     """
     gate = np.repeat(np.array([0.5, 0.5, 1.0, 0.5], np.float32), hidden).reshape(1, 1, 4 * hidden)
     return gate, gate * gate
@@ -190,7 +190,7 @@ def _recurrence_bwd(dtype, unroll, res, dhs):
     accumulated in the scan carry (autodiff's default), as cuDNN does."""
     w_hh, hs, cs, ts = res
     # W_hh^T (2, 4H, H) materialised once: the per-step dh matmul then reads its contracted axis
-    # contiguously (~1.8x faster per step on XLA's CPU backend than contracting W_hh's last axis in place;
+    # contiguously (~1.7x faster per step on XLA's CPU backend than contracting W_hh's last axis in place;
     # the barrier stops XLA from folding the transpose back into the dot).
     w_t = jax.lax.optimization_barrier(jnp.swapaxes(w_hh.astype(dtype), 1, 2))
     _, dfac = _gate_coefs(hs.shape[-1])
