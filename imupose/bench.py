@@ -360,8 +360,10 @@ def format_table(r: dict) -> str:
 
     row("train step float32", "train_step_s", "torch_train_step_s", "ratio_train")
     row("forward float32", "forward_s", "torch_forward_s", "ratio_forward")
-    row("train step, PyTorch 1 thread", "train_step_s", "torch_1thread_train_step_s", "ratio_train_vs_torch_best_threads")
-    row("forward, PyTorch 1 thread", "forward_s", "torch_1thread_forward_s", "ratio_forward_vs_torch_best_threads")
+    if "torch_1thread_train_step_s" in r:  # without PyTorch these rows would repeat the two above
+        row("train step, PyTorch 1 thread", "train_step_s", "torch_1thread_train_step_s",
+            "ratio_train_vs_torch_best_threads")
+        row("forward, PyTorch 1 thread", "forward_s", "torch_1thread_forward_s", "ratio_forward_vs_torch_best_threads")
     row("train step bf16 matmuls", "train_step_bf16_s", "torch_train_step_s", "ratio_train_bf16")
     row("forward bf16 matmuls", "forward_bf16_s")
     row("plain Flax train step", "reference_train_step_s", "torch_train_step_s", "ratio_reference_train_vs_torch")

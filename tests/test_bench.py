@@ -26,7 +26,9 @@ def test_run_bench_quick(tmp_path, capsys):
     torch_targets = ("train_ratio>=1.0", "forward_ratio>=1.0", "bf16_train_ratio>=1.25")
     assert all((saved["targets"][k] is None) == ("ratio_train" not in saved) for k in torch_targets)
     assert r["train_step_s"] == saved["train_step_s"]
-    assert "train step float32" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "train step float32" in table
+    assert ("PyTorch 1 thread" in table) == ("torch_1thread_train_step_s" in saved)  # no empty PyTorch rows
 
 
 def test_flops_paper_shapes():
