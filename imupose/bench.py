@@ -409,7 +409,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from imupose import hugepages
-
-    hugepages.maybe_reexec()
+    hugepages.maybe_reexec()  # after importing JAX here (unlike `imupose`), which costs a second import
     sys.exit(main())
