@@ -11,8 +11,8 @@ The held-out split (`subsets.hold_out`, seeded) is the one experiment 8 (ensembl
 With --calibration-holdouts (e.g. `wave,walk`), the novelty exponent is also estimated by cross-content
 calibration, without the held-out content: for each content family F, a model of the same config and
 budget is trained on the seen contents minus F; alpha_F is the exponent that best predicts its errors on
-F's clips (`studies.transfer_alpha`); the base model is then evaluated again with alpha = mean(alpha_F)
-and only the scale fitted on its seen val split.
+F's clips (`studies.transfer_alpha`); the base model's evaluation (same predictions) also reports the
+calibration with alpha = mean(alpha_F) and only the scale fitted on its seen val split.
 
     python experiments/domain_shift.py --bank runs/bank-ds2 --workdir runs/exp/domain --content run \
         --budget 60m --finetune-budget 10m
@@ -65,14 +65,11 @@ def main(argv=None) -> dict:
         base_info = common.train_model(common.make_config(a.config, a, seen), seen, a, tag=f"{a.config}-no-{a.content}")
     base = common.load(base_info)
     ev = {"mc_samples": a.mc, "seed": a.seed, "novelty": True}
-    before_seen, _ = studies.evaluate_model(base, seen, "test", **ev)
-    before_unseen, _ = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev)
     cross = common.cross_content_alpha(a, seen, a.calibration_holdouts, f"{a.config}-no-{a.content}") \
         if a.calibration_holdouts else None
-    if cross:
-        ev_x = {**ev, "novelty_alpha": cross["alpha"]}
-        before_seen["novelty_cross"] = studies.evaluate_model(base, seen, "test", **ev_x)[0]["novelty"]
-        before_unseen["novelty_cross"] = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev_x)[0]["novelty"]
+    ev_before = {**ev, "cross_alpha": cross["alpha"] if cross else None}
+    before_seen, _ = studies.evaluate_model(base, seen, "test", **ev_before)
+    before_unseen, _ = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev_before)
     limits, _ = common.parse_budget(a.finetune_budget)
     # The base model's own model and data settings, with the fine-tuning budget and learning rate.
     train_cfg = common.make_config(a.config, a, unseen, extra=[*limits, f"train.learning_rate={a.finetune_lr}"]).train

@@ -68,7 +68,7 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                    window=(130, 30), mc_samples: int = 20, fps: float | None = None, perturb: str = "none",
                    seed: int = 0, pairs_fn: PairsFn | None = None, sigma_scale: float | None = None,
                    fit_scale: bool = True, novelty: bool = False, novelty_alpha: float | None = None,
-                   plots=None) -> tuple[dict, evaluate.Sequences]:
+                   cross_alpha: float | None = None, plots=None) -> tuple[dict, evaluate.Sequences]:
     """`evaluate.run_evaluate` for bank objects: metrics of a model (or an ensemble) on one split.
 
     The sigma scale is `sigma_scale` when given, else fitted (`metrics.fit_sigma_scale`) on the val
@@ -87,6 +87,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
         result["novelty"] (accuracy is unchanged by it).
       novelty_alpha: fix the novelty exponent (e.g. a cross-content `novelty.fit_transfer_alpha`) and fit
         only the scale.
+      cross_alpha: with `novelty`, also report the calibration with this fixed exponent (scale fitted) in
+        result["novelty_cross"], from the same val and test predictions.
       plots: write the evaluation PNGs into this folder.
 
     Returns:
@@ -121,6 +123,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                sigma_scale_source=source, predict_seconds=seconds)
     if novelty and val is not None:
         res["novelty"] = evaluate.novelty_metrics(*evaluate.fit_novelty(val, novelty_alpha), seqs)
+        if cross_alpha is not None:
+            res["novelty_cross"] = evaluate.novelty_metrics(*evaluate.fit_novelty(val, cross_alpha), seqs)
     if plots:
         res["plots"] = [str(p) for p in evaluate.write_plots(plots, seqs, res, output_kind=cfg.data.output_kind,
                                                              fps=rate, sigma_scale=sigma_scale)]
