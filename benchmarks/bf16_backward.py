@@ -11,7 +11,10 @@ import numpy as np
 
 CHILD = """
 import sys, time, jax, jax.numpy as jnp, numpy as np
-from imupose import bench, configs, model, train
+from imupose.apps import bench
+from imupose.core import configs
+from imupose.network import model
+from imupose.training import train
 if sys.argv[1] == "autodiff":
     model._matmul = lambda x, w, dt: jnp.einsum(
         "...f,fg->...g", x.astype(dt), w.astype(dt), preferred_element_type=jnp.float32)

@@ -22,7 +22,9 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_enable_
 
 import jax  # (imported after setting XLA_FLAGS)
 
-from imupose import bench, configs, train
+from imupose.apps import bench
+from imupose.core import configs
+from imupose.training import train
 
 STEPS = 2
 WRAPPERS = ("ThunkExecutor", "$", "SlinkyThreadPool")

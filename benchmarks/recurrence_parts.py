@@ -1,6 +1,6 @@
 """Where one BiLSTM layer's recurrence spends its time, at paper shapes (T=300, B=16, H=512, both directions).
 
-Times, interleaved over rounds (medians), the parts of `imupose.model`'s recurrence and the alternatives that
+Times, interleaved over rounds (medians), the parts of `imupose.network.model`'s recurrence and the alternatives that
 were measured against them:
   gates_per_slice  the elementwise part of a forward step written as logistic/tanh on the four gate slices
   gates_one_tanh   the same as the model does it: one tanh over the whole (2, B, 4H) gate vector
@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose import model as M
+from imupose.network import model as M
 
 T, B, H = 300, 16, 512
 k = jax.random.split(jax.random.key(0), 3)

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose import model as M
+from imupose.network import model as M
 
 T, B, H = 300, 16, 512
 k = jax.random.split(jax.random.key(0), 3)

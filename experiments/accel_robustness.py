@@ -18,7 +18,8 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose import perturb, studies
+from imupose.simulation import perturb
+from imupose.evaluation import studies
 
 
 def main(argv=None) -> dict:

@@ -1,7 +1,7 @@
 """Shared plumbing of the experiment scripts: arguments, budgets, cached training, results files, plots.
 
-Everything that computes something lives in the library (`imupose.train`, `imupose.studies`,
-`imupose.subsets`, `imupose.perturb`, `imupose.metrics`); this file only wires it up.
+Everything that computes something lives in the library (`imupose.training.train`, `imupose.evaluation.studies`,
+`imupose.data.subsets`, `imupose.simulation.perturb`, `imupose.evaluation.metrics`); this file only wires it up.
 """
 
 from __future__ import annotations
@@ -17,7 +17,10 @@ import time
 
 import numpy as np
 
-from imupose import checkpoint, configs, data, studies, subsets, train
+from imupose.training import checkpoint, train
+from imupose.core import configs
+from imupose.data import pipeline as data, subsets
+from imupose.evaluation import studies
 
 BUDGET_HELP = ("training budget per model: minutes ('30m', '1.5h') or optimizer steps ('500', '500steps'); "
                "stated in the results")

@@ -27,7 +27,8 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose import studies, subsets
+from imupose.evaluation import studies
+from imupose.data import subsets
 
 
 def held_out_views(bank, a):
@@ -97,7 +98,7 @@ def main(argv=None) -> dict:
               f"{len(unseen.split('test'))} test clips). Unscaled sigma on unseen / seen content: {ratio:.2f}x. "
               f"Before fine-tuning the scale is fitted on the seen val split; after, on the held-out val clips. "
               f"Novelty: sigma x max(d, 1)^alpha with the input distance d and (s, alpha) fitted on the same val "
-              f"frames (`imupose.novelty`; alpha {before_unseen['novelty']['alpha']:.2f} before fine-tuning).")
+              f"frames (`imupose.inference.novelty`; alpha {before_unseen['novelty']['alpha']:.2f} before fine-tuning).")
     if cross:
         per = ", ".join(f"{f} {c['alpha']:.2f} (input distance {c['distance_median_unseen']:.2f}, coverage "
                         f"{c['coverage_1sigma_unseen_plain']:.2f} -> {c['coverage_1sigma_unseen']:.2f})"

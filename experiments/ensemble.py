@@ -19,8 +19,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 from domain_shift import add_hold_out_args, held_out_views
 
-from imupose import model as model_lib
-from imupose import studies
+from imupose.network import model as model_lib
+from imupose.evaluation import studies
 
 MEMBER_SET = ("model.hidden=256", "model.dense=256")
 
@@ -65,7 +65,7 @@ def main(argv=None) -> dict:
     table = common.md_table(["method", "data", "distal", "tracking", "other", "1σ cov", "ECE", "Spearman",
                              "σ mean (deg)", "1σ cov (novelty)", "ECE (novelty)", "σ mean (novelty)", "train s",
                              "predict s", "params"], rows)
-    table += ("\n\nMPJAE in degrees (geodesic). Sigma scale, and the input-novelty calibration (`imupose.novelty`), "
+    table += ("\n\nMPJAE in degrees (geodesic). Sigma scale, and the input-novelty calibration (`imupose.inference.novelty`), "
               "fitted on the seen val split. Predict seconds include compilation. Members: "
               + " ".join(member_set) + ".")
     res = {"bank": common.bank_info(bank, a), "content": a.content, "k": a.k, "member_set": member_set,

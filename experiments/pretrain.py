@@ -24,7 +24,14 @@ import pathlib
 import sys
 import time
 
-from imupose import __version__, bench, checkpoint, configs, data, model, novelty, studies, subsets, train
+from imupose import __version__
+from imupose.apps import bench
+from imupose.training import checkpoint, train
+from imupose.core import configs
+from imupose.data import pipeline as data, subsets
+from imupose.network import model
+from imupose.inference import novelty
+from imupose.evaluation import studies
 
 # Sensor and motion augmentation of the fine-tuning phase (paper: Gaussian noise, impulses, yaw drift;
 # plus mounting offsets and mirroring to widen the training distribution).
@@ -211,7 +218,7 @@ MPJAE in degrees (geo: geodesic angle per joint; comp: mean absolute exp-map com
 {row}
 
 Stored calibration (calibration.json, applied by `predict`, `demo` and the Python API): the input-novelty
-term of `imupose.novelty`, sigma x {nov_scale:.3f} x max(d, 1)^{alpha:.2f}, with d the input's distance from
+term of `imupose.inference.novelty`, sigma x {nov_scale:.3f} x max(d, 1)^{alpha:.2f}, with d the input's distance from
 the same {val_clips} val clips. {alpha_how}
 On this test split (median d {nov_d:.2f}) it gives 1σ coverage {nov_cov:.3f} (ECE {nov_ece:.3f}); on motion types
 never trained on, d and with it sigma grow (experiment 6 in `experiments/README.md`).

@@ -15,7 +15,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose import studies
+from imupose.evaluation import studies
 
 CONFIGS = ("paper6", "zhou6", "pitchroll3", "pitchroll3_rate", "dip9acc")
 

@@ -15,7 +15,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose import evaluate, metrics, studies
+from imupose.evaluation import evaluate, metrics, studies
 
 KEYS = ("coverage_1sigma", "coverage_2sigma", "ece", "nll", "spearman_sigma_error", "ause")
 
@@ -46,7 +46,7 @@ def main(argv=None) -> dict:
     table = common.md_table(["prediction", "sigma-scaling", "scale", "1σ cov", "2σ cov", "ECE", "NLL",
                              "Spearman", "AUSE (deg)"], rows)
     table += ("\n\nIdeal: 1σ coverage 0.683, 2σ 0.954, ECE 0. Sigma scale fitted on val; \"with novelty\": the "
-              "input-novelty calibration (`imupose.novelty`, sigma x s x max(d, 1)^α) fitted on the same val clips.")
+              "input-novelty calibration (`imupose.inference.novelty`, sigma x s x max(d, 1)^α) fitted on the same val clips.")
     common.write_results(a, "uncertainty", {"bank": common.bank_info(bank, a), "model": info, "results": out,
                                             "reliability_plot": str(png)}, table)
     return out

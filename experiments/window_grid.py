@@ -18,7 +18,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose import studies
+from imupose.evaluation import studies
 
 
 def _ints(text: str) -> list[int]:

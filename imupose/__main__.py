@@ -4,10 +4,10 @@ import sys
 
 
 def console_main() -> int:
-    from imupose import hugepages
+    from imupose.apps import hugepages
 
-    hugepages.maybe_reexec()  # before JAX is imported: see imupose/hugepages.py
-    from imupose import cli
+    hugepages.maybe_reexec()  # before JAX is imported: see imupose/apps/hugepages.py
+    from imupose.apps import cli
 
     return cli.main()
 

@@ -5,7 +5,8 @@ import io
 import numpy as np
 import pytest
 
-from imupose import errors, skeleton
+from imupose.core import errors
+from imupose.geometry import skeleton
 from imupose.io import amass
 
 

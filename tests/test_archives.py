@@ -7,7 +7,7 @@ import zipfile
 
 import pytest
 
-from imupose import errors
+from imupose.core import errors
 from imupose.io import archives
 
 FILES = {"a/one.bvh": b"one", "a/b/two.npz": b"two", "readme.txt": b"skip me",

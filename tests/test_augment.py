@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imupose import augment, configs, rotations, sensors, skeleton, synth
+from imupose.simulation import augment, sensors, synth
+from imupose.core import configs
+from imupose.geometry import rotations, skeleton
 
 FPS = 30.0
 

@@ -14,18 +14,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imupose import (
-    bank,
-    checkpoint,
-    cli,
-    configs,
-    features,
-    infer,
-    model,
-    rotations,
-    synth,
-)
-from imupose.errors import InputError
+from imupose.data import bank
+from imupose.training import checkpoint
+from imupose.apps import cli
+from imupose.core import configs
+from imupose.geometry import features, rotations
+from imupose.inference import mc_dropout as infer
+from imupose.network import model
+from imupose.simulation import synth
+from imupose.core.errors import InputError
 from imupose.io import bvh, recording
 
 ROOT = os.geteuid() == 0 if hasattr(os, "geteuid") else False
@@ -427,7 +424,7 @@ def test_debug_shows_the_exception(d, capsys):
 
 
 def test_real_process_one_line_and_debug_traceback(d):
-    cmd = [sys.executable, "-m", "imupose.cli"]
+    cmd = [sys.executable, "-m", "imupose.apps.cli"]
     args = ["calibrate", "--input", str(d / "rec_nan.npz"), "--out", str(d / "cal.json")]
     r = subprocess.run(cmd + args, capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 2

@@ -6,9 +6,11 @@ import os
 import numpy as np
 import pytest
 
-from imupose import bank, cli, errors
+from imupose.data import bank
+from imupose.apps import cli
+from imupose.core import errors
 from imupose.io import amass, bvh
-from imupose.motion import Motion
+from imupose.io.motion import Motion
 from test_bvh import _angle_deg, random_motion
 
 KEYS = {"sequences", "frames", "fps", "split", "skipped"}
@@ -168,7 +170,7 @@ def test_window_sampler():
 
 
 def test_whole_sequences():
-    from imupose import data
+    from imupose.data import pipeline as data
 
     mb = _memory_bank([5, 20, 45, 3, 8])
     batches = data.sequence_batches(mb, "train", batch_size=2, pad_multiple=1)
@@ -195,7 +197,7 @@ def test_cli_prepare_and_info(tmp_path, capsys):
 
 
 def test_host_resampling_matches_rotations(src=30.0, dst=60.0):
-    from imupose import rotations
+    from imupose.geometry import rotations
     from imupose.io import resample as rs
 
     R = random_motion(T=17, seed=2).rot[:, :3].astype(np.float64)

@@ -2,7 +2,7 @@
 
 import json
 
-from imupose import bench
+from imupose.apps import bench
 
 KEYS = [
     "train_step_s", "forward_s", "mc_vmapped_s", "mc_loop_s", "train_step_bf16_s", "reference_train_step_s",
@@ -32,7 +32,7 @@ def test_run_bench_quick(tmp_path, capsys):
 
 
 def test_flops_paper_shapes():
-    from imupose import configs
+    from imupose.core import configs
 
     f = bench.train_step_flops(configs.get_config("paper6").model, 16, 300)
     assert abs(f["train_step_gflop"] - 306) < 5  # the figure

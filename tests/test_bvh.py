@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from imupose import errors, retarget
+from imupose.core import errors
+from imupose.io import retarget
 from imupose.io import amass, bvh
-from imupose.motion import Motion
+from imupose.io.motion import Motion
 
 _TWO_JOINT = """HIERARCHY
 ROOT Hips

@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from imupose import calibration, cli, encodings, rotations, sensors, synth
-from imupose.errors import InputError
+from imupose.io import sensor_calibration as calibration
+from imupose.apps import cli
+from imupose.geometry import encodings, rotations
+from imupose.simulation import sensors, synth
+from imupose.core.errors import InputError
 from imupose.io import recording
 from imupose.io.recording import Recording
 

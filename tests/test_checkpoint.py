@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 from test_train import FakeSource
 
-from imupose import checkpoint, configs, model, novelty, train
-from imupose.errors import InputError
+from imupose.training import checkpoint, train
+from imupose.core import configs
+from imupose.network import model
+from imupose.inference import novelty
+from imupose.core.errors import InputError
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from imupose import cli
+from imupose.apps import cli
 
 
 def test_help_lists_every_command(capsys):
@@ -34,5 +34,5 @@ def test_bad_window_argument_is_rejected(capsys):
 
 
 def test_console_script_entry_point_runs():
-    out = subprocess.run([sys.executable, "-m", "imupose.cli", "--help"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "imupose.apps.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "imupose" in out.stdout

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from imupose import configs
+from imupose.core import configs
 
 
 @pytest.mark.parametrize("name", configs.CONFIG_NAMES)

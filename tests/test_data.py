@@ -4,7 +4,9 @@ import jax
 import numpy as np
 import pytest
 
-from imupose import bank, configs, data, synth
+from imupose.data import bank, pipeline as data
+from imupose.core import configs
+from imupose.simulation import synth
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 
 import json
 
-from imupose import cli, demo
+from imupose.apps import cli, demo
 
 
 def test_demo_writes_a_report(tmp_path, monkeypatch, capsys):

@@ -6,7 +6,10 @@ import jax
 import numpy as np
 import pytest
 
-from imupose import bank, configs, synth, train
+from imupose.data import bank
+from imupose.core import configs
+from imupose.simulation import synth
+from imupose.training import train
 from imupose.io import bvh
 
 

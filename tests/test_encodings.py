@@ -1,4 +1,4 @@
-"""Tests for imupose.encodings: layouts, decoders (paper6 degenerate cases), eq. 1, rates, heading invariance."""
+"""Tests for imupose.geometry.encodings: layouts, decoders (paper6 degenerate cases), eq. 1, rates, heading invariance."""
 
 import jax
 import jax.numpy as jnp
@@ -7,8 +7,8 @@ import pytest
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
-from imupose import encodings as enc
-from imupose import rotations as rot
+from imupose.geometry import encodings as enc
+from imupose.geometry import rotations as rot
 from conftest import rand_rot
 
 SHAPES = [(), (1,), (3, 1, 2)]

@@ -5,7 +5,7 @@ import tarfile
 
 import pytest
 
-from imupose import cli
+from imupose.apps import cli
 
 NUM_CLIPS = 10
 

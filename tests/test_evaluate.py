@@ -7,7 +7,11 @@ import jax
 import numpy as np
 import pytest
 
-from imupose import cli, configs, data, model, predict, sensors, synth
+from imupose.apps import cli, predict
+from imupose.core import configs
+from imupose.data import pipeline as data
+from imupose.network import model
+from imupose.simulation import sensors, synth
 
 TINY = dataclasses.replace(
     configs.get_config("tiny"),
@@ -64,7 +68,7 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     assert stored["sigma_scale"] == pytest.approx(res["novelty"]["scale"])
     assert stored["novelty"]["alpha"] == pytest.approx(res["novelty"]["alpha"])
     assert 0 <= res["novelty"]["coverage_1sigma"] <= 1 and res["novelty"]["distance_median"] > 0
-    from imupose import checkpoint
+    from imupose.training import checkpoint
 
     assert checkpoint.load_model(model_dir).meta["novelty"] is not None
     for name in ("sigma_bands.png", "reliability.png", "sigma_vs_error.png", "per_joint_error.png"):
@@ -83,7 +87,7 @@ def test_evaluate_with_a_fixed_novelty_alpha(model_dir, small_bank, tmp_path):
 
 
 def test_evaluate_online_and_fps(model_dir, small_bank):
-    from imupose import evaluate
+    from imupose.evaluation import evaluate
 
     res = evaluate.run_evaluate(checkpoint=str(model_dir), data="BANK", mode="online", window=(5, 2),
                                 mc_samples=1, fps=30.0, perturb="magnetic", store_scale=False, quiet=True)

@@ -11,8 +11,9 @@ import pathlib
 
 import pytest
 
-from imupose import bank as bank_lib
-from imupose import perturb, subsets, synth
+from imupose.data import bank as bank_lib
+from imupose.simulation import perturb, synth
+from imupose.data import subsets
 from imupose.io import bvh
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parents[1] / "experiments"
@@ -83,7 +84,8 @@ def test_content_families_and_clips(env):
 def test_geometry_perturbation_changes_accelerations_only(env):
     import numpy as np
 
-    from imupose import configs, data
+    from imupose.core import configs
+    from imupose.data import pipeline as data
 
     b = bank_lib.Bank(env["bank"])
     cfg = configs.get_config("dip9acc", ["data.fps=30"])

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from imupose import fusion
-from imupose.errors import InputError
+from imupose.io import fusion
+from imupose.core.errors import InputError
 from imupose.io import recording, xsens_mt
 
 

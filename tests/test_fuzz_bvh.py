@@ -7,8 +7,9 @@ import warnings
 import numpy as np
 import pytest
 
-from imupose import bank, synth
-from imupose.errors import InputError
+from imupose.data import bank
+from imupose.simulation import synth
+from imupose.core.errors import InputError
 from imupose.io import bvh
 
 N_MUTATIONS = 1000

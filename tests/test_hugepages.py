@@ -1,4 +1,4 @@
-"""The huge-page re-exec decision (imupose.hugepages) and the re-exec itself."""
+"""The huge-page re-exec decision (imupose.apps.hugepages) and the re-exec itself."""
 
 import os
 import platform
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from imupose import hugepages
+from imupose.apps import hugepages
 
 GLIBC = ("glibc", "2.36")
 
@@ -48,7 +48,7 @@ def test_thp_mode_reads_the_bracketed_choice(tmp_path):
 
 @pytest.mark.parametrize("opt_out", [False, True])
 def test_maybe_reexec_restarts_with_the_tunable(opt_out):
-    code = "import os; from imupose import hugepages; hugepages.maybe_reexec(); print(os.environ.get('GLIBC_TUNABLES', ''))"
+    code = "import os; from imupose.apps import hugepages; hugepages.maybe_reexec(); print(os.environ.get('GLIBC_TUNABLES', ''))"
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", hugepages.OPT_OUT)}
     if opt_out:
         env[hugepages.OPT_OUT] = "0"

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imupose import configs, infer
+from imupose.core import configs
+from imupose.inference import mc_dropout as infer
 
 
 class _Out(NamedTuple):
@@ -113,7 +114,7 @@ def test_online_window_equals_direct_call(fake):
 
 
 def test_real_model_online_matches_window():
-    model = pytest.importorskip("imupose.model")
+    model = pytest.importorskip("imupose.network.model")
     cfg = configs.get_config("tiny").model
     cfg = dataclasses.replace(cfg, dense=8, hidden=4)
     params = model.init(jax.random.key(0), cfg)
@@ -129,7 +130,7 @@ def test_real_model_online_matches_window():
 
 def test_no_retrace_for_same_config(fake):
     cfg = dataclasses.replace(configs.get_config("tiny").model, dense=8, hidden=4)
-    params = pytest.importorskip("imupose.model").init(jax.random.key(0), cfg)
+    params = pytest.importorskip("imupose.network.model").init(jax.random.key(0), cfg)
     x = jnp.zeros((1, 5, cfg.input_dim))
     infer.predict_offline((cfg, params), x, key=jax.random.key(1), num_samples=2)
     n = infer.mc_dropout_sample._cache_size()
@@ -138,7 +139,7 @@ def test_no_retrace_for_same_config(fake):
 
 
 def _novelty_for(x, alpha=1.0):
-    from imupose import novelty
+    from imupose.inference import novelty
 
     stats = novelty.fit_stats(np.random.default_rng(0).normal(size=(200, x.shape[-1])))
     return dataclasses.replace(stats, alpha=np.float32(alpha))
@@ -147,7 +148,7 @@ def _novelty_for(x, alpha=1.0):
 def test_stored_novelty_widens_sigma_per_frame(fake):
     """A stored input-novelty calibration multiplies sigma by scale * max(d, 1)^alpha per frame; an explicit
     sigma_scale replaces the whole stored calibration."""
-    from imupose import novelty
+    from imupose.inference import novelty
 
     params, x = fake
     x = x.at[1, 4:].multiply(5.0)  # some frames far from the calibration inputs

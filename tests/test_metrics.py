@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from imupose import metrics, skeleton
+from imupose.evaluation import metrics
+from imupose.geometry import skeleton
 
 
 def _rand_rot(rng, shape):

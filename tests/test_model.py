@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imupose import configs, model
+from imupose.core import configs
+from imupose.network import model
 
 
 @pytest.fixture(scope="module")

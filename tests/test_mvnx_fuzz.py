@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
-from imupose.errors import InputError
+from imupose.core.errors import InputError
 from imupose.io import mvnx, recording
 
 N_MUTATIONS = 1000

@@ -20,7 +20,7 @@ def kernel_env(tmp_path_factory):
     nbclient = pytest.importorskip("nbclient", reason="notebook runner not installed (pip install nbmake ipykernel)")
     pytest.importorskip("nbformat", reason="notebook runner not installed (pip install nbmake ipykernel)")
     pytest.importorskip("ipykernel", reason="notebook kernel not installed (pip install ipykernel)")
-    from imupose import demo
+    from imupose.apps import demo
 
     cache = tmp_path_factory.mktemp("nbcache")
     mp = pytest.MonkeyPatch()

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from imupose import novelty
+from imupose.inference import novelty
 
 
 def _frames(n=4000, d=6, seed=0):

@@ -8,8 +8,9 @@ import textwrap
 _SCRIPT = textwrap.dedent(
     """
     import jax, jax.numpy as jnp, numpy as np
-    from imupose import configs, parallel, train
-    from imupose.batch import Batch
+    from imupose.core import configs
+    from imupose.training import parallel, train
+    from imupose.data.batch import Batch
 
     assert jax.device_count() == 2, jax.devices()
     cfg = configs.get_config("tiny")

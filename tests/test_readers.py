@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from imupose.errors import InputError
+from imupose.core.errors import InputError
 from imupose.io import dip, mvnx, recording, transpose, xsens_mt
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from imupose import sensormap
-from imupose.errors import InputError
+from imupose.io import sensormap
+from imupose.core.errors import InputError
 from imupose.io import recording
 from imupose.io.recording import Recording
 

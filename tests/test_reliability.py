@@ -17,7 +17,10 @@ import jax
 import numpy as np
 import pytest
 
-from imupose import checkpoint, cli, configs, data
+from imupose.training import checkpoint
+from imupose.apps import cli
+from imupose.core import configs
+from imupose.data import pipeline as data
 
 N_STEPS = 100
 EVERY = 5
@@ -84,7 +87,7 @@ def _train_in_process(workdir) -> int:
 
 
 def _start(workdir) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "imupose.cli", *ARGS, "--workdir", str(workdir)], env=ENV,
+    return subprocess.Popen([sys.executable, "-m", "imupose.apps.cli", *ARGS, "--workdir", str(workdir)], env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -273,7 +276,7 @@ def test_damaged_metrics_file_is_named(sigterm_workdir, tmp_path):
     ck = checkpoint.ckpt_dir(run)
     bad = ck / "20" / "metrics" / "metrics"
     bad.write_text('{"val_lo')
-    from imupose.errors import InputError
+    from imupose.core.errors import InputError
 
     with pytest.raises(InputError, match=f"{bad}: damaged checkpoint metrics"):  # inference: an error naming it
         checkpoint.load_model(run)

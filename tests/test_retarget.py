@@ -6,7 +6,9 @@ import tarfile
 import numpy as np
 import pytest
 
-from imupose import errors, retarget, skeleton
+from imupose.core import errors
+from imupose.io import retarget
+from imupose.geometry import skeleton
 from imupose.io import bvh
 from test_bvh import _angle_deg, random_motion
 

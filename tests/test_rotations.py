@@ -1,4 +1,4 @@
-"""Tests for imupose.rotations: round trips, scipy agreement, edge cases, gradients, jit/vmap."""
+"""Tests for imupose.geometry.rotations: round trips, scipy agreement, edge cases, gradients, jit/vmap."""
 
 import math
 
@@ -9,7 +9,7 @@ import pytest
 from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation, Slerp
 
-from imupose import rotations as rot
+from imupose.geometry import rotations as rot
 from conftest import rand_rot
 
 SHAPES = [(), (1,), (3, 1, 2)]

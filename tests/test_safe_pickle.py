@@ -9,7 +9,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from imupose.errors import InputError
+from imupose.core.errors import InputError
 from imupose.io import safe_pickle
 
 

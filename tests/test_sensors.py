@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from imupose import sensors, skeleton
+from imupose.simulation import sensors
+from imupose.geometry import skeleton
 
 
 def _random_local(rng, shape, scale=0.6):

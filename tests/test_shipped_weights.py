@@ -6,8 +6,12 @@ import jax
 import numpy as np
 import pytest
 
-from imupose import bank as bank_lib
-from imupose import checkpoint, configs, data, infer, synth
+from imupose.data import bank as bank_lib
+from imupose.training import checkpoint
+from imupose.core import configs
+from imupose.data import pipeline as data
+from imupose.inference import mc_dropout as infer
+from imupose.simulation import synth
 
 SHIPPED = checkpoint.available_models()
 pytestmark = pytest.mark.skipif(not SHIPPED, reason="no weights shipped in imupose/weights/")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from imupose import skeleton
+from imupose.geometry import skeleton
 
 
 def _random_rots(rng, shape):

@@ -10,20 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imupose import (
-    calibration,
-    checkpoint,
-    configs,
-    features,
-    infer,
-    model,
-    rotations,
-    sensors,
-    skeleton,
-    stream,
-    synth,
-)
-from imupose.errors import InputError
+from imupose.io import sensor_calibration as calibration
+from imupose.training import checkpoint
+from imupose.core import configs
+from imupose.geometry import features, rotations, skeleton
+from imupose.inference import mc_dropout as infer, stream
+from imupose.network import model
+from imupose.simulation import sensors, synth
+from imupose.core.errors import InputError
 
 PRED = np.asarray(skeleton.PREDICTED_JOINTS)
 
@@ -224,7 +218,7 @@ def test_measure_reports_rates(tiny):
 
 def test_stored_novelty_widens_streamed_sigma(tiny, frames):
     """A LoadedModel's novelty term multiplies each streamed sigma by max(d, 1)^alpha of that frame's input."""
-    from imupose import novelty
+    from imupose.inference import novelty
 
     cfg, params = tiny
     T = 30

@@ -4,7 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imupose import errors, rotations, skeleton, synth
+from imupose.core import errors
+from imupose.geometry import rotations, skeleton
+from imupose.simulation import synth
 
 SECONDS, FPS = 3.0, 30.0
 

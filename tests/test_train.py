@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imupose import checkpoint, configs, train
-from imupose.batch import Batch, RawBatch
+from imupose.training import checkpoint, train
+from imupose.core import configs
+from imupose.data.batch import Batch, RawBatch
 
 
 class FakeSource:
@@ -188,7 +189,7 @@ def test_init_from_loads_params(cfg, tmp_path):
 
 
 def test_resume_with_a_different_model_is_an_input_error(cfg, tmp_path):
-    from imupose.errors import InputError
+    from imupose.core.errors import InputError
 
     c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=1, eval_every=1))
     train.train_and_evaluate(c, tmp_path, FakeSource(c, n_train=1, n_val=1))

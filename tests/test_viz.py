@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from imupose import viz
+from imupose.evaluation import plots as viz
 
 
 def _is_png(path):

@@ -7,8 +7,8 @@ import os
 
 import numpy as np
 
-from imupose import errors
-from imupose.motion import Motion
+from imupose.core import errors
+from imupose.io.motion import Motion
 
 # AMASS stores motion in a Z-up world; R_yup_zup maps Z-up coordinates to Y-up ones.
 R_YUP_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
@@ -88,7 +88,7 @@ def read_amass(source, name: str | None = None) -> Motion:
     R[:, 0] = R_YUP_ZUP @ R[:, 0]
     # SMPL puts the pelvis at J0 + trans (J0: rest pelvis position). Rotating the whole Z-up
     # world gives pelvis_yup = C (J0 + trans), so trans_yup = C (J0 + trans) - J0 (neutral J0).
-    from imupose import skeleton
+    from imupose.geometry import skeleton
 
     j0 = np.asarray(skeleton.OFFSETS[0], np.float64)
     tr = (j0 + trans) @ R_YUP_ZUP.T - j0

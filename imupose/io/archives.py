@@ -13,7 +13,7 @@ import tarfile
 import zipfile
 from collections.abc import Iterator
 
-from imupose import errors
+from imupose.core import errors
 
 MOTION_SUFFIXES = (".bvh", ".npz")
 _TAR_SUFFIXES = (".tar", ".tar.gz", ".tgz", ".tar.xz", ".txz", ".tar.bz2")

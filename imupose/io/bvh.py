@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 
-from imupose import errors
+from imupose.core import errors
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
 _ROT_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -322,13 +322,13 @@ def read_bvh(path: str | os.PathLike) -> BVHData:
 
 
 def read_motion(path: str | os.PathLike, skeleton="auto", fps: float | None = None):
-    """Reads a BVH file as an SMPL-24 `Motion` (retargeted, see `imupose.retarget`), resampled
+    """Reads a BVH file as an SMPL-24 `Motion` (retargeted, see `imupose.io.retarget`), resampled
     to `fps` by slerp when given.
 
     Raises:
       InputError: unreadable/malformed file, unknown skeleton.
     """
-    from imupose import bank
+    from imupose.data import bank
 
     return bank.read_motion(path, skeleton=skeleton, fps=fps)
 
@@ -352,7 +352,7 @@ def write_smpl_bvh(motion, path: str | os.PathLike, *, order: str = "ZXY") -> No
     channels Xposition Yposition Zposition + rotations, its OFFSET is zero and its position
     channels hold the absolute pelvis position (offsets[0] + trans), as Blender expects.
     """
-    from imupose import skeleton
+    from imupose.geometry import skeleton
 
     rot = np.asarray(motion.rot, np.float64)
     T = rot.shape[0]

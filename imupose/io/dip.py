@@ -20,7 +20,7 @@ import warnings
 
 import numpy as np
 
-from imupose.errors import InputError
+from imupose.core.errors import InputError
 from imupose.io import recording, safe_pickle
 
 DIP_FPS = 60.0

@@ -48,8 +48,8 @@ import zlib
 
 import numpy as np
 
-from imupose import skeleton
-from imupose.errors import InputError
+from imupose.geometry import skeleton
+from imupose.core.errors import InputError
 
 SENSOR_NAMES: tuple[str, ...] = tuple(skeleton.SENSOR_NAMES)
 NUM_SENSORS = 6
@@ -201,7 +201,7 @@ def _check_finite(x: np.ndarray, where: str, what: str) -> None:
 
 
 # Readers stay in numpy (float64, no JAX tracing per file shape: the MVNX fuzz test parses 1,000 files); the
-# JAX versions of these maths live in `imupose.rotations`.
+# JAX versions of these maths live in `imupose.geometry.rotations`.
 def _ortho_error(R: np.ndarray) -> np.ndarray:
     """(...,) max |R^T R - I| per matrix."""
     R = R.astype(np.float64)
@@ -504,12 +504,12 @@ def read_recording(path, format: str = "auto", *, sensor_map=None, fps: float | 
       fps: overrides the file's frame rate where the format has one, required where it has none.
       source: mvnx only: "segments" (MVN's calibrated segment orientations, model-ready) or "sensors" (raw
         sensor orientations, for `imupose calibrate`).
-      fusion: xsens only, for files without orientation columns: "auto" | "9d" | "6d" (see `imupose.fusion`).
+      fusion: xsens only, for files without orientation columns: "auto" | "9d" | "6d" (see `imupose.io.fusion`).
 
     Raises:
       InputError: unknown format, missing/unreadable file, or invalid content.
     """
-    from imupose import sensormap as _sensormap
+    from imupose.io import sensormap as _sensormap
 
     fmt = (format or "auto").lower()
     if fmt not in FORMATS:

@@ -23,7 +23,7 @@ import zlib
 
 import numpy as np
 
-from imupose.errors import InputError
+from imupose.core.errors import InputError
 
 # Found from numpy itself so the names match both numpy 1 (numpy.core) and numpy 2 (numpy._core) pickles.
 _reconstruct = np.ndarray.__reduce__(np.zeros(1))[0]

@@ -13,7 +13,7 @@ import pathlib
 
 import numpy as np
 
-from imupose.errors import InputError
+from imupose.core.errors import InputError
 from imupose.io import recording, safe_pickle
 
 DEFAULT_FPS = 60.0

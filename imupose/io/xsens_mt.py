@@ -4,7 +4,7 @@ Layout: `//` comment lines (e.g. `// Sample rate: 120.0Hz`, `// DeviceId: 00B4..
 row per sample, separated by tabs (also `,` or `;`). Recognised columns: PacketCounter/Counter,
 Acc_X/Y/Z (m/s^2, sensor axes, gravity included), Gyr_X/Y/Z (rad/s), Mag_X/Y/Z (a.u.), and when exported
 Quat_q0..q3 (wxyz, R_earth_sensor); other columns (SampleTimeFine, Mat, Euler, FreeAcc, GPS, ...) are
-ignored. Without orientation columns, orientations are fused from Acc/Gyr(/Mag) with `imupose.fusion` (VQF).
+ignored. Without orientation columns, orientations are fused from Acc/Gyr(/Mag) with `imupose.io.fusion` (VQF).
 A recording of several sensors is several files; which file is which body position comes from a sensor map
 (file stem or DeviceId -> position), e.g. `--sensor-map walking_xsens_lowerLeg=right_lower_leg`.
 """
@@ -20,8 +20,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from imupose import sensormap
-from imupose.errors import InputError
+from imupose.io import sensormap
+from imupose.core.errors import InputError
 from imupose.io import recording
 
 
@@ -158,7 +158,7 @@ def read_xsens_recording(paths, sensor_map: dict | None = None, fps: float | Non
       sensor_map: {file stem or DeviceId (lower case): position}; without one, file stems that are position
         names/aliases (e.g. pelvis.txt, LeftForeArm.txt) are used.
       fps: sample rate, when the files' `// Sample rate:` line is missing or wrong.
-      fusion: "auto" | "9d" | "6d" for files without orientation columns (see `imupose.fusion`).
+      fusion: "auto" | "9d" | "6d" for files without orientation columns (see `imupose.io.fusion`).
 
     Raises:
       InputError: unreadable files, no usable position, differing sample rates, missing fps.
@@ -228,7 +228,7 @@ def read_xsens_recording(paths, sensor_map: dict | None = None, fps: float | Non
                               source_ids=tuple(labels[s] if s is not None else "" for s in slots),
                               acc_frame="sensor")
     if need_fusion:
-        from imupose import fusion as _fusion
+        from imupose.io import fusion as _fusion
 
         fused = _fusion.fuse_recording(rec, mode=fusion)
         ori = np.array(rec.ori)

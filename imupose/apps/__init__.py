@@ -1,0 +1,1 @@
+"""What users run: the CLI and its back-ends (predict, demo, bench)."""

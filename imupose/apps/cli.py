@@ -1,0 +1,237 @@
+"""The `imupose` command line: argument parsing only; each command calls into the library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import warnings
+
+from imupose.core.errors import InputError
+
+
+def _window(text: str) -> tuple[int, int]:
+    try:
+        past, future = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--window: expected PAST,FUTURE (e.g. 130,30), got {text!r}")
+    if past < 0 or future < 0:
+        raise argparse.ArgumentTypeError(f"--window: sizes must be >= 0, got {text!r}")
+    return past, future
+
+
+def _split(text: str) -> tuple[float, float, float]:
+    try:
+        parts = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        parts = ()
+    if len(parts) != 3 or any(p < 0 for p in parts) or sum(parts) <= 0:
+        raise argparse.ArgumentTypeError(f"--split: expected TRAIN,VAL,TEST (e.g. 70,20,10), got {text!r}")
+    return parts
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj, indent=2, sort_keys=True))
+
+
+# Each handler imports its module lazily so `imupose --help` stays fast.
+
+
+def _cmd_demo(a):
+    from imupose.apps import demo
+
+    return demo.run_demo(out=a.out, checkpoint=a.checkpoint, data=a.data, seconds=a.seconds, seed=a.seed)
+
+
+def _cmd_prepare(a):
+    from imupose.data import bank
+
+    summary = bank.prepare(
+        a.sources, a.out, fps=a.fps, skeleton=a.skeleton, split=a.split, seed=a.seed,
+        workers=a.workers, progress=not a.json,
+    )
+    if a.json:
+        _print_json(summary)
+    else:
+        print(bank.format_summary(summary))
+
+
+def _cmd_info(a):
+    from imupose.data import bank
+
+    summary = bank.Bank(a.bank).summary()
+    if a.json:
+        _print_json(summary)
+    else:
+        print(bank.format_summary(summary))
+
+
+def _cmd_train(a):
+    from imupose.core import configs
+
+    cfg = configs.get_config(a.config, a.set)  # validate overrides before the heavy imports
+    from imupose.training import train
+
+    result = train.run_training(cfg, workdir=a.workdir, data=a.data, init_from=a.init_from)
+    print(f"training finished: best step {result['best_step']}, val loss {result['best_val_loss']:.4f}; "
+          f"checkpoints in {result['workdir']}")
+
+
+def _cmd_evaluate(a):
+    from imupose.evaluation import evaluate
+
+    evaluate.run_evaluate(
+        checkpoint=a.checkpoint, data=a.data, split=a.split, mode=a.mode, window=a.window,
+        mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
+        seed=a.seed, novelty_alpha=a.novelty_alpha,
+    )
+
+
+def _cmd_predict(a):
+    from imupose.apps import predict
+
+    predict.run_predict(
+        checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
+        window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
+        sensor_map=a.sensor_map, seed=a.seed, stride=a.stride,
+    )
+
+
+def _cmd_calibrate(a):
+    from imupose.io import sensor_calibration as calibration
+
+    calibration.run_calibrate(
+        input=a.input, format=a.format, out=a.out, pose=a.pose, seconds=a.seconds,
+        sensor_map=a.sensor_map,
+    )
+
+
+def _cmd_bench(a):
+    from imupose.apps import bench
+
+    bench.run_bench(json_out=a.json, quick=a.quick)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="imupose",
+        description="3D human pose with calibrated per-joint uncertainty from six IMUs (BiRAE).",
+    )
+    p.add_argument("--debug", action="store_true", help="show Python tracebacks on errors")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # --debug is accepted before or after the command name.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show Python tracebacks on errors")
+
+    s = sub.add_parser("demo", parents=[common], help="procedural motion -> virtual IMUs -> pose with uncertainty; writes a report")
+    s.add_argument("--out", default="imupose-demo", help="report folder (default: %(default)s)")
+    s.add_argument("--checkpoint", default="paper6", help="checkpoint dir or shipped model name")
+    s.add_argument("--data", default=None, help="'bandai': also evaluate on held-out Bandai motion")
+    s.add_argument("--seconds", type=float, default=8.0, help="length of generated motion")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=_cmd_demo)
+
+    s = sub.add_parser("prepare", parents=[common], help="mocap files/archives -> motion bank (SMPL-24, resampled, split)")
+    s.add_argument("sources", nargs="+", help="BVH/AMASS files, directories, or .tar/.tar.xz/.tar.gz/.zip")
+    s.add_argument("--out", required=True, help="bank directory to write")
+    s.add_argument("--fps", type=float, default=60.0, help="target frame rate (default: %(default)s)")
+    s.add_argument("--skeleton", default="auto", help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file")
+    s.add_argument("--split", type=_split, default=(70.0, 20.0, 10.0), help="train,val,test percentages")
+    s.add_argument("--seed", type=int, default=0, help="split seed")
+    s.add_argument("--workers", type=int, default=0, help="parser processes (0 = one per core)")
+    s.add_argument("--json", action="store_true", help="print a JSON summary")
+    s.set_defaults(func=_cmd_prepare)
+
+    s = sub.add_parser("info", parents=[common], help="summary of an existing motion bank")
+    s.add_argument("bank")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_cmd_info)
+
+    s = sub.add_parser("train", parents=[common], help="train a BiRAE model (resumes if WORKDIR has checkpoints)")
+    s.add_argument("--config", default="paper6", help="paper6|zhou6|pitchroll3|pitchroll3_rate|dip9acc|tiny")
+    s.add_argument("--data", default=None, help="motion bank; default: the built-in procedural generator")
+    s.add_argument("--workdir", default="runs/train", help="checkpoints, config and metrics (default: %(default)s)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, e.g. --set model.hidden=256 (repeatable)")
+    s.add_argument("--init-from", default=None, metavar="CKPT", help="start from these weights (fine-tuning)")
+    s.set_defaults(func=_cmd_train)
+
+    s = sub.add_parser("evaluate", parents=[common], help="accuracy and uncertainty metrics on a bank split")
+    s.add_argument("--checkpoint", required=True, help="checkpoint dir or shipped model name")
+    s.add_argument("--data", required=True, help="motion bank")
+    s.add_argument("--split", default="test", choices=["train", "val", "test"])
+    s.add_argument("--mode", default="offline", choices=["offline", "online"])
+    s.add_argument("--window", type=_window, default=(130, 30), help="online window PAST,FUTURE")
+    s.add_argument("--mc-samples", type=int, default=20, help="MC dropout passes (1 = dropout off)")
+    s.add_argument("--fps", type=float, default=None, help="resample inputs and truth to this rate")
+    s.add_argument("--perturb", default="none", choices=["none", "noise", "magnetic"])
+    s.add_argument("--json", default=None, metavar="OUT", help="write metrics JSON here")
+    s.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots here")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--novelty-alpha", type=float, default=None, metavar="A",
+                   help="fix the input-novelty exponent (e.g. from cross-content calibration) instead of "
+                        "fitting it on val; the scale is still fitted")
+    s.set_defaults(func=_cmd_evaluate)
+
+    s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording")
+    s.add_argument("--checkpoint", default="paper6", help="checkpoint dir or shipped model name")
+    s.add_argument("--input", default=None, help="recording file ('-' or --stream: stdin)")
+    s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
+    s.add_argument("--out", default=None, help=".npz, .json or .bvh output")
+    s.add_argument("--mode", default="offline", choices=["offline", "online"])
+    s.add_argument("--window", type=_window, default=(130, 30))
+    s.add_argument("--mc-samples", type=int, default=None, help="MC dropout passes (default 20; 4 with --stream)")
+    s.add_argument("--stream", action="store_true",
+                   help="read frames line by line (JSON or 54 CSV numbers) from --input or stdin, write JSON lines")
+    s.add_argument("--stride", type=int, default=None, help="--stream: poses per window run (default 20)")
+    s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate`")
+    s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...)")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=_cmd_predict)
+
+    s = sub.add_parser("calibrate", parents=[common], help="sensor-to-segment calibration from a static pose (eq. 2)")
+    s.add_argument("--input", required=True)
+    s.add_argument("--format", default="auto")
+    s.add_argument("--out", required=True, help="calibration JSON to write")
+    s.add_argument("--pose", default="ipose", choices=["ipose", "tpose"])
+    s.add_argument("--seconds", type=float, default=1.0, help="length of the static segment at the start")
+    s.add_argument("--sensor-map", default=None)
+    s.set_defaults(func=_cmd_calibrate)
+
+    s = sub.add_parser("bench", parents=[common], help="training and inference speed, against PyTorch when installed")
+    s.add_argument("--json", default=None, metavar="OUT")
+    s.add_argument("--quick", action="store_true", help="small shapes, few repeats")
+    s.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    old_format = warnings.formatwarning
+    if not args.debug:  # library warnings (input fixed up, resampling, a damaged checkpoint skipped): one line each
+        warnings.formatwarning = lambda message, *_a, **_k: f"imupose {args.command}: warning: {message}\n"
+    try:
+        args.func(args)
+    except KeyboardInterrupt as e:
+        # Ctrl-C (or SIGTERM during training, see train.Interrupted): exit 128 + signal number, as a shell does.
+        if args.debug:
+            raise
+        signum = int(getattr(e, "signum", signal.SIGINT))
+        print(f"imupose {args.command}: interrupted" + (f" ({e})" if str(e) else ""), file=sys.stderr)
+        return 128 + signum
+    except (InputError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError, OSError) as e:
+        if args.debug:
+            raise
+        msg = str(e) or type(e).__name__
+        print(f"imupose {args.command}: error: {msg.splitlines()[0] if msg else msg}", file=sys.stderr)
+        return 2
+    finally:
+        warnings.formatwarning = old_format
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

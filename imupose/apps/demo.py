@@ -1,0 +1,178 @@
+"""`imupose demo`: procedural motion -> virtual IMUs with noise -> pose with uncertainty -> a report folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+from imupose.data import bank as bank_lib
+from imupose.training import checkpoint
+from imupose.core import configs
+from imupose.data import pipeline as data, subsets
+from imupose.evaluation import evaluate
+from imupose.simulation import synth
+from imupose.core.errors import InputError
+
+DEMO_KINDS = ("walk", "wave", "turn", "raise", "mixed")
+# Settings of the stand-in model trained when no shipped weights are installed: small enough to train
+# in about a minute on 2 CPU cores (it is a smoke model, not the paper's).
+FALLBACK_OVERRIDES = (
+    "model.dense=96", "model.hidden=96", "data.window=120", "train.batch_size=8",
+    "train.max_steps=400", "train.max_minutes=1.5", "train.eval_every=200", "train.patience=100",
+)
+FALLBACK_SEQUENCES = 120
+
+
+def cache_dir() -> pathlib.Path:
+    """Where generated models and banks are cached (IMUPOSE_CACHE, else ~/.cache/imupose)."""
+    return pathlib.Path(os.environ.get("IMUPOSE_CACHE", pathlib.Path.home() / ".cache" / "imupose"))
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def fallback_model(seed: int = 0) -> tuple[checkpoint.LoadedModel, str]:
+    """A small paper6-shaped model trained on procedural motion (cached after the first run)."""
+    from imupose.training import train
+
+    cfg = configs.get_config("tiny", list(FALLBACK_OVERRIDES) + [f"train.seed={seed}"])
+    cfg = configs.Config(name="demo-fallback", model=cfg.model, data=cfg.data, train=cfg.train)
+    workdir = cache_dir() / f"demo-fallback-s{seed}"
+    note = (f"no shipped 'paper6' weights in this install: using a small stand-in model (hidden "
+            f"{cfg.model.hidden}) trained on procedural motion, cached in {workdir}. Its numbers say "
+            "nothing about the paper model's accuracy.")
+    if not (workdir / "ckpt").exists() or not any((workdir / "ckpt").iterdir()):
+        _say(f"[demo] {note}\n[demo] training it now (about a minute, once)...")
+        motions = synth.generate_set(seed + 1000, FALLBACK_SEQUENCES, 4.0, cfg.data.fps)
+        source = data.DataSource(cfg, bank_lib.MemoryBank(motions, seed=seed))
+        train.train_and_evaluate(cfg, workdir, source)
+    return checkpoint.load_model(workdir), note
+
+
+def demo_model(name: str, seed: int = 0) -> tuple[checkpoint.LoadedModel, str]:
+    if name == "paper6" and "paper6" not in checkpoint.available_models():
+        return fallback_model(seed)
+    return checkpoint.load_model(name), f"model: {name}"
+
+
+def demo_bank(seconds: float, fps: float, seed: int) -> bank_lib.MemoryBank:
+    """Ten procedural clips, half for fitting the sigma scale (val), half for the report (test)."""
+    motions = [
+        synth.generate(seed * 100 + i, kind, seconds, fps)
+        for i, kind in enumerate(DEMO_KINDS + DEMO_KINDS)
+    ]
+    return bank_lib.MemoryBank(motions, split=(0, 50, 50), seed=seed)
+
+
+def _evaluate(loaded, bank, *, mode: str, mc: int, seed: int, perturb: str, out: pathlib.Path | None,
+              scale: float | None = None):
+    """`studies.evaluate_model` on the test clips (sigma scale fitted on the val clips unless `scale` is
+    given), plus the test uncertainty under the model's own stored calibration when it has a novelty term."""
+    from imupose.evaluation import studies
+
+    res, seqs = studies.evaluate_model(loaded, bank, "test", mode=mode, mc_samples=mc, perturb=perturb, seed=seed,
+                                       sigma_scale=scale, plots=out)
+    if loaded.meta.get("novelty") is not None:  # the model's own calibration, as `predict` applies it
+        stored = evaluate.novelty_metrics(loaded.meta["sigma_scale"], loaded.meta["novelty"], seqs)
+        res["stored_calibration"] = {k: v for k, v in stored.items() if k != "model"}
+    return res, seqs, res["sigma_scale"], res.get("plots", [])
+
+
+def _animation(seqs, scale: float, loaded, out: pathlib.Path, fps: float) -> pathlib.Path | None:
+    from imupose.evaluation import plots as viz
+
+    if not hasattr(viz, "animate_prediction"):
+        return None
+    i = int(np.argmax([len(m) for m in seqs.mean]))
+    return viz.animate_prediction(
+        seqs.rot[i], seqs.mean[i], scale * seqs.sigma[i], out / "animation.gif", fps=fps,
+        output_kind=loaded.config.data.output_kind, title=seqs.names[i],
+    )
+
+
+def _bandai(loaded, seed: int, out: pathlib.Path, max_clips: int = 24) -> dict:
+    """Held-out Bandai clips (test split of the default `imupose prepare` bank), if the data is here."""
+    from imupose.data import pipeline as data_lib
+
+    root = pathlib.Path(os.environ.get("IMUPOSE_SHARED_DATA", pathlib.Path.cwd().parent / "shared" / "data"))
+    tar = root / "bandai-namco-ds2" / "ds2_bvh.tar.xz"
+    if not tar.exists():
+        raise InputError(f"--data bandai: {tar} not found (set IMUPOSE_SHARED_DATA to the shared data folder)")
+    bank_dir = cache_dir() / "bank-ds2-60"
+    _say(f"[demo] preparing the Bandai bank in {bank_dir} (about 2 minutes, once)...")
+    bank_lib.prepare([str(tar)], str(bank_dir), fps=float(loaded.config.data.fps), progress=sys.stderr.isatty())
+    bank = data_lib.open_bank(bank_dir)
+    sub = subsets.limit(bank, max_clips, splits=("val", "test"))
+    res, _, _, _ = _evaluate(loaded, sub, mode="offline", mc=20, seed=seed, perturb="none", out=out / "bandai")
+    res["clips"] = f"{max_clips} clips of the val and test splits, evenly spread over each"
+    return res
+
+
+def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float = 8.0, seed: int = 0) -> dict:
+    """Runs the demo and writes the report folder; returns the report dict.
+
+    Steps: a model (the shipped `checkpoint`, or a small stand-in trained on the spot), ten procedural
+    motions (`imupose.simulation.synth`: walk, wave, turn, raise, mixed; half fit the sigma scale), six virtual IMUs
+    with sensor noise (2 deg white noise plus impulses), offline and online (window 130/30) prediction
+    with MC dropout, metrics, uncertainty plots and a skeleton animation.
+    """
+    t0 = time.time()
+    if not seconds > 0:
+        raise InputError(f"--seconds: must be positive, got {seconds}")
+    if data not in (None, "bandai"):
+        raise InputError(f"--data: only 'bandai' is supported, got {data!r}")
+    out = pathlib.Path(out)
+    loaded, note = demo_model(checkpoint, seed)  # a bad --checkpoint fails before the report folder exists
+    out.mkdir(parents=True, exist_ok=True)
+    fps = float(loaded.config.data.fps)
+    bank = demo_bank(seconds, fps, seed)
+    _say(f"[demo] offline prediction, MC dropout M=20 on {len(bank.split('test'))} clips of {seconds:g} s")
+    offline, seqs, scale, plots = _evaluate(loaded, bank, mode="offline", mc=20, seed=seed, perturb="noise",
+                                            out=out / "offline")
+    _say("[demo] online prediction, window 130/30, MC dropout M=4 (sigma scale of the offline fit)")
+    online, _, _, _ = _evaluate(loaded, bank, mode="online", mc=4, seed=seed, perturb="noise", out=None,
+                                scale=scale)
+    anim = _animation(seqs, scale, loaded, out, fps)
+    report = {
+        "note": note,
+        "model": {"name": loaded.config.name, "hidden": loaded.config.model.hidden,
+                  "input": loaded.config.data.input_kind},
+        "data": f"procedural motion ({', '.join(DEMO_KINDS)}), {seconds:g} s per clip at {fps:g} Hz, "
+                "virtual IMUs with 2 deg noise and impulses",
+        "offline": offline,
+        "online": online,
+    }
+    if data == "bandai":
+        report["bandai"] = _bandai(loaded, seed, out)
+    report["seconds"] = time.time() - t0
+    (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=float))
+    m = offline["mpjae_deg"]
+    print(f"imupose demo ({report['seconds']:.0f} s): {note}")
+    print(f"  offline MPJAE distal/tracking/other: {m['distal']:.1f} / {m['tracking']:.1f} / {m['other']:.1f} deg, "
+          f"1-sigma coverage {offline['coverage_1sigma']:.2f} (sigma scale {scale:.2f}, re-fitted on the demo's "
+          "val clips)")
+    if (st := offline.get("stored_calibration")) is not None:
+        print(f"  with the model's stored calibration (fitted on its training data's val split): input distance "
+              f"median {st['distance_median']:.2f} (1 = typical), mean sigma {st['sigma_mean_deg']:.1f} deg, "
+              f"1-sigma coverage {st['coverage_1sigma']:.2f}")
+        if st["distance_median"] > 1.5:
+            print("  (the procedural motion is unlike the model's training motion, so expect larger errors than its "
+                  "model card's; the stored calibration widens sigma with the input distance, and where its "
+                  "coverage stays below 0.68 it does not widen enough)")
+    mo = online["mpjae_deg"]
+    print(f"  online  MPJAE distal/tracking/other: {mo['distal']:.1f} / {mo['tracking']:.1f} / {mo['other']:.1f} deg")
+    if "bandai" in report:
+        mb = report["bandai"]["mpjae_deg"]
+        print(f"  Bandai held-out MPJAE distal/tracking/other: {mb['distal']:.1f} / {mb['tracking']:.1f} / "
+              f"{mb['other']:.1f} deg")
+    files = [out / "metrics.json", *plots] + ([anim] if anim else [])
+    print(f"report written to {out.resolve()}:")
+    for f in files:
+        print(f"  {pathlib.Path(f).relative_to(out) if pathlib.Path(f).is_relative_to(out) else f}")
+    return report

@@ -1,0 +1,295 @@
+"""`imupose predict`: a sensor recording -> SMPL pose, per-joint sigma and per-frame confidence (.npz/.json/.bvh)."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import tempfile
+import warnings
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from imupose.geometry import features, rotations, skeleton
+from imupose.inference import mc_dropout as infer
+from imupose.core.errors import InputError
+
+# Per-frame confidence = exp(-rms(sigma) / CONFIDENCE_SIGMA_REF): 1 with no uncertainty, 1/e when the
+# root-mean-square sigma over the 45 exp-map components equals this (10 degrees).
+CONFIDENCE_SIGMA_REF = float(np.radians(10.0))
+OUTPUT_SUFFIXES = (".npz", ".json", ".bvh")
+
+
+class PosePrediction(NamedTuple):
+    """Model output for one recording, at `fps`.
+
+    pose: (T, 24, 3) SMPL local axis-angle (radians); the 9 unpredicted joints (root included) are 0.
+    sigma: (T, 15, 3) calibrated per-component std of the predicted joints (radians, exp-map space).
+    sigma_epistemic, sigma_aleatoric: (T, 15, 3) the two parts of `sigma` (eq. 7-8).
+    confidence: (T,) in (0, 1], see CONFIDENCE_SIGMA_REF.
+    root: (T, 3) axis-angle of the pelvis sensor's orientation R_world_pelvis (for viewing; not predicted).
+    input_distance: (T,) how unlike the model's calibration inputs each frame is (`imupose.inference.novelty`: 1 = a
+      typical frame, > 2 rare in-domain, the sigma grows with it); NaN when the model has no novelty calibration.
+    fps: frame rate of all of the above (Hz).
+    """
+
+    pose: np.ndarray
+    sigma: np.ndarray
+    sigma_epistemic: np.ndarray
+    sigma_aleatoric: np.ndarray
+    confidence: np.ndarray
+    root: np.ndarray
+    input_distance: np.ndarray
+    fps: float
+
+
+def confidence(sigma) -> np.ndarray:
+    """(T,) per-frame confidence from (T, ...) sigmas in radians: exp(-rms(sigma) / 10 deg)."""
+    s = np.asarray(sigma, np.float64).reshape(np.shape(sigma)[0], -1)
+    return np.exp(-np.sqrt(np.mean(s**2, axis=1)) / CONFIDENCE_SIGMA_REF)
+
+
+def _read_input(path, format: str, sensor_map):
+    """(ori (T, 6, 3, 3) R_world_segment, fps, acc or None, name) from a recording file."""
+    try:
+        from imupose.io import recording
+    except ImportError:  # the device readers are optional at this layer
+        recording = None
+    if recording is not None and hasattr(recording, "read_recording"):
+        rec = recording.read_recording(path, format, sensor_map=sensor_map)
+        return rec
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: file not found")
+    try:
+        with np.load(p, allow_pickle=False) as d:
+            if "ori" not in d.files or "fps" not in d.files:
+                raise InputError(f"{p}: npz needs 'ori' (T, 6, 3, 3) and 'fps'")
+            ori, fps = np.asarray(d["ori"], np.float32), float(d["fps"])
+    except (ValueError, OSError, EOFError) as e:
+        raise InputError(f"{p}: cannot read as npz ({e})") from None
+    if ori.ndim != 4 or ori.shape[1:] != (6, 3, 3) or ori.shape[0] == 0:
+        raise InputError(f"{p}: ori must be (T, 6, 3, 3), got {ori.shape}")
+    if not np.all(np.isfinite(ori)):
+        raise InputError(f"{p}: ori has NaN or inf values")
+    return _SimpleRecording(ori=ori, fps=fps, acc=None, calibrated=True, name=p.name)
+
+
+class _SimpleRecording(NamedTuple):
+    ori: np.ndarray
+    fps: float
+    acc: np.ndarray | None
+    calibrated: bool
+    name: str
+
+
+def _calibrate(rec, calibration, where: str):
+    """Applies an `imupose calibrate` file when given; raw (uncalibrated) recordings need one."""
+    if calibration is None:
+        if not getattr(rec, "calibrated", True):
+            raise InputError(f"{where}: raw sensor orientations (calibrated=false) need a calibration: "
+                             f"run `imupose calibrate` and pass --calibration FILE")
+        return rec
+    try:
+        from imupose.io import sensor_calibration as cal
+    except ImportError:
+        raise InputError("--calibration: calibration support is not available in this installation") from None
+    if hasattr(cal, "load") and hasattr(cal, "apply"):
+        return cal.apply(cal.load(calibration), rec)
+    raise InputError("--calibration: this version of imupose.io.sensor_calibration has no load/apply")
+
+
+def _resample(rec, dst_fps: float):
+    """Orientations (and acc, linearly) resampled to the model's rate."""
+    ori = np.asarray(rotations.resample_rotations(np.asarray(rec.ori, np.float32), rec.fps, dst_fps), np.float32)
+    acc = None
+    if rec.acc is not None:
+        t_src = np.arange(rec.acc.shape[0]) / rec.fps
+        t_dst = np.arange(ori.shape[0]) / dst_fps
+        flat = np.asarray(rec.acc, np.float64).reshape(rec.acc.shape[0], -1)
+        acc = np.stack([np.interp(t_dst, t_src, flat[:, c]) for c in range(flat.shape[1])], 1)
+        acc = acc.reshape((ori.shape[0],) + rec.acc.shape[1:]).astype(np.float32)
+    return ori, acc
+
+
+def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline", window=(130, 30),
+                      mc_samples: int = 20, seed: int = 0) -> PosePrediction:
+    """Runs the model on calibrated sensor orientations at the model's rate.
+
+    Args:
+      loaded: `checkpoint.LoadedModel`.
+      ori: (T, 6, 3, 3) R_world_segment in the SMPL frame, sensors in `skeleton.SENSOR_NAMES` order.
+      fps: rate of `ori` (should be the model's `config.data.fps`; `run_predict` resamples).
+      acc: (T, 6, 3) accelerations for models with acceleration inputs, else None.
+      mode, window, mc_samples, seed: as for `imupose predict`.
+    """
+    cfg = loaded.config
+    if cfg.data.use_acc and acc is None:
+        raise InputError(f"model {cfg.name!r} needs accelerations, and the recording has none")
+    x = features.model_inputs(np.asarray(ori, np.float32)[None], cfg.data, fps,
+                              acc=None if acc is None or not cfg.data.use_acc else np.asarray(acc)[None])
+    x = np.asarray(x)[0]
+    key = jax.random.key(seed)
+    if mode == "offline":
+        p = infer.predict_offline(loaded, x[None], key=key, num_samples=mc_samples)
+        p = p._replace(**{f: np.asarray(getattr(p, f))[0] for f in p._fields
+                          if f != "sigma_scale" and getattr(p, f) is not None})
+    elif mode == "online":
+        p = infer.predict_online(loaded, x, key=key, num_samples=mc_samples, past=window[0], future=window[1])
+    else:
+        raise InputError(f"--mode: expected offline|online, got {mode!r}")
+    T = x.shape[0]
+    R15 = features.targets_to_rotations(np.asarray(p.mean), cfg.data.output_kind)
+    R24 = np.array(features.full_pose(R15))
+    R24[:, 0] = np.eye(3, dtype=R24.dtype)
+    pose = np.asarray(rotations.so3_log(R24), np.float32)
+    shape = (T, 15, -1)
+    sig, epi, ale = (np.asarray(a, np.float32).reshape(shape) for a in
+                     (p.sigma, p.sigma_epistemic, p.sigma_aleatoric))
+    root = np.asarray(rotations.so3_log(np.asarray(ori, np.float32)[:, skeleton.SENSOR_JOINTS.index(0)]),
+                      np.float32)
+    dist = np.full(T, np.nan, np.float32) if p.input_distance is None else np.asarray(p.input_distance, np.float32)
+    return PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps))
+
+
+def _atomic(path: pathlib.Path, write) -> None:
+    """Calls write(tmp_path) and renames it over `path`, so a failure leaves nothing partial."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> pathlib.Path:
+    """Writes a prediction as .npz (arrays), .json (nested lists) or .bvh (SMPL skeleton), by suffix."""
+    out = pathlib.Path(out)
+    suffix = out.suffix.lower()
+    info = dict(info or {})
+    if suffix == ".npz":
+        arrays = {k: getattr(pred, k) for k in PosePrediction._fields if k != "fps"}
+        arrays["fps"] = np.float64(pred.fps)
+        arrays["joint_names"] = np.array(skeleton.JOINT_NAMES)
+        arrays["predicted_joints"] = np.array(skeleton.PREDICTED_JOINTS, np.int32)
+
+        def write(tmp):
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+    elif suffix == ".json":
+        obj = {k: np.asarray(getattr(pred, k)).round(6).tolist() for k in PosePrediction._fields if k != "fps"}
+        obj.update(fps=pred.fps, joint_names=list(skeleton.JOINT_NAMES),
+                   predicted_joints=list(skeleton.PREDICTED_JOINTS), info=info,
+                   units={"pose": "axis-angle radians (SMPL local)", "sigma": "radians (exp-map components)"})
+
+        def write(tmp):
+            with open(tmp, "w") as f:
+                json.dump(obj, f)
+    elif suffix == ".bvh":
+        from imupose.io import bvh
+        from imupose.io.motion import Motion
+
+        rot = np.array(rotations.so3_exp(pred.pose), np.float32)
+        rot[:, 0] = np.asarray(rotations.so3_exp(pred.root), np.float32)  # show the measured heading
+        motion = Motion(rot=rot, fps=pred.fps, name="imupose predict")
+
+        def write(tmp):
+            bvh.write_smpl_bvh(motion, tmp)
+    else:
+        raise InputError(f"--out {out}: unknown output type {suffix or '(none)'!r}; use .npz, .json or .bvh")
+    _atomic(out, write)
+    return out
+
+
+def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=(130, 30),
+                mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
+                stride=None) -> PosePrediction | dict:
+    """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
+
+    The recording is resampled to the model's frame rate when it differs (the output is at that rate).
+    With `stream`, frames are read line by line from `input` (default stdin) and one JSON line per pose
+    is written to stdout as soon as it is available (`stream.run_stream`); `mc_samples` defaults to 4
+    there and to 20 otherwise.
+    """
+    from imupose.training import checkpoint as ckpt_lib
+
+    if stream:
+        return _run_stream(checkpoint, input, window, 4 if mc_samples is None else mc_samples, seed,
+                           calibration, stride)
+    mc_samples = 20 if mc_samples is None else mc_samples
+    if input is None or input == "-":
+        raise InputError("--input: a recording file is required")
+    if out is None:
+        raise InputError("--out: give an output file (.npz, .json or .bvh)")
+    if pathlib.Path(out).suffix.lower() not in OUTPUT_SUFFIXES:
+        raise InputError(f"--out {out}: unknown output type; use .npz, .json or .bvh")
+    if mc_samples < 1:
+        raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    # The recording first: its errors need no model, and they are the likelier ones.
+    rec = _calibrate(_read_input(input, format, sensor_map), calibration, str(input))
+    loaded = ckpt_lib.load_model(checkpoint)
+    model_fps = float(loaded.config.data.fps)
+    if abs(rec.fps - model_fps) > 1e-3 * model_fps:
+        warnings.warn(f"{input}: resampling from {rec.fps:g} Hz to the model's {model_fps:g} Hz")
+        ori, acc = _resample(rec, model_fps)
+    else:
+        ori, acc = np.asarray(rec.ori, np.float32), rec.acc
+    pred = predict_recording(loaded, ori, model_fps, acc=acc, mode=mode, window=window,
+                             mc_samples=mc_samples, seed=seed)
+    info = {"checkpoint": str(checkpoint), "input": str(input), "mode": mode, "window": list(window),
+            "mc_samples": int(mc_samples), "seed": int(seed), "input_fps": float(rec.fps),
+            "sigma_scale": float(loaded.meta.get("sigma_scale", 1.0)),
+            "novelty_alpha": None if loaded.meta.get("novelty") is None else float(loaded.meta["novelty"].alpha),
+            "confidence": "exp(-rms(sigma) / 10 deg) per frame"}
+    path = write_prediction(pred, out, info=info)
+    print(f"imupose predict: {pred.pose.shape[0]} frames @ {pred.fps:g} Hz, mean confidence "
+          f"{float(pred.confidence.mean()):.3f}, mean sigma {np.degrees(pred.sigma.mean()):.2f} deg -> {path}")
+    novel = novelty_summary(pred.input_distance)
+    if novel:
+        print(f"imupose predict: {novel}")
+    return pred
+
+
+NOVEL_DISTANCE = 2.0  # input distance above which a frame counts as unlike the calibration data
+
+
+def novelty_summary(input_distance) -> str:
+    """One line on how unlike the calibration inputs a recording is ('' when the model has no novelty data)."""
+    d = np.asarray(input_distance, np.float64)
+    if d.size == 0 or not np.all(np.isfinite(d)):
+        return ""
+    share = float(np.mean(d > NOVEL_DISTANCE))
+    line = (f"input distance median {np.median(d):.2f} (1 = a typical calibration frame); {100 * share:.0f}% of "
+            f"frames above {NOVEL_DISTANCE:g}")
+    if share > 0.25:
+        line += ": much of this recording is unlike the training motion; sigma is widened there, expect larger errors"
+    return line
+
+
+def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride) -> dict:
+    import sys
+
+    from imupose.training import checkpoint as ckpt_lib
+    from imupose.inference import stream as stream_lib
+
+    if mc_samples < 1:
+        raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    loaded = ckpt_lib.load_model(checkpoint)
+    if input in (None, "-"):
+        summary = stream_lib.run_stream(loaded, infile=sys.stdin, outfile=sys.stdout, past=window[0],
+                                        future=window[1], stride=stride, mc_samples=mc_samples, seed=seed,
+                                        calibration=calibration)
+    else:
+        with open(input, encoding="utf-8") as src:
+            summary = stream_lib.run_stream(loaded, infile=src, outfile=sys.stdout, past=window[0],
+                                            future=window[1], stride=stride, mc_samples=mc_samples,
+                                            seed=seed, calibration=calibration)
+    print(f"imupose predict --stream: {summary.get('poses')} poses from {summary.get('frames')} frames",
+          file=sys.stderr)
+    return summary

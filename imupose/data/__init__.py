@@ -1,0 +1,1 @@
+"""Motion banks on disk, splits and subsets, batches, and the training/evaluation input pipeline."""

@@ -1,0 +1,610 @@
+"""Motion banks: `prepare` (mocap files -> memory-mapped SMPL-24 bank), splits and samplers.
+
+On-disk layout of a bank directory (all arrays `.npy`, opened with mmap_mode="r"):
+
+  quat.npy     (N, 24, 4) float32  local joint rotations as unit quaternions wxyz (joint 0 =
+                                   global pelvis orientation), all sequences concatenated
+  trans.npy    (N, 3) float32      root translation, metres (SMPL `trans` semantics)
+  index.npy    (S, 2) int64        per sequence: first frame in quat/trans, number of frames
+  split.npy    (S,) int8           0 train, 1 val, 2 test
+  max_angle.npy (S, 24) float32    per sequence and joint: largest local rotation angle (deg)
+  meta.json                        format version, fps, settings, cache key, per-sequence name /
+                                   source file / source fps / skeleton, skipped files, joint-angle
+                                   report and flagged sequences
+
+`prepare` streams: members are parsed in a process pool and appended to the arrays as they
+arrive, so memory is bounded by a few sequences, not the data set. The bank is written into a
+temporary sibling directory and renamed into place, so a failed run never leaves half a bank.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+
+from imupose.core import errors
+from imupose.data.batch import RawBatch
+from imupose.io import archives
+from imupose.io import resample as rs
+from imupose.io.motion import Motion
+
+FORMAT_VERSION = 1
+SPLITS = ("train", "val", "test")
+FLAG_ANGLE_DEG = 150.0  # exp-map outputs want joint angles well inside +-180 deg (Appendix B)
+
+
+# --- per-file work (runs in worker processes; NumPy only) --------------------------------------
+
+
+def _max_angles(q: np.ndarray) -> np.ndarray:
+    """(T, 24, 4) unit quaternions -> (24,) largest rotation angle per joint, degrees."""
+    w = np.clip(np.abs(q[..., 0]), 0.0, 1.0)
+    return np.rad2deg(2.0 * np.arccos(w.min(axis=0))).astype(np.float32)
+
+
+def _convert(name: str, data: bytes, skeleton, fps: float | None):
+    """One member -> (quat (T, 24, 4) float64, trans (T, 3), source fps, skeleton name)."""
+    from imupose.io import retarget
+    from imupose.io import amass, bvh
+
+    if name.lower().endswith(".npz"):
+        m = amass.read_amass(data, name=name)
+        rot, trans, src_fps, skel = m.rot, m.trans, m.fps, "amass"
+    else:
+        d = bvh.parse_bvh(data, name=name)
+        jm = retarget.resolve(skeleton, d.skeleton.names)
+        rot, trans = retarget.retarget(d, jm)
+        src_fps, skel = d.fps, jm.name
+    if not (np.all(np.isfinite(rot)) and np.all(np.isfinite(trans))):
+        raise errors.InputError(f"{name}: NaN values after retargeting")
+    q = rs.matrix_to_quat(rot)
+    trans = np.asarray(trans, np.float64)
+    if fps is not None and abs(fps - src_fps) > 1e-6 * fps:
+        q = rs.resample_quats(q, src_fps, fps)
+        trans = rs.resample_linear(trans, src_fps, fps)
+    return q, trans, float(src_fps), skel
+
+
+def _named(name: str, e: Exception) -> errors.InputError:
+    msg = str(e)
+    return errors.InputError(msg if msg.startswith(name) else f"{name}: {msg}")
+
+
+def load_motion(name: str, data: bytes, skeleton="auto", fps: float | None = None) -> Motion:
+    """Reads one BVH/npz file's bytes into a `Motion`, resampled to `fps` when given.
+
+    Raises:
+      InputError: any problem with the file (the message starts with `name`).
+    """
+    try:
+        q, trans, src_fps, _ = _convert(name, data, skeleton, fps)
+    except errors.InputError as e:
+        raise _named(name, e) from None
+    return Motion(rot=rs.quat_to_matrix(q).astype(np.float32), fps=float(fps or src_fps),
+                  name=name, trans=trans.astype(np.float32), source_fps=src_fps)
+
+
+def read_motion(path, skeleton="auto", fps: float | None = None) -> Motion:
+    """`load_motion` for a file path (.bvh or .npz)."""
+    path = os.fspath(path)
+    return load_motion(path, errors.read_bytes(path), skeleton, fps)
+
+
+def _work(args):
+    name, data, skeleton, fps = args
+    try:
+        q, trans, src_fps, skel = _convert(name, data, skeleton, fps)
+        q = q.astype(np.float32)
+        return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q))
+    except errors.InputError as e:
+        msg = str(e)
+        prefix = f"{name}: "
+        return name, (msg[len(prefix):] if msg.startswith(prefix) else msg), None
+    except Exception as e:  # a bug or an odd file: skip it with the reason, never crash the run
+        return name, f"{type(e).__name__}: {e}", None
+
+
+# --- streaming .npy writer ---------------------------------------------------------------------
+
+_HEADER_LEN = 128
+
+
+class _NpyAppender:
+    """Appends rows to a .npy file whose final length is unknown; the header is fixed at close."""
+
+    def __init__(self, path: str, dtype, tail: tuple[int, ...]):
+        self.path, self.dtype, self.tail, self.rows = path, np.dtype(dtype), tail, 0
+        self.f = open(path, "wb")
+        self.f.write(b"\0" * _HEADER_LEN)
+
+    def append(self, arr: np.ndarray):
+        arr = np.ascontiguousarray(arr, dtype=self.dtype)
+        assert arr.shape[1:] == self.tail, (arr.shape, self.tail)
+        self.f.write(arr.tobytes())
+        self.rows += arr.shape[0]
+
+    def close(self):
+        shape = (self.rows,) + self.tail
+        d = f"{{'descr': '{self.dtype.str}', 'fortran_order': False, 'shape': {shape!r}, }}"
+        head = d.encode("latin1")
+        pad = _HEADER_LEN - 10 - len(head) - 1
+        assert pad >= 0
+        self.f.seek(0)
+        self.f.write(b"\x93NUMPY\x01\x00" + (_HEADER_LEN - 10).to_bytes(2, "little")
+                     + head + b" " * pad + b"\n")
+        self.f.close()
+
+
+# --- prepare -----------------------------------------------------------------------------------
+
+
+def _split_weights(split) -> np.ndarray:
+    w = np.asarray(split, np.float64)
+    if w.shape != (3,) or np.any(w < 0) or w.sum() <= 0:
+        raise errors.InputError(f"split must be three non-negative weights, got {split!r}")
+    return w / w.sum()
+
+
+def assign_splits(names: Sequence[str], split=(70, 20, 10), seed: int = 0) -> np.ndarray:
+    """(S,) int8 split ids (0 train, 1 val, 2 test), by sequence.
+
+    Sequences are ordered by a seeded hash of their names and cut in proportion, so the result
+    depends only on (names, seed, split) and a sequence keeps its split when others are added.
+    """
+    w = _split_weights(split)
+    S = len(names)
+    keys = [hashlib.sha1(f"{seed}\0{n}".encode()).hexdigest() for n in names]
+    order = sorted(range(S), key=lambda i: keys[i])
+    n_train = int(round(S * w[0]))
+    n_val = int(round(S * (w[0] + w[1]))) - n_train
+    out = np.full(S, 2, np.int8)
+    for r, i in enumerate(order):
+        out[i] = 0 if r < n_train else (1 if r < n_train + n_val else 2)
+    return out
+
+
+def split_key(name: str) -> str:
+    """The part of a sequence name that decides its split: the member path inside an archive, or
+    the file's base name, so moving the data elsewhere keeps the split."""
+    head, sep, tail = name.rpartition(":")
+    if sep and archives.is_archive(head):
+        return tail
+    return os.path.basename(name)
+
+
+def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
+    h = hashlib.sha256()
+    files = []
+    for p in paths:
+        st = os.stat(p)
+        files.append([os.path.abspath(p), st.st_size, st.st_mtime_ns])
+    skel = os.fspath(skeleton) if isinstance(skeleton, os.PathLike) else skeleton
+    if not isinstance(skel, (str, type(None))):
+        skel = repr(skel)  # a JointMap object
+    elif isinstance(skel, str) and os.path.isfile(skel):
+        with open(skel, "rb") as f:
+            skel = ["file", hashlib.sha256(f.read()).hexdigest()]
+    settings = {"v": FORMAT_VERSION, "files": files, "fps": float(fps), "skeleton": skel,
+                "split": [float(x) for x in split], "seed": int(seed), "flag": FLAG_ANGLE_DEG}
+    h.update(json.dumps(settings, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _check_skeleton(skeleton):
+    from imupose.io import retarget
+
+    if isinstance(skeleton, retarget.JointMap) or skeleton in (None, "auto"):
+        return skeleton
+    if skeleton in retarget.BUILTIN:
+        return skeleton
+    if isinstance(skeleton, (str, os.PathLike)) and os.path.isfile(skeleton):
+        return retarget.load_joint_map(skeleton)  # validate once, ship the parsed map to workers
+    raise errors.InputError(
+        f"--skeleton {skeleton!r}: expected auto, {', '.join(retarget.BUILTIN)} or a joint map JSON file"
+    )
+
+
+def _progress(total_hint: int | None, enabled: bool):
+    if not enabled or not sys.stderr.isatty():
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total_hint, unit="file", desc="prepare", file=sys.stderr, leave=False)
+
+
+def prepare(sources, out, *, fps: float = 60.0, skeleton="auto", split=(70, 20, 10), seed: int = 0,
+            workers: int = 0, progress: bool = True) -> dict:
+    """Reads mocap files, retargets to SMPL-24, resamples to `fps` and writes a bank to `out`.
+
+    Args:
+      sources: files, directories, or .tar/.tar.gz/.tar.xz/.zip archives of .bvh/.npz.
+      out: bank directory (replaced if it exists and the inputs changed).
+      fps: target frame rate (slerp resampling, also downsampling).
+      skeleton: "auto" | "bandai" | "xsens" | "cmu" | "smpl" | joint map JSON path.
+      split: train/val/test weights (by sequence; see `assign_splits`).
+      seed: split seed.
+      workers: parser processes; 0 = one per CPU, 1 = in this process.
+      progress: show a progress bar on a terminal.
+
+    Returns:
+      {"sequences", "frames", "fps", "split": {"train", "val", "test"}, "skipped": [{"file",
+      "reason"}]}; when the inputs and settings match an existing bank, that bank is reused.
+
+    Raises:
+      InputError: no source exists or no file could be read (no bank is written).
+    """
+    if not fps or fps <= 0:
+        raise errors.InputError(f"--fps must be positive, got {fps}")
+    _split_weights(split)
+    out = os.fspath(out)
+    paths = archives.list_sources(sources)
+    if not paths:
+        raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
+    skel = _check_skeleton(skeleton)
+    key = _cache_key(paths, fps, skeleton, split, seed)
+    meta_path = os.path.join(out, "meta.json")
+    if os.path.isfile(meta_path):
+        try:
+            with open(meta_path) as f:
+                if json.load(f).get("cache_key") == key:
+                    return Bank(out).summary()
+        except (OSError, ValueError, errors.InputError):
+            pass
+    if os.path.exists(out) and not _replaceable(out):
+        raise errors.InputError(f"{out}: exists and is not a motion bank; refusing to replace it")
+    parent = os.path.dirname(os.path.abspath(out)) or "."
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=".bank-tmp-", dir=parent)
+    try:
+        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress)
+        meta["cache_key"] = key
+        meta["settings"]["skeleton"] = (os.fspath(skeleton) if isinstance(skeleton, (str, os.PathLike))
+                                        else getattr(skeleton, "name", str(skeleton)))
+        with open(os.path.join(tmp, "meta.json"), "w") as f:
+            json.dump(meta, f, indent=1)
+        if os.path.isdir(out):
+            old = tempfile.mkdtemp(prefix=".bank-old-", dir=parent)
+            os.rename(out, os.path.join(old, "bank"))
+            os.rename(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, out)
+        os.chmod(out, 0o755)  # mkdtemp made it 0700
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary = Bank(out).summary()
+    if progress and meta["flagged"]:
+        print(f"imupose prepare: {len(meta['flagged'])} sequence(s) have a joint rotated beyond "
+              f"{FLAG_ANGLE_DEG:.0f} deg (listed in {meta_path})", file=sys.stderr)
+    return summary
+
+
+def _replaceable(out: str) -> bool:
+    """An existing `out` may be replaced only if it is an empty directory or an imupose bank."""
+    if not os.path.isdir(out):
+        return False
+    if not os.listdir(out):
+        return True
+    try:
+        with open(os.path.join(out, "meta.json")) as f:
+            return json.load(f).get("format") == "imupose-bank"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
+    """Yields (name, reason|None, payload|None) in input order, parsing in a process pool."""
+    if workers == 0:
+        workers = os.cpu_count() or 1
+    if workers <= 1:
+        for m in members:
+            if isinstance(m, archives.Skipped):
+                yield m.name, m.reason, None
+            else:
+                yield _work((m.name, m.data, skel, fps))
+        return
+    # 'spawn': the caller may have initialised JAX (threads), which must never be forked.
+    ctx = multiprocessing.get_context("spawn")
+    max_inflight = 8 * workers  # bounds memory: at most this many members' bytes in flight
+    with ctx.Pool(workers) as pool:
+        pending: collections.deque = collections.deque()
+        for m in members:
+            if isinstance(m, archives.Skipped):
+                pending.append(m)
+            else:
+                pending.append(pool.apply_async(_work, ((m.name, m.data, skel, fps),)))
+            while len(pending) > max_inflight or (pending and isinstance(pending[0], archives.Skipped)):
+                yield _resolve(pending.popleft())
+        while pending:
+            yield _resolve(pending.popleft())
+
+
+def _resolve(item):
+    if isinstance(item, archives.Skipped):
+        return item.name, item.reason, None
+    return item.get()
+
+
+def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
+    qw = _NpyAppender(os.path.join(tmp, "quat.npy"), np.float32, (24, 4))
+    tw = _NpyAppender(os.path.join(tmp, "trans.npy"), np.float32, (3,))
+    seqs, skipped, index, maxang = [], [], [], []
+    bar = _progress(None, progress)
+    try:
+        for name, reason, payload in _results(archives.iter_members(paths), skel, fps, workers):
+            if bar is not None:
+                bar.update(1)
+            if payload is None:
+                skipped.append({"file": name, "reason": reason})
+                continue
+            q, trans, src_fps, skel_name, ang = payload
+            index.append((qw.rows, q.shape[0]))
+            qw.append(q)
+            tw.append(trans)
+            maxang.append(ang)
+            seqs.append({"name": name, "source_fps": src_fps, "skeleton": skel_name})
+    finally:
+        if bar is not None:
+            bar.close()
+        qw.close()
+        tw.close()
+    if not seqs:
+        detail = "; ".join(f"{s['file']}: {s['reason']}" for s in skipped[:3])
+        raise errors.InputError(f"no usable motion in the sources ({len(skipped)} file(s) failed"
+                                + (f": {detail}" if detail else "") + ")")
+    names = [s["name"] for s in seqs]
+    split_ids = assign_splits([split_key(n) for n in names], split, seed)
+    np.save(os.path.join(tmp, "index.npy"), np.asarray(index, np.int64).reshape(-1, 2))
+    np.save(os.path.join(tmp, "split.npy"), split_ids)
+    ang = np.stack(maxang).astype(np.float32)
+    np.save(os.path.join(tmp, "max_angle.npy"), ang)
+    from imupose.geometry import skeleton as smpl
+
+    flagged = []
+    for i in np.nonzero(ang[:, 1:].max(axis=1) > FLAG_ANGLE_DEG)[0]:
+        j = 1 + int(np.argmax(ang[i, 1:]))
+        flagged.append({"sequence": int(i), "name": names[i], "joint": smpl.JOINT_NAMES[j],
+                        "angle_deg": round(float(ang[i, j]), 1)})
+    for s, sid in zip(seqs, split_ids):
+        s["split"] = SPLITS[int(sid)]
+    return {
+        "format": "imupose-bank", "version": FORMAT_VERSION, "fps": float(fps),
+        "settings": {"split": [float(x) for x in split], "seed": int(seed), "fps": float(fps),
+                     "sources": [os.path.abspath(p) for p in paths]},
+        "sequences": seqs, "skipped": skipped,
+        "joint_max_angle_deg": {n: round(float(a), 2) for n, a in zip(smpl.JOINT_NAMES, ang.max(axis=0))},
+        "flag_threshold_deg": FLAG_ANGLE_DEG, "flagged": flagged,
+    }
+
+
+# --- reading banks -----------------------------------------------------------------------------
+
+
+class _BankBase:
+    """Shared interface of `Bank` and `MemoryBank`."""
+
+    fps: float
+    names: list[str]
+    lengths: np.ndarray
+    split_ids: np.ndarray
+    skipped: list
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def split(self, name: str) -> list[int]:
+        """Sequence indices of split `name` ("train", "val", "test")."""
+        if name not in SPLITS:
+            raise errors.InputError(f"unknown split {name!r}; choose train, val or test")
+        return [int(i) for i in np.nonzero(self.split_ids == SPLITS.index(name))[0]]
+
+    def summary(self) -> dict:
+        return {
+            "sequences": len(self),
+            "frames": int(np.sum(self.lengths)),
+            "fps": float(self.fps),
+            "split": {s: int(np.sum(self.split_ids == k)) for k, s in enumerate(SPLITS)},
+            "skipped": list(self.skipped),
+        }
+
+    def frames(self, i: int, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """(n, 24, 3, 3) float32 local rotations of frames [start, stop) of sequence i."""
+        raise NotImplementedError
+
+    def motion(self, i: int) -> Motion:
+        raise NotImplementedError
+
+
+class Bank(_BankBase):
+    """A prepared bank directory (memory-mapped; see the module docstring for the layout)."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path)
+        meta_path = os.path.join(self.path, "meta.json")
+        if not os.path.exists(self.path):
+            raise errors.InputError(f"{self.path}: no such motion bank (make one with `imupose prepare SRC --out {self.path}`)")
+        try:
+            with open(meta_path) as f:
+                self.meta = json.load(f)
+        except FileNotFoundError:
+            raise errors.InputError(f"{self.path}: not a motion bank (no meta.json)") from None
+        except (OSError, ValueError) as e:
+            raise errors.InputError(f"{self.path}: unreadable bank meta.json ({e})") from None
+        if self.meta.get("format") != "imupose-bank":
+            raise errors.InputError(f"{self.path}: not an imupose motion bank")
+        try:
+            self.quat = np.load(os.path.join(self.path, "quat.npy"), mmap_mode="r", allow_pickle=False)
+            self.trans = np.load(os.path.join(self.path, "trans.npy"), mmap_mode="r", allow_pickle=False)
+            self.index = np.load(os.path.join(self.path, "index.npy"), allow_pickle=False)
+            self.split_ids = np.load(os.path.join(self.path, "split.npy"), allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
+            raise errors.InputError(f"{self.path}: damaged bank ({e})") from None
+        try:
+            self.fps = float(self.meta["fps"])
+            self.names = [str(s["name"]) for s in self.meta["sequences"]]
+        except (KeyError, TypeError, ValueError) as e:
+            raise errors.InputError(f"{self.path}: damaged bank meta.json (bad or missing {e})") from None
+        self._check_arrays()
+        self.lengths = self.index[:, 1].copy()
+        self.skipped = self.meta.get("skipped", [])
+
+    def _check_arrays(self) -> None:
+        """The arrays agree with each other and with meta.json (a truncated or mixed-up bank fails here)."""
+        q, t, idx, sp, S = self.quat, self.trans, self.index, self.split_ids, len(self.names)
+        problem = None
+        if q.ndim != 3 or q.shape[1:] != (24, 4):
+            problem = f"quat.npy is {q.shape}, expected (N, 24, 4)"
+        elif t.shape != (q.shape[0], 3):
+            problem = f"trans.npy is {t.shape}, expected ({q.shape[0]}, 3)"
+        elif idx.shape != (S, 2) or not np.issubdtype(idx.dtype, np.integer):
+            problem = f"index.npy is {idx.shape} {idx.dtype}, expected ({S}, 2) integers for {S} sequences"
+        elif sp.shape != (S,) or not np.all((sp >= 0) & (sp < len(SPLITS))):
+            problem = f"split.npy is {sp.shape} or has ids outside 0..2, expected ({S},)"
+        elif S and (np.any(idx[:, 0] < 0) or np.any(idx[:, 1] <= 0) or np.any(idx.sum(axis=1) > q.shape[0])):
+            problem = f"index.npy points outside the {q.shape[0]} frames of quat.npy"
+        elif not (np.isfinite(self.fps) and self.fps > 0):
+            problem = f"meta.json fps is {self.fps}"
+        if problem:
+            raise errors.InputError(f"{self.path}: damaged bank ({problem}); re-run `imupose prepare`")
+
+    def max_angles(self) -> np.ndarray:
+        """(S, 24) float32 largest rotation angle per sequence and joint (degrees)."""
+        return np.load(os.path.join(self.path, "max_angle.npy"), allow_pickle=False)
+
+    def _range(self, i, start, stop):
+        off, n = (int(v) for v in self.index[i])
+        stop = n if stop is None else min(stop, n)
+        return off + start, off + stop
+
+    def frames(self, i, start=0, stop=None):
+        a, b = self._range(i, start, stop)
+        return rs.quat_to_matrix(self.quat[a:b]).astype(np.float32)
+
+    def motion(self, i: int) -> Motion:
+        a, b = self._range(i, 0, None)
+        s = self.meta["sequences"][i]
+        return Motion(rot=self.frames(i), fps=self.fps, name=s["name"],
+                      trans=np.array(self.trans[a:b], np.float32), source_fps=s.get("source_fps"))
+
+
+class MemoryBank(_BankBase):
+    """In-memory motions with the `Bank` interface (procedural data, tests)."""
+
+    def __init__(self, motions: Sequence[Motion], split=(70, 20, 10), seed: int = 0):
+        if not motions:
+            raise errors.InputError("MemoryBank needs at least one motion")
+        self.motions = list(motions)
+        fpss = {float(m.fps) for m in self.motions}
+        if len(fpss) != 1:
+            raise errors.InputError(f"MemoryBank motions must share one fps, got {sorted(fpss)}")
+        self.fps = fpss.pop()
+        self.names = [m.name or f"motion_{i}" for i, m in enumerate(self.motions)]
+        if len(set(self.names)) != len(self.names):
+            self.names = [f"{i}:{n}" for i, n in enumerate(self.names)]
+        self.lengths = np.array([m.num_frames for m in self.motions], np.int64)
+        self.split_ids = assign_splits(self.names, split, seed)
+        self.skipped = []
+
+    def frames(self, i, start=0, stop=None):
+        return np.asarray(self.motions[i].rot[start:stop], np.float32)
+
+    def motion(self, i: int) -> Motion:
+        return self.motions[i]
+
+
+# --- samplers ----------------------------------------------------------------------------------
+
+
+class WindowSampler:
+    """Seeded, resumable training windows from one split of a bank.
+
+    Per epoch (rng = np.random.default_rng([seed, epoch])):
+      - a clip of L <= window frames gives one window: the whole clip, padded to `window` frames
+        and masked; clips with L < min_length are dropped (min_length=200 with window=300 is the
+        paper's rule; the default 0 keeps everything);
+      - a clip of L > window frames gives ceil(L / window) full windows whose start frames are
+        drawn uniformly from [0, L - window] afresh each epoch (random offsets, not fixed tiling,
+        so every frame is seen across epochs without padding long clips);
+      - windows are shuffled and cut into batches of `batch_size`; the last batch is filled up by
+        wrapping around to the epoch's first windows, so all batches have the same shape.
+    The number of batches is the same every epoch, and `epoch_batches(epoch, start)` recomputes
+    the epoch's plan and skips straight to batch `start` (a resumed run sees identical data).
+    """
+
+    def __init__(self, bank, split: str, window: int, batch_size: int, seed: int = 0,
+                 min_length: int = 0):
+        if window <= 0 or batch_size <= 0:
+            raise ValueError(f"window and batch_size must be positive, got {window}, {batch_size}")
+        self.bank, self.window, self.batch_size, self.seed = bank, int(window), int(batch_size), int(seed)
+        self.min_length = int(min_length)
+        idx = bank.split(split) if isinstance(split, str) else [int(i) for i in split]
+        self.sequences = [i for i in idx if bank.lengths[i] >= max(self.min_length, 1)]
+        self._counts = [int(-(-int(bank.lengths[i]) // self.window)) for i in self.sequences]
+        self.num_windows = int(sum(self._counts))
+
+    def num_batches(self, epoch: int = 0) -> int:
+        return -(-self.num_windows // self.batch_size)
+
+    def plan(self, epoch: int) -> list[tuple[int, int, int]]:
+        """The epoch's windows in order: (sequence, start, length)."""
+        rng = np.random.default_rng([self.seed, int(epoch)])
+        wins = []
+        for i, c in zip(self.sequences, self._counts):
+            L = int(self.bank.lengths[i])
+            if L <= self.window:
+                wins.append((i, 0, L))
+            else:
+                for s in rng.integers(0, L - self.window + 1, size=c):
+                    wins.append((i, int(s), self.window))
+        order = rng.permutation(len(wins))
+        wins = [wins[k] for k in order]
+        n = self.num_batches() * self.batch_size
+        if wins and len(wins) < n:
+            wins = wins + [wins[k % len(wins)] for k in range(n - len(wins))]
+        return wins
+
+    def epoch_batches(self, epoch: int, start: int = 0) -> Iterator[RawBatch]:
+        wins = self.plan(epoch)
+        B, W = self.batch_size, self.window
+        for b in range(start, self.num_batches()):
+            rot = np.broadcast_to(np.eye(3, dtype=np.float32), (B, W, 24, 3, 3)).copy()
+            mask = np.zeros((B, W), np.float32)
+            for r, (i, s, n) in enumerate(wins[b * B:(b + 1) * B]):
+                rot[r, :n] = self.bank.frames(i, s, s + n)
+                mask[r, :n] = 1.0
+            yield RawBatch(rot=rot, mask=mask)
+
+    def __iter__(self):
+        return self.epoch_batches(0)
+
+
+def format_summary(summary: dict) -> str:
+    """A short human-readable table of a bank summary."""
+    sp = summary.get("split", {})
+    fps = float(summary.get("fps", 0.0))
+    frames = int(summary.get("frames", 0))
+    hours = frames / fps / 3600 if fps else 0.0
+    lines = [
+        f"{'sequences':<10} {summary.get('sequences', 0):>10,}",
+        f"{'frames':<10} {frames:>10,}   ({hours:.2f} h at {fps:g} fps)",
+        f"{'split':<10} " + "  ".join(f"{k} {sp.get(k, 0):,}" for k in SPLITS),
+    ]
+    skipped = summary.get("skipped", [])
+    lines.append(f"{'skipped':<10} {len(skipped):>10,}")
+    for s in skipped[:20]:
+        lines.append(f"  {s['file']}: {s['reason']}")
+    if len(skipped) > 20:
+        lines.append(f"  ... and {len(skipped) - 20} more")
+    return "\n".join(lines)

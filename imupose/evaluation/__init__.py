@@ -1,0 +1,1 @@
+"""Metrics, the evaluation pipeline, studies over banks and plots."""

@@ -1,0 +1,354 @@
+"""`imupose evaluate`: accuracy and uncertainty metrics of a checkpoint on a bank split, with sigma-scaling."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import sys
+import tempfile
+import warnings
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from imupose.training import checkpoint
+from imupose.geometry import features, rotations, skeleton
+from imupose.inference import mc_dropout as infer, novelty
+from imupose.evaluation import metrics
+from imupose.core.errors import InputError
+
+# Joints shown in the sigma-band plot (paper, Figs. 7-10 show limbs and head).
+PLOT_JOINTS = ("left_shoulder", "right_elbow", "left_knee", "head")
+PLOT_SECONDS = 10.0
+
+
+class Sequences(NamedTuple):
+    """Per-sequence predictions of one split (lists of (T_i, ...) numpy arrays)."""
+
+    names: list
+    mean: list  # (T, O) predicted targets
+    sigma: list  # (T, O) unscaled total sigma
+    sigma_epistemic: list  # (T, O) unscaled
+    sigma_aleatoric: list  # (T, O) unscaled
+    y: list  # (T, O) true targets
+    rot: list  # (T, 24, 3, 3) true local rotations
+    x: list  # (T, D) model inputs (for the input-novelty calibration, `imupose.inference.novelty`)
+
+
+def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int = 20,
+                  key: jax.Array) -> Sequences:
+    """Offline or online MC-dropout prediction over (Batch, EvalBatch) pairs, unscaled sigma.
+
+    Only the first len(ev.names) rows of each batch and the first mask.sum() frames of a row are kept.
+    """
+    out = Sequences([], [], [], [], [], [], [], [])
+    past, future = window
+    for i, (batch, ev) in enumerate(pairs):
+        k = jax.random.fold_in(key, i)
+        x, y, mask = (np.asarray(a) for a in (batch.x, batch.y, batch.mask))
+        lengths = mask.sum(axis=1).astype(int)[: len(ev.names)]
+        if mode == "offline":
+            p = infer.predict_offline(loaded, x, mask, key=k, num_samples=mc_samples, sigma_scale=1.0)
+            rows = [tuple(np.asarray(a)[b, :n] for a in (p.mean, p.sigma, p.sigma_epistemic, p.sigma_aleatoric))
+                    for b, n in enumerate(lengths)]
+        elif mode == "online":
+            rows = []
+            for b, n in enumerate(lengths):
+                p = infer.predict_online(loaded, x[b, :n], key=jax.random.fold_in(k, b), num_samples=mc_samples,
+                                         past=past, future=future, sigma_scale=1.0)
+                rows.append(tuple(np.asarray(a) for a in (p.mean, p.sigma, p.sigma_epistemic, p.sigma_aleatoric)))
+        else:
+            raise InputError(f"--mode: expected offline|online, got {mode!r}")
+        for b, (n, r) in enumerate(zip(lengths, rows)):
+            out.names.append(ev.names[b])
+            for lst, a in zip(out[1:5], r):
+                lst.append(a)
+            out.y.append(y[b, :n])
+            out.rot.append(np.asarray(ev.rot)[b, :n])
+            out.x.append(x[b, :n])
+    return out
+
+
+def _cat(arrs) -> np.ndarray:
+    return np.concatenate(arrs, axis=0)
+
+
+def sequence_errors(seqs: Sequences) -> tuple[np.ndarray, np.ndarray]:
+    """(err, unscaled sigma), both (N, O) over all frames of all sequences."""
+    return _cat(seqs.mean) - _cat(seqs.y), _cat(seqs.sigma)
+
+
+def fit_novelty(val: Sequences, alpha: float | None = None) -> tuple[float, novelty.InputNovelty]:
+    """The input-novelty calibration (scale, `novelty.InputNovelty`) fitted on val predictions.
+
+    alpha: a fixed exponent (e.g. from cross-content calibration); None fits it jointly with the scale.
+    """
+    return novelty.calibrate(_cat(val.x), *sequence_errors(val), alpha=alpha)
+
+
+def novelty_triple(seqs: Sequences, nov: novelty.InputNovelty) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(err, unscaled sigma, normalised input distance) of all frames, for `novelty.fit_transfer_alpha`."""
+    return (*sequence_errors(seqs), np.asarray(novelty.distance(nov, _cat(seqs.x))))
+
+
+def novelty_metrics(scale: float, nov: novelty.InputNovelty, seqs: Sequences) -> dict:
+    """Uncertainty metrics of `seqs` under an input-novelty calibration (`imupose.inference.novelty`).
+
+    Returns:
+      {"scale", "alpha", "distance_median", "distance_p90" (of these frames; 1 = a median calibration
+      frame), "sigma_mean_deg", "model" (the `InputNovelty` as a dict)} plus `metrics.uncertainty_metrics`.
+    """
+    err, sigma, d = novelty_triple(seqs, nov)
+    sig = scale * sigma * np.asarray(novelty.factor_from_distance(d, nov.alpha))[:, None]
+    return {"scale": float(scale), "alpha": float(nov.alpha), "distance_median": float(np.median(d)),
+            "distance_p90": float(np.percentile(d, 90)), "sigma_mean_deg": float(np.degrees(sig.mean())),
+            **metrics.uncertainty_metrics(err, sig), "model": nov.to_dict()}
+
+
+def _angles(targets: np.ndarray, output_kind: str) -> np.ndarray:
+    """(T, 45) exp-map joint angles (radians) of (T, O) targets."""
+    if output_kind == "expmap":
+        return targets
+    R = features.targets_to_rotations(targets, output_kind)
+    return np.asarray(rotations.so3_log(R)).reshape(targets.shape[0], -1)
+
+
+def compute_metrics(seqs: Sequences, *, output_kind: str, fps: float, sigma_scale: float) -> dict:
+    """All accuracy and (scaled) uncertainty metrics of predicted sequences."""
+    mean, y, rot = _cat(seqs.mean), _cat(seqs.y), _cat(seqs.rot)
+    pred15 = np.asarray(features.targets_to_rotations(mean, output_kind))
+    true15 = rot[:, list(skeleton.PREDICTED_JOINTS)]
+    pred24 = np.asarray(features.full_pose(pred15))
+    acc = metrics.mpjae(pred15, true15)
+    if output_kind == "expmap":
+        comp = metrics.mpjae_component_deg(mean.reshape(-1, 15, 3), y.reshape(-1, 15, 3))
+    else:
+        comp = metrics.mpjae_component_deg(pred15, true15)
+    glob = metrics.global_angle_deg(pred24, rot)
+    # Jerk per sequence, weighted by its number of third differences.
+    w = np.array([max(len(m) - 3, 0) for m in seqs.mean], np.float64)
+    jerks = [metrics.jerk(_angles(m, output_kind), fps) for m in seqs.mean]
+    jerks_true = [metrics.jerk(_angles(t, output_kind), fps) for t in seqs.y]
+    wsum = max(w.sum(), 1.0)
+    err, sigma = mean - y, _cat(seqs.sigma)
+    unc = metrics.uncertainty_metrics(err, sigma_scale * sigma)
+    return {
+        "mpjae_deg": {k: acc[k] for k in ("distal", "tracking", "other", "all")},
+        "per_joint_deg": acc["per_joint"],
+        "mpjae_component_deg": {k: comp[k] for k in ("distal", "tracking", "other", "all")},
+        "global_angle_deg": glob["global_angle"],
+        "sip_deg": glob["sip"],
+        "jerk": float(np.dot(w, jerks) / wsum),
+        "jerk_truth": float(np.dot(w, jerks_true) / wsum),
+        **unc,
+        "sigma_mean_deg": float(np.degrees(sigma_scale * sigma.mean())),
+        "sigma_epistemic_mean_deg": float(np.degrees(sigma_scale * _cat(seqs.sigma_epistemic).mean())),
+        "sigma_aleatoric_mean_deg": float(np.degrees(sigma_scale * _cat(seqs.sigma_aleatoric).mean())),
+        "frames": int(mean.shape[0]),
+        "sequences": len(seqs.mean),
+    }
+
+
+_UNC_KEYS = ("coverage_1sigma", "coverage_2sigma", "nll", "ece", "spearman_sigma_error", "ause")
+
+
+def format_table(res: dict) -> str:
+    """A plain-text summary of an evaluation result."""
+    m, c = res["mpjae_deg"], res["mpjae_component_deg"]
+    before = res.get("unscaled", {})
+    lines = [
+        f"imupose evaluate: {res['checkpoint']} on {res['split']} ({res['sequences']} sequences, "
+        f"{res['frames']} frames @ {res['fps']:g} Hz), mode {res['mode']}"
+        + (f" window {res['window'][0]},{res['window'][1]}" if res["mode"] == "online" else "")
+        + f", MC samples {res['mc_samples']}, perturb {res['perturb']}",
+        "",
+        f"{'MPJAE (deg)':<28}{'distal':>9}{'tracking':>10}{'other':>9}{'all':>9}",
+        f"{'  geodesic':<28}{m['distal']:>9.2f}{m['tracking']:>10.2f}{m['other']:>9.2f}{m['all']:>9.2f}",
+        f"{'  exp-map component':<28}{c['distal']:>9.2f}{c['tracking']:>10.2f}{c['other']:>9.2f}{c['all']:>9.2f}",
+        f"{'global angle (deg)':<28}{res['global_angle_deg']:>9.2f}   SIP {res['sip_deg']:.2f}",
+        f"{'jerk (deg/s^3)':<28}{res['jerk']:>9.4g}   truth {res['jerk_truth']:.4g}",
+        "",
+        f"{'uncertainty':<28}{'unscaled':>10}{'scaled':>10}{'novelty':>10}   (sigma scale {res['sigma_scale']:.3f}"
+        + (f"; novelty: scale {nov['scale']:.3f}, alpha {nov['alpha']:.2f})" if (nov := res.get("novelty")) else ")"),
+    ]
+    for k in _UNC_KEYS:
+        b, n = before.get(k, float("nan")), (nov or {}).get(k, float("nan"))
+        lines.append(f"{'  ' + k:<28}{b:>10.4f}{res[k]:>10.4f}{n:>10.4f}")
+    if nov:
+        lines.append(f"{'  input distance':<28}median {nov['distance_median']:.2f}, p90 {nov['distance_p90']:.2f} "
+                     "(1 = a typical val frame)")
+    return "\n".join(lines)
+
+
+def _pick_components(seqs: Sequences, output_kind: str, fps: float):
+    """Sigma-band plot data in degrees: the longest sequence, each joint's largest-range exp-map axis."""
+    if output_kind != "expmap":
+        return None
+    i = int(np.argmax([len(m) for m in seqs.mean]))
+    n = min(len(seqs.mean[i]), max(int(PLOT_SECONDS * fps), 1))
+    y = seqs.y[i][:n].reshape(n, 15, 3)
+    mu = seqs.mean[i][:n].reshape(n, 15, 3)
+    sg = seqs.sigma[i][:n].reshape(n, 15, 3)
+    names, cols = [], []
+    pos = {skeleton.JOINT_NAMES[j]: p for p, j in enumerate(skeleton.PREDICTED_JOINTS)}
+    for jn in PLOT_JOINTS:
+        p = pos[jn]
+        a = int(np.argmax(np.ptp(y[:, p], axis=0)))
+        names.append(f"{jn.replace('_', ' ')} ({'xyz'[a]})")
+        cols.append((p, a))
+    pick = lambda arr: np.degrees(np.stack([arr[:, p, a] for p, a in cols], axis=1))  # noqa: E731
+    return seqs.names[i], names, pick(y), pick(mu), pick(sg), n
+
+
+def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: float, sigma_scale: float) -> list:
+    """The evaluation PNGs: sigma bands, reliability, sigma vs error, per-joint error."""
+    from imupose.evaluation import plots as viz
+
+    d = pathlib.Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    written = []
+    picked = _pick_components(seqs, output_kind, fps)
+    if picked is not None:
+        name, names, y, mu, sg, n = picked
+        written.append(viz.plot_sigma_bands(np.arange(n) / fps, y, mu, sigma_scale * sg, names,
+                                            d / "sigma_bands.png", title=f"{name}: prediction ±1σ vs truth"))
+    err, sigma = sequence_errors(seqs)
+    levels, observed = metrics.reliability(err, sigma_scale * sigma)
+    written.append(viz.plot_reliability(levels, observed, d / "reliability.png",
+                                        title=f"calibration (ECE {res['ece']:.3f})"))
+    written.append(viz.plot_sigma_vs_error(np.degrees(sigma_scale * sigma), np.degrees(err),
+                                           d / "sigma_vs_error.png"))
+    written.append(viz.plot_per_joint_error(res["per_joint_deg"], d / "per_joint_error.png"))
+    return written
+
+
+def _write_json(path, obj) -> None:
+    """Writes JSON atomically (a temp file in the same folder, then rename)."""
+    p = pathlib.Path(path)
+    if p.parent and not p.parent.exists():
+        p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, sort_keys=True, allow_nan=True)
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _is_workdir(ckpt) -> bool:
+    """A user's model directory (not a shipped model), where a fitted sigma scale may be stored."""
+    try:
+        d = checkpoint.resolve(ckpt).resolve()
+    except InputError:
+        return False
+    return checkpoint.WEIGHTS_DIR.resolve() not in (d, *d.parents)
+
+
+def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=(130, 30), mc_samples=20,
+                 fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
+                 store_scale: bool = True, quiet: bool = False) -> dict:
+    """Evaluates a checkpoint on a bank split; prints a table, writes JSON and plots; returns the result.
+
+    The sigma scale is fitted on the val split with the same mode, window, MC samples, fps and
+    perturbation (`metrics.fit_sigma_scale`); uncertainty metrics are reported unscaled
+    (`result["unscaled"]`), scaled (top level) and under the input-novelty calibration fitted on the same
+    val predictions (`result["novelty"]`, `imupose.inference.novelty`). For a user's checkpoint directory evaluated
+    with clean inputs at the bank's rate the novelty calibration (its scale and exponent, which inference
+    then applies) is stored with it (`checkpoint.save_sigma_scale`).
+
+    Args:
+      checkpoint: checkpoint directory or shipped model name.
+      data: motion bank directory.
+      split: "train" | "val" | "test".
+      mode: "offline" | "online"; window: (past, future) frames for online mode.
+      mc_samples: MC-dropout passes (1 = dropout off).
+      fps: resample inputs and truth to this rate before inference (None = the bank's rate).
+      perturb: "none" | "noise" | "magnetic" test-time sensor perturbation (seeded).
+      json_out: write the result here; plots: write PNGs into this folder.
+      seed: dropout and perturbation seed.
+      novelty_alpha: fix the novelty exponent instead of fitting it on val (e.g. a cross-content estimate,
+        `novelty.fit_transfer_alpha`); the scale is still fitted.
+      store_scale: allow storing the fitted scale; quiet: do not print the table.
+    """
+    from imupose.training import checkpoint as ckpt_lib
+    from imupose.data import pipeline as data_lib
+
+    ckpt_name = checkpoint
+    if data is None:
+        raise InputError("--data: a motion bank is required")
+    if mc_samples < 1:
+        raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"--fps: must be a positive number, got {fps}")
+    if mode not in ("offline", "online"):
+        raise InputError(f"--mode: expected offline|online, got {mode!r}")
+    loaded = ckpt_lib.load_model(ckpt_name)
+    cfg = loaded.config
+    bank = data_lib.open_bank(data)
+    if not bank.split(split):
+        raise InputError(f"{data}: the {split} split is empty")
+    rate = float(fps or bank.fps)
+    key = jax.random.key(seed)
+    kind = cfg.data.output_kind
+    settings = dict(mode=mode, window=tuple(window), mc_samples=mc_samples)
+
+    def run(name, k):
+        pairs = data_lib.make_eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed)
+        return predict_split(loaded, pairs, key=k, **settings)
+
+    stored = float(loaded.meta.get("sigma_scale", 1.0))
+    seqs = run(split, jax.random.fold_in(key, 2))
+    if split == "val":
+        val = seqs
+    elif bank.split("val"):
+        val = run("val", jax.random.fold_in(key, 1))
+    else:
+        val = None
+    nov = None
+    if val is not None:
+        scale = metrics.fit_sigma_scale(*sequence_errors(val))
+        scale_source = "fitted on val"
+        nov_scale, nov = fit_novelty(val, novelty_alpha)
+    else:
+        warnings.warn(f"{data}: no val split; using the stored sigma scale {stored:g}")
+        scale, scale_source = stored, "stored"
+    saved = None
+    clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)
+    if store_scale and val is not None and clean and _is_workdir(ckpt_name):
+        try:  # inference applies the stored calibration: the novelty term with its own jointly fitted scale
+            saved = str(ckpt_lib.save_sigma_scale(ckpt_name, nov_scale, novelty=nov))
+        except OSError as e:
+            warnings.warn(f"{ckpt_name}: could not store the sigma scale ({e})")
+
+    res = compute_metrics(seqs, output_kind=kind, fps=rate, sigma_scale=scale)
+    if nov is not None:
+        res["novelty"] = novelty_metrics(nov_scale, nov, seqs)
+    err, sigma = sequence_errors(seqs)
+    res["unscaled"] = metrics.uncertainty_metrics(err, sigma)
+    if stored != 1.0 or scale_source == "stored":
+        res["stored_scale"] = metrics.uncertainty_metrics(err, stored * sigma)
+    res.update(
+        checkpoint=str(ckpt_name), data=str(data), split=split, mode=mode, window=list(window),
+        mc_samples=int(mc_samples), fps=rate, bank_fps=float(bank.fps), perturb=perturb, seed=int(seed),
+        config=cfg.name, output_kind=kind, sigma_scale=float(scale), sigma_scale_source=scale_source,
+        sigma_scale_previous=stored, sigma_scale_saved_to=saved,
+        units={"mpjae": "deg", "jerk": "deg/s^3 (exp-map components)", "nll": "nats per component (radians)",
+               "ause": "deg", "sigma": "deg"},
+    )
+    if plots:
+        res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=rate,
+                                                    sigma_scale=scale)]
+    if json_out:
+        _write_json(json_out, res)
+    if not quiet:
+        print(format_table(res))
+        if saved:
+            print(f"sigma scale {scale:.4f} stored in {saved}")
+        sys.stdout.flush()
+    return res

@@ -1,0 +1,1 @@
+"""MC-dropout prediction (offline, online windows), streaming, input novelty."""

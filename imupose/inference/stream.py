@@ -1,0 +1,429 @@
+"""Streaming pose prediction: one frame in at a time, poses with sigma out, bounded memory (strided windows)."""
+
+from __future__ import annotations
+
+import collections
+import functools
+import json
+import math
+import time
+from typing import IO, Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imupose.core import configs
+from imupose.geometry import features, rotations, skeleton
+from imupose.inference import mc_dropout as infer, novelty
+from imupose.core.errors import InputError
+
+# Stride scheme (real-sensors issue): every `stride` frames one window of past + stride + future frames runs
+# through the model (MC dropout, M passes vmapped) and the `stride` poses in its middle are emitted, so each has
+# >= `past` frames of context before it (fewer at the start of the stream) and >= `future` after it (fewer at
+# the end, in `flush`). Latency of a pose: up to future + stride - 1 frames of waiting plus one window's compute.
+#
+# DEFAULT_STRIDE was picked by measuring (`measure`) a paper-size model (paper6, hidden 512, 2 layers) with window
+# [130, 30] and M = 4 on the project's 2-core CPU machine while a training job shared it (load average 5.5-6.5):
+# stride 20 sustained 61-67 poses/s (about 300-330 ms per 180-frame window), stride 15 only 44-47 poses/s (it
+# falls behind 60 Hz, and then latency grows without bound). Keeping up comes first, so 20. Latency is then
+# (30 + 20) / 60 s = 0.83 s plus one window's compute: about 1.15 s under that load. It stays under 1 s only
+# while a window takes < 167 ms, i.e. on an otherwise idle machine (not measured here).
+DEFAULT_STRIDE = 20
+NUM_PREDICTED = len(skeleton.PREDICTED_JOINTS)
+CSV_VALUES = 6 * 9  # six row-major 3x3 matrices per line
+CSV_VALUES_ACC = CSV_VALUES + 6 * 3  # ... optionally followed by six 3-vectors of acceleration
+
+
+class StreamResult(NamedTuple):
+    """One streamed pose.
+
+    frame_index: index of the frame (0-based, in push order) this pose belongs to.
+    pose: (24, 3) float32 SMPL local axis-angle in radians; the 9 joints the model does not predict (root
+      included) are zero.
+    sigma: (15, d) float32 calibrated std of the predicted joints (`skeleton.PREDICTED_JOINTS` order) in the
+      model's output space: exp-map radians, d = 3, for the paper models.
+    confidence: float in (0, 1]: exp(-rms(sigma) / 10 deg), the same definition as `imupose predict`
+      (`predict.confidence`): 1 = no uncertainty, 0.37 at an rms sigma of 10 degrees.
+    latency_frames: frames pushed after this one before it was emitted (<= stride + future - 1 while streaming).
+    window: (start, end) frame range [start, end) of the window that produced the pose.
+    """
+
+    frame_index: int
+    pose: np.ndarray
+    sigma: np.ndarray
+    confidence: float
+    latency_frames: int
+    window: tuple[int, int]
+
+
+def _resolve(model) -> tuple[configs.Config, Any, infer.Calibration]:
+    """(full config, params, stored calibration) of a LoadedModel or a (Config, params) pair."""
+    if hasattr(model, "params") and hasattr(model, "config"):
+        cfg, params = model.config, model.params
+    else:
+        cfg, params = model
+    if not isinstance(cfg, configs.Config):
+        raise TypeError("streaming needs the full configs.Config (its data section builds the inputs), "
+                        f"got {type(cfg).__name__}")
+    return cfg, params, infer.calibration_of(model)
+
+
+@functools.cache
+def _window_fn(cfg: configs.Config, length: int, stride: int, num_samples: int):
+    """(jitted window function, trace counter) for one fixed window shape; cached so it compiles once.
+
+    fn(params, ori (L, 6, 3, 3), acc (L, 6, 3) | None, n_valid, offset, key, scale, novelty) -> pose (S, 24, 3)
+    and sigma (S, O) of the window rows [offset, offset + S). Rows >= n_valid are padding (copies of the last
+    valid frame) and are masked out of the model. `novelty` (an `InputNovelty` or None) widens sigma per frame.
+    """
+    data, apply_fn = cfg.data, infer.model_apply_fn(cfg.model)
+    rates = features.rate_slice(data)
+    counter = {"traces": 0}
+    predicted = jnp.asarray(skeleton.PREDICTED_JOINTS)
+
+    def fn(params, ori, acc, n_valid, offset, key, scale, nov):
+        counter["traces"] += 1  # runs at trace time only
+        x = features.model_inputs(ori, data, data.fps, acc=acc)  # (L, D)
+        t = jnp.arange(length, dtype=jnp.int32)
+        if data.use_rate:
+            # Edge padding makes the last valid frame's forward-difference rate 0; the unpadded window repeats
+            # the previous frame's rate there (`encodings.angular_rate`), so copy it (a 1-frame window stays 0).
+            prev = jnp.concatenate([x[:1], x[:-1]], axis=0)
+            last = (t == n_valid - 1) & (n_valid > 1)
+            x = x.at[:, rates].set(jnp.where(last[:, None], prev[:, rates], x[:, rates]))
+        mask = (t < n_valid).astype(jnp.float32)[None]
+        means, sigmas = infer.mc_dropout_sample(apply_fn, params, x[None], key, num_samples=num_samples, mask=mask)
+        mean, sigma, _, _ = infer.combine_mc(means, sigmas)  # (1, L, O), eq. 7-8
+        mean = jax.lax.dynamic_slice_in_dim(mean[0], offset, stride, axis=0)
+        sigma = jax.lax.dynamic_slice_in_dim(sigma[0], offset, stride, axis=0) * scale
+        if nov is not None:
+            sigma = sigma * jax.lax.dynamic_slice_in_dim(novelty.factor(nov, x), offset, stride)[:, None]
+        r15 = features.targets_to_rotations(mean, data.output_kind)  # (S, 15, 3, 3)
+        pose = jnp.zeros((stride, skeleton.NUM_JOINTS, 3), jnp.float32).at[:, predicted].set(rotations.so3_log(r15))
+        return pose, sigma
+
+    return jax.jit(fn), counter
+
+
+class StreamingPredictor:
+    """Poses with uncertainty from six sensor orientations pushed one frame at a time.
+
+    Memory is bounded: only the last past + stride + future frames are kept (a deque). Every `stride` frames one
+    window of that length runs (one compiled shape: the first windows of a stream are padded and masked) and the
+    `stride` poses in its middle are returned; `flush` emits the rest at the end of the stream.
+
+    Args:
+      model: a `checkpoint.LoadedModel` (its stored calibration scales sigma: meta["sigma_scale"] and the
+        input-novelty term meta["novelty"]) or a (configs.Config, params) pair.
+      past, future: context frames before / after each emitted pose (paper: 130, 30).
+      stride: poses per window (default `DEFAULT_STRIDE`); latency grows with it, compute per pose falls.
+      mc_samples: MC dropout passes M (1 = dropout off, deterministic, aleatoric sigma only).
+      key: dropout key; window k uses fold_in(key, k). May be None when mc_samples == 1.
+
+    Inputs are at the model's frame rate (`config.data.fps`, 60 Hz for the shipped models).
+    """
+
+    def __init__(self, model, *, past: int = 130, future: int = 30, stride: int | None = None,
+                 mc_samples: int = 4, key: jax.Array | None = None):
+        self.config, self.params, self.calibration = _resolve(model)
+        stride = DEFAULT_STRIDE if stride is None else int(stride)
+        if past < 0 or future < 0 or stride < 1:
+            raise ValueError(f"need past >= 0, future >= 0, stride >= 1; got {past}, {future}, {stride}")
+        if mc_samples < 1:
+            raise ValueError(f"mc_samples must be >= 1, got {mc_samples}")
+        if mc_samples > 1 and key is None:
+            raise ValueError("MC dropout (mc_samples > 1) needs a `key`")
+        self.past, self.future, self.stride, self.mc_samples = int(past), int(future), stride, int(mc_samples)
+        self.window_length = self.past + self.stride + self.future
+        self.use_acc = self.config.data.use_acc
+        self._key = jax.random.key(0) if key is None else key
+        self._fn, self._counter = _window_fn(self.config, self.window_length, self.stride, self.mc_samples)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forgets all frames; the next push starts a new stream at frame 0."""
+        self._buf: collections.deque = collections.deque(maxlen=self.window_length)
+        self._received = 0  # frames pushed
+        self._next = 0  # first frame not yet emitted
+        self._windows = 0
+        self._closed = False
+        self.compute_s_total, self.compute_s_max = 0.0, 0.0
+
+    @property
+    def buffered(self) -> int:
+        """Frames held in memory now (never more than past + stride + future)."""
+        return len(self._buf)
+
+    @property
+    def frames_received(self) -> int:
+        return self._received
+
+    @property
+    def windows_run(self) -> int:
+        return self._windows
+
+    @property
+    def num_traces(self) -> int:
+        """How often the window function was traced (compiled) for this shape, over all predictors."""
+        return self._counter["traces"]
+
+    def push(self, ori, acc=None) -> list[StreamResult]:
+        """Adds one frame; returns the poses that became available (usually none, `stride` every stride frames).
+
+        Args:
+          ori: (6, 3, 3) global sensor orientations R_world_segment in the SMPL frame (Y up), sensors in
+            `skeleton.SENSOR_NAMES` order: left forearm, right forearm, left lower leg, right lower leg, head,
+            pelvis.
+          acc: (6, 3) world accelerations in m/s^2; required by models with acceleration inputs, else ignored.
+
+        Raises:
+          InputError: wrong shape or NaN/inf values; a missing acc for an acceleration model.
+          RuntimeError: push after `flush` (call `reset` first).
+        """
+        if self._closed:
+            raise RuntimeError("StreamingPredictor: push after flush; call reset() to start a new stream")
+        ori = np.asarray(ori, np.float32)
+        if ori.shape != (6, 3, 3):
+            raise InputError(f"push: ori must be (6, 3, 3) sensor orientations, got {ori.shape}")
+        if not np.all(np.isfinite(ori)):
+            raise InputError("push: ori has NaN or inf values")
+        if self.use_acc:
+            if acc is None:
+                raise InputError(f"push: model {self.config.name!r} needs accelerations (acc (6, 3))")
+            acc = np.asarray(acc, np.float32)
+            if acc.shape != (6, 3) or not np.all(np.isfinite(acc)):
+                raise InputError(f"push: acc must be (6, 3) finite values, got shape {acc.shape}")
+        else:
+            acc = None
+        self._buf.append((ori, acc))
+        self._received += 1
+        if self._received >= self._next + self.stride + self.future:
+            return self._run(self._next, self._next + self.stride + self.future)
+        return []
+
+    def flush(self) -> list[StreamResult]:
+        """Emits every frame not yet emitted (windows clipped at the end of the stream) and closes the stream."""
+        out = []
+        while self._next < self._received:
+            out += self._run(self._next, min(self._received, self._next + self.stride + self.future))
+        self._closed = True
+        return out
+
+    def _run(self, first: int, end: int) -> list[StreamResult]:
+        """Runs the window [max(0, first - past), end) and returns frames [first, min(first + stride, end))."""
+        start = max(0, first - self.past)
+        n = end - start
+        held0 = self._received - len(self._buf)  # frame index of self._buf[0]
+        frames = [self._buf[i - held0] for i in range(start, end)]
+        pad = self.window_length - n
+        ori = np.stack([f[0] for f in frames] + [frames[-1][0]] * pad)
+        acc = np.stack([f[1] for f in frames] + [frames[-1][1]] * pad) if self.use_acc else None
+        key = jax.random.fold_in(self._key, self._windows)
+        t0 = time.perf_counter()
+        pose, sigma = self._fn(self.params, ori, acc, np.int32(n), np.int32(first - start), key,
+                               np.float32(self.calibration.scale), self.calibration.novelty)
+        pose, sigma = np.asarray(pose), np.asarray(sigma)
+        dt = time.perf_counter() - t0
+        self.compute_s_total += dt
+        self.compute_s_max = max(self.compute_s_max, dt)
+        self._windows += 1
+        count = min(self.stride, end - first)
+        sigma = sigma[:count].reshape(count, NUM_PREDICTED, -1)
+        conf = _confidence(sigma)
+        out = [StreamResult(first + j, pose[j], sigma[j], float(conf[j]), self._received - 1 - (first + j),
+                            (start, end)) for j in range(count)]
+        self._next = first + count
+        return out
+
+
+def _confidence(sigma: np.ndarray) -> np.ndarray:
+    from imupose.apps import predict  # one definition for files and streams
+
+    return predict.confidence(sigma)
+
+
+# ----------------------------------------------------------------------------------------------- line streams
+
+
+def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """(ori (6, 3, 3), acc (6, 3) | None) of one input line (JSON object or CSV numbers)."""
+    where = f"line {lineno}"
+    if text.startswith("{"):
+        try:
+            obj = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise InputError(f"{where}: invalid JSON ({e.msg} at column {e.colno})") from None
+        if not isinstance(obj, dict) or "ori" not in obj:
+            raise InputError(f'{where}: expected a JSON object with "ori" (six 3x3 matrices)')
+        ori = _numbers(obj["ori"], (6, 3, 3), where, "ori")
+        acc = _numbers(obj["acc"], (6, 3), where, "acc") if obj.get("acc") is not None else None
+    else:
+        parts = [p for p in text.replace(";", ",").split(",")]
+        if len(parts) not in (CSV_VALUES, CSV_VALUES_ACC):
+            raise InputError(f"{where}: expected {CSV_VALUES} comma-separated numbers (six row-major 3x3 "
+                             f"matrices in sensor order; {CSV_VALUES_ACC} with accelerations) or a JSON "
+                             f"object, got {len(parts)} values")
+        try:
+            vals = np.array([float(p) for p in parts], np.float64)
+        except ValueError:
+            bad = next(p for p in parts if not _is_float(p))
+            raise InputError(f"{where}: not a number: {bad.strip()!r}") from None
+        ori = vals[:CSV_VALUES].reshape(6, 3, 3)
+        acc = vals[CSV_VALUES:].reshape(6, 3) if len(vals) == CSV_VALUES_ACC else None
+    for name, a in (("ori", ori), ("acc", acc)):
+        if a is not None and not np.all(np.isfinite(a)):
+            raise InputError(f"{where}: {name} has NaN or inf values")
+    from imupose.io import recording
+
+    ori = recording.validate_rotations(ori, where)
+    if need_acc and acc is None:
+        raise InputError(f"{where}: this model needs accelerations; add \"acc\" (six 3-vectors, m/s^2)")
+    return ori, acc
+
+
+def _is_float(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def _numbers(value, shape: tuple[int, ...], where: str, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: {name} must be numbers of shape {shape}") from None
+    if a.shape != shape and a.size == math.prod(shape):
+        a = a.reshape(shape)  # flat lists are fine too
+    if a.shape != shape:
+        raise InputError(f"{where}: {name} must have shape {shape}, got {a.shape}")
+    return a
+
+
+def _result_json(r: StreamResult) -> str:
+    return json.dumps({"frame": r.frame_index, "pose": np.round(r.pose.astype(np.float64), 6).tolist(),
+                       "sigma": np.round(r.sigma.astype(np.float64), 6).tolist(),
+                       "confidence": round(r.confidence, 6)})
+
+
+def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int = 130, future: int = 30,
+               stride: int | None = None, mc_samples: int = 4, seed: int = 0, fmt: str = "json",
+               calibration=None) -> dict:
+    """Streams poses for frames read line by line (the back-end of `imupose predict --stream`).
+
+    Input lines (blank lines and lines starting with '#' are skipped), at the model's frame rate, sensors in
+    `skeleton.SENSOR_NAMES` order:
+      JSON: {"ori": [[[r00, r01, r02], [..], [..]], ... six matrices], "acc": [[ax, ay, az], ... six]}
+            ("acc" optional, m/s^2; flat lists of 54 / 18 numbers are accepted too), or
+      CSV:  54 numbers, the six row-major 3x3 matrices, optionally followed by 18 acceleration values.
+    Orientations are calibrated R_world_segment in the SMPL frame, unless `calibration` is given: then they are
+    raw R_inertial_sensor and acc (if any) is the accelerometer's specific force in sensor axes.
+
+    Output (fmt "json"): one line per pose, written and flushed as soon as it is available:
+      {"frame": i, "pose": 24 x [x, y, z] axis-angle rad, "sigma": 15 x [..] rad, "confidence": c}
+
+    Args:
+      model: `checkpoint.LoadedModel` or (Config, params).
+      infile, outfile: text streams (e.g. sys.stdin, sys.stdout).
+      past, future, stride, mc_samples: as for `StreamingPredictor`.
+      seed: dropout seed.
+      fmt: output format; only "json" (JSON lines).
+      calibration: None, an `imupose.io.sensor_calibration.Calibration`, or the path of its JSON file.
+
+    Returns:
+      {"frames": frames read, "poses": poses written, "windows": windows run, "compute_s_mean": ...}
+
+    Raises:
+      InputError: a bad line (the message names its line number and the problem), an unknown fmt.
+    """
+    if fmt != "json":
+        raise InputError(f"--stream: unknown output format {fmt!r}; only 'json' (JSON lines) is supported")
+    pred = StreamingPredictor(model, past=past, future=future, stride=stride, mc_samples=mc_samples,
+                              key=jax.random.key(seed))
+    cal = _load_calibration(calibration)
+    written = 0
+
+    def emit(results):
+        nonlocal written
+        for r in results:
+            outfile.write(_result_json(r) + "\n")
+            outfile.flush()
+            written += 1
+
+    for lineno, line in enumerate(infile, 1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        ori, acc = _parse_line(text, lineno, pred.use_acc and cal is None)
+        if cal is not None:
+            ori, acc = _apply_calibration(cal, ori, acc, lineno, pred.use_acc)
+        emit(pred.push(ori, acc))
+    emit(pred.flush())
+    return {"frames": pred.frames_received, "poses": written, "windows": pred.windows_run,
+            "stride": pred.stride,
+            "compute_s_mean": pred.compute_s_total / max(pred.windows_run, 1), "compute_s_max": pred.compute_s_max}
+
+
+def _load_calibration(calibration):
+    if calibration is None:
+        return None
+    from imupose.io import sensor_calibration as cal_lib
+
+    return calibration if isinstance(calibration, cal_lib.Calibration) else cal_lib.load(calibration)
+
+
+def _apply_calibration(cal, ori, acc, lineno: int, need_acc: bool):
+    """Eq. 2 for one frame: R_T_B = R_T_I R_I_S R_B_S^T; acc f (sensor axes) -> R_T_S f - g (as calibration.apply)."""
+    from imupose.io import sensor_calibration as cal_lib
+
+    R_T_S = np.einsum("sij,sjk->sik", cal.R_T_I, ori)
+    seg = np.einsum("sij,skj->sik", R_T_S, cal.R_B_S)
+    if need_acc:
+        if acc is None:
+            raise InputError(f"line {lineno}: this model needs accelerations; add \"acc\" (six 3-vectors)")
+        acc = np.einsum("sij,sj->si", R_T_S, acc) - np.array([0.0, cal_lib.GRAVITY, 0.0])
+    return seg, acc
+
+
+# ----------------------------------------------------------------------------------------------- benchmark
+
+
+def measure(model, *, seconds: float = 10.0, fps: float = 60.0, past: int = 130, future: int = 30,
+            stride: int | None = None, mc_samples: int = 4, seed: int = 0) -> dict:
+    """Streaming throughput and latency for the benchmark suite.
+
+    Feeds `seconds` of procedural motion (`synth`, virtual sensors) as fast as possible after one warm-up
+    window (compilation excluded); poses_per_s is the sustained rate of `push` (no final flush). Latency = (future + stride) / fps + compute time of one window: the first
+    pose of a window waits for future + stride - 1 more frames, then for the window's compute.
+
+    Returns:
+      dict(poses_per_s, latency_ms_mean, latency_ms_max, stride, compute_ms_per_window, windows, mc_samples,
+      window=[past, future]).
+    """
+    from imupose.simulation import sensors, synth
+
+    cfg, params, cal = _resolve(model)
+    n = max(round(seconds * fps), 1)
+    motion = synth.generate(seed, "mixed", n / fps + 1.0, fps)
+    data = sensors.synthesize(motion.rot, fps)
+    ori, acc = np.asarray(data.ori, np.float32), np.asarray(data.acc, np.float32)
+    pred = StreamingPredictor((cfg, params), past=past, future=future, stride=stride, mc_samples=mc_samples,
+                              key=jax.random.key(seed))
+    pred.calibration = cal
+    for t in range(pred.stride + future):  # warm-up: compile and run one window
+        pred.push(ori[t], acc[t])
+    pred.reset()
+    poses = 0
+    t0 = time.perf_counter()
+    for t in range(n):
+        poses += len(pred.push(ori[t], acc[t]))
+    wall = time.perf_counter() - t0  # sustained rate: the end-of-stream flush is not part of it
+    windows = max(pred.windows_run, 1)
+    compute_ms = 1e3 * pred.compute_s_total / windows
+    wait_ms = 1e3 * (future + pred.stride) / fps
+    return {"poses_per_s": poses / wall, "latency_ms_mean": wait_ms + compute_ms,
+            "latency_ms_max": wait_ms + 1e3 * pred.compute_s_max, "stride": pred.stride,
+            "compute_ms_per_window": compute_ms, "windows": pred.windows_run, "mc_samples": mc_samples,
+            "window": [past, future]}

@@ -1,0 +1,1 @@
+"""The BiRAE network: the scanned bidirectional LSTM and the encoder/decoder heads."""

@@ -1,0 +1,555 @@
+"""Checkpoint layout, Orbax manager, trained-model loading and the shipped-weights format."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import math
+import pathlib
+import shutil
+import warnings
+import zipfile
+import zlib
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from imupose.core import configs
+from imupose.core.errors import InputError
+
+# Layout of a training workdir:
+#   WORKDIR/config.json          the run's config (configs.to_json), also copied into ckpt/
+#   WORKDIR/metrics.jsonl        one JSON object per log/eval line
+#   WORKDIR/calibration.json     {"sigma_scale": s[, "novelty": {...}]} once `save_sigma_scale` ran (optional)
+#   WORKDIR/ckpt/config.json     config of the checkpoints (evaluate/predict need only this directory)
+#   WORKDIR/ckpt/model.json      encodings: input/output kind, rate/acc inputs, fps, dims
+#   WORKDIR/ckpt/<step>/state    the flax TrainState (Orbax StandardSave)
+#   WORKDIR/ckpt/<step>/meta     JSON: data-pipeline position (epoch, batch_in_epoch, step), early-stopping
+#                                state, config and encodings, so each step directory is self-contained
+#   WORKDIR/ckpt/<step>/imupose_files.json  size and sha256 of every file under state/ and meta/, written once
+#                                Orbax has committed the step; loading checks it, so a truncated or altered
+#                                checkpoint is never used
+# Orbax keeps LatestN(1) (for resuming) united with BestN(1) by validation loss (for evaluation).
+# A shipped-weights directory (`export_weights`) holds params.npz, config.json, meta.json and README.md.
+
+CKPT_SUBDIR = "ckpt"
+MANIFEST = "imupose_files.json"
+WEIGHTS_DIR = pathlib.Path(__file__).resolve().parents[1] / "weights"
+SHIPPED_FORMAT = "imupose-weights-v1"
+
+
+class LoadedModel(NamedTuple):
+    """A trained model ready for `model.apply(params, x, config=config.model, ...)`.
+
+    meta: dict with at least sigma_scale (float, 1.0 unless calibrated), novelty (`novelty.InputNovelty` or
+      None), step, format ("orbax" | "npz"), path (the model directory), input_kind and output_kind.
+    """
+
+    config: configs.Config
+    params: Any
+    meta: dict
+
+
+def _val_loss(m) -> float:
+    return m["val_loss"]
+
+
+def manager_options(*, read_only: bool = False) -> ocp.CheckpointManagerOptions:
+    """Options of the conventions' recipe: best_fn on val_loss, LatestN(1) united with BestN(1)."""
+    policy = ocp.checkpoint_managers.AnyPreservationPolicy([
+        ocp.checkpoint_managers.LatestN(1),
+        ocp.checkpoint_managers.BestN(get_metric_fn=_val_loss, reverse=True, n=1),
+    ])
+    extra = {"save_interval_steps": 0, "create": False} if read_only else {}
+    return ocp.CheckpointManagerOptions(
+        best_fn=_val_loss, best_mode="min", preservation_policy=policy, read_only=read_only, **extra,
+    )
+
+
+@contextlib.contextmanager
+def _quiet_absl():
+    """Orbax logs a warning for every read-only manager; loading a model for inference is not news."""
+    logger = logging.getLogger("absl")
+    old = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(old)
+
+
+def open_manager(workdir, *, read_only: bool = False) -> ocp.CheckpointManager:
+    """The CheckpointManager of WORKDIR/ckpt; use it as a context manager.
+
+    Orbax reads every step's metrics file when it opens a directory and fails on a damaged one: read-only, that
+    is an `InputError` naming the file; for training, the step is moved aside (see `restore_latest`) with a
+    warning.
+    """
+    d = ckpt_dir(workdir)
+    _check_metrics(d, move_aside=not read_only)
+    return ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=read_only))
+
+
+def _check_metrics(d: pathlib.Path, *, move_aside: bool) -> None:
+    if not d.is_dir():
+        return
+    for s in sorted((c for c in d.iterdir() if c.name.isdigit()), key=lambda c: int(c.name)):
+        f = s / "metrics" / "metrics"
+        if not f.is_file():
+            continue
+        try:
+            ok = isinstance(json.loads(f.read_text()), dict)
+            problem = "" if ok else "not a JSON object"
+        except (OSError, ValueError) as e:
+            problem = _first_line(e)
+        if not problem:
+            continue
+        if not move_aside:
+            raise InputError(f"{f}: damaged checkpoint metrics ({problem}); restore the file or move the step "
+                             f"directory {s} away")
+        dest = _move_aside(s)
+        warnings.warn(f"{f}: damaged checkpoint metrics ({problem}); step {s.name} moved to {dest}", stacklevel=3)
+
+
+def _move_aside(src: pathlib.Path) -> pathlib.Path:
+    """Renames a damaged step directory to corrupt-<step>[-n] (kept for inspection; Orbax ignores it)."""
+    dest, n = src.with_name(f"corrupt-{src.name}"), 1
+    while dest.exists():
+        dest, n = src.with_name(f"corrupt-{src.name}-{n}"), n + 1
+    src.rename(dest)
+    return dest
+
+
+def ckpt_dir(workdir) -> pathlib.Path:
+    return pathlib.Path(workdir) / CKPT_SUBDIR
+
+
+def encoding_info(cfg: configs.Config) -> dict:
+    """What a consumer needs to build inputs and decode outputs of this model."""
+    d = cfg.data
+    return {
+        "input_kind": d.input_kind, "output_kind": d.output_kind, "use_rate": d.use_rate,
+        "use_acc": d.use_acc, "fps": d.fps, "input_dim": cfg.model.input_dim,
+        "output_dim": cfg.model.output_dim, "aux_dim": cfg.model.aux_dim,
+    }
+
+
+def write_run_files(workdir, cfg: configs.Config) -> None:
+    """config.json in WORKDIR and WORKDIR/ckpt, model.json (encodings) in WORKDIR/ckpt."""
+    d = ckpt_dir(workdir)
+    d.mkdir(parents=True, exist_ok=True)
+    text = configs.to_json(cfg)
+    for path in (pathlib.Path(workdir) / "config.json", d / "config.json"):
+        _atomic_write(path, text)
+    _atomic_write(d / "model.json", json.dumps(encoding_info(cfg), indent=2, sort_keys=True))
+
+
+def _atomic_write(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def finite_or_big(v: float) -> float:
+    """Orbax stores metrics as JSON: NaN/inf become a large finite number (never 'best')."""
+    v = float(v)
+    return v if math.isfinite(v) else 1e30
+
+
+def save(mngr: ocp.CheckpointManager, step: int, state, meta: dict, val_loss: float) -> None:
+    """Saves the TrainState (a host copy, so donated device buffers can be reused) and the meta JSON, waits
+    for Orbax to commit the step and writes its integrity manifest (`MANIFEST`)."""
+    host_state = jax.device_get(state)
+    mngr.save(
+        step,
+        args=ocp.args.Composite(state=ocp.args.StandardSave(host_state), meta=ocp.args.JsonSave(meta)),
+        metrics={"val_loss": finite_or_big(val_loss)},
+    )
+    mngr.wait_until_finished()
+    d = step_dir(mngr, step)
+    if jax.process_index() == 0 and d.is_dir():  # one writer on multi-host runs (a shared file system)
+        write_manifest(d)
+
+
+def step_dir(mngr: ocp.CheckpointManager, step: int) -> pathlib.Path:
+    return pathlib.Path(str(mngr.directory)) / str(int(step))
+
+
+def _sha256(path: pathlib.Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+_MANIFEST_ITEMS = ("state", "meta")  # what `restore` reads; metrics/ only rank steps (a damaged one is reported)
+
+
+def write_manifest(d: pathlib.Path) -> None:
+    """Records size and sha256 of every file of the committed step directory `d` that restoring reads."""
+    files = {f.relative_to(d).as_posix(): {"size": f.stat().st_size, "sha256": _sha256(f)}
+             for item in _MANIFEST_ITEMS for f in sorted((d / item).rglob("*")) if f.is_file()}
+    _atomic_write(d / MANIFEST, json.dumps({"format": "imupose-ckpt-files-v1", "files": files}, indent=1,
+                                           sort_keys=True))
+
+
+def verify_step(d: pathlib.Path) -> str | None:
+    """What is wrong with step directory `d` against its manifest, or None when it matches.
+
+    A step without a manifest (saved before manifests existed, or killed between Orbax's commit and the
+    manifest) is not checked here; Orbax's own reading errors still apply to it.
+    """
+    m = d / MANIFEST
+    if not m.is_file():
+        return None
+    try:
+        files = json.loads(m.read_text())["files"]
+        items = [(str(rel), int(info["size"]), str(info["sha256"])) for rel, info in files.items()]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        return f"unreadable {MANIFEST} ({type(e).__name__})"
+    for rel, size, digest in items:
+        f = d / rel
+        if not f.is_file():
+            return f"{rel} is missing"
+        got = f.stat().st_size
+        if got != size:
+            return f"{rel} has {got} bytes, expected {size} (truncated or partial)"
+        if _sha256(f) != digest:
+            return f"{rel} does not match its checksum (altered or corrupt)"
+    return None
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0][:200]}" if text else type(e).__name__
+
+
+def restore_latest(mngr: ocp.CheckpointManager, state_like):
+    """(state, meta, step) of the newest readable checkpoint, for resuming a training.
+
+    Damaged steps newer than it (manifest mismatch, or Orbax cannot read them) are renamed to
+    `corrupt-<step>[-n]` (kept for inspection, out of Orbax's way: it never saves a step below its latest)
+    with a warning naming each and the problem.
+
+    Raises:
+      InputError: no step is readable (nothing is renamed then).
+    """
+    damaged = []
+    for s in sorted(mngr.all_steps(), reverse=True):
+        problem = verify_step(step_dir(mngr, s))
+        if problem is None:
+            try:
+                state, meta = restore(mngr, s, state_like)
+                break
+            except Exception as e:  # noqa: BLE001 - any failure means this step is unreadable
+                problem = _first_line(e)
+        damaged.append((s, problem))
+    else:
+        detail = "; ".join(f"step {s}: {p}" for s, p in damaged)
+        raise InputError(f"{mngr.directory}: no readable checkpoint to resume from ({detail}); move the damaged "
+                         f"step directories away or use a new --workdir")
+    if damaged:
+        notes = []
+        for bad, problem in damaged:
+            dest = _move_aside(step_dir(mngr, bad))
+            notes.append(f"step {bad} ({problem}) moved to {dest}")
+        mngr.reload()
+        warnings.warn(f"{mngr.directory}: damaged checkpoint(s): {'; '.join(notes)}; resuming from step {s}",
+                      stacklevel=2)
+    return state, meta, int(s)
+
+
+def restore(mngr: ocp.CheckpointManager, step: int, state_like):
+    """(state, meta) of `step`, restored into the structure of `state_like` (a TrainState)."""
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state_like)
+    out = mngr.restore(
+        step,
+        args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()),
+    )
+    return out["state"], dict(out["meta"])
+
+
+# ----------------------------------------------------------------------------- loading trained models
+
+
+def available_models() -> list[str]:
+    """Names of shipped models under imupose/weights/."""
+    if not WEIGHTS_DIR.is_dir():
+        return []
+    return sorted(p.name for p in WEIGHTS_DIR.iterdir() if p.is_dir() and _is_model_dir(p))
+
+
+def _is_model_dir(p: pathlib.Path) -> bool:
+    return (p / "params.npz").is_file() or (p / CKPT_SUBDIR).is_dir() or (p / "config.json").is_file()
+
+
+def resolve(path_or_name) -> pathlib.Path:
+    """A model directory from a path (workdir, its ckpt/ dir, a step dir, shipped dir) or shipped name."""
+    p = pathlib.Path(path_or_name)
+    if p.exists():
+        if not p.is_dir():
+            raise InputError(f"{p}: expected a checkpoint directory or a shipped model name, got a file")
+        return p
+    name = str(path_or_name)
+    if "/" not in name and "\\" not in name and (WEIGHTS_DIR / name).is_dir():
+        return WEIGHTS_DIR / name
+    names = available_models()
+    shipped = ", ".join(names) if names else "none shipped yet (train one: imupose train --config tiny)"
+    raise InputError(f"{name}: no such checkpoint directory or shipped model; shipped models: {shipped}")
+
+
+def _read_json(path: pathlib.Path, what: str) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read the {what} ({e})") from None
+
+
+def _read_config(*candidates: pathlib.Path) -> configs.Config:
+    for c in candidates:
+        if c.is_file():
+            try:
+                return configs.from_dict(_read_json(c, "model config"))
+            except (KeyError, TypeError) as e:
+                raise InputError(f"{c}: not an imupose config ({e})") from None
+    raise InputError(f"{candidates[0].parent}: no config.json (is this an imupose checkpoint directory?)")
+
+
+def _calibration(*dirs: pathlib.Path) -> dict:
+    """{"sigma_scale": s, "novelty": InputNovelty | None} from the first calibration.json among `dirs`."""
+    from imupose.inference import novelty
+
+    for d in dirs:
+        f = d / "calibration.json"
+        if f.is_file():
+            data = _read_json(f, "calibration")
+            try:
+                nov = novelty.InputNovelty.from_dict(data["novelty"]) if data.get("novelty") else None
+            except (KeyError, TypeError, ValueError) as e:
+                raise InputError(f"{f}: unreadable novelty calibration ({type(e).__name__}: {e})") from None
+            return {"sigma_scale": float(data.get("sigma_scale", 1.0)), "novelty": nov}
+    return {"sigma_scale": 1.0, "novelty": None}
+
+
+def load_model(path_or_name) -> LoadedModel:
+    """Loads a trained model for inference.
+
+    Args:
+      path_or_name: a training workdir (its best checkpoint is loaded), its ckpt/ directory, one step
+        directory inside it, a shipped-weights directory (from `export_weights`), or the name of a
+        shipped model under imupose/weights/.
+
+    Returns:
+      LoadedModel(config, params (float32), meta) with meta["sigma_scale"] from calibration.json (1.0 if
+      absent) and meta["novelty"] (an `imupose.inference.novelty.InputNovelty`, or None when not calibrated).
+
+    Raises:
+      InputError: unknown name (the message lists shipped models), missing config, no readable checkpoint.
+    """
+    p = resolve(path_or_name)
+    if (p / "params.npz").is_file():
+        return _load_npz(p)
+    if (p / CKPT_SUBDIR).is_dir():
+        return _load_orbax(p / CKPT_SUBDIR, root=p)
+    if p.name.isdigit() and (p.parent / "config.json").is_file():
+        return _load_orbax(p.parent, root=p.parent.parent, step=int(p.name))
+    if (p / "config.json").is_file() and any(c.name.isdigit() for c in p.iterdir()):
+        return _load_orbax(p, root=p.parent)
+    raise InputError(f"{p}: not an imupose checkpoint (no {CKPT_SUBDIR}/, params.npz or step directories)")
+
+
+def _abstract_state(cfg: configs.Config):
+    from imupose.training import train  # circular at import time: train uses this module
+
+    return jax.eval_shape(lambda k: train.create_train_state(k, cfg), jax.random.key(0))
+
+
+def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None) -> LoadedModel:
+    cfg = _read_config(d / "config.json", root / "config.json")
+    abstract = _abstract_state(cfg)
+    _check_metrics(d, move_aside=False)
+    with _quiet_absl(), ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=True)) as mngr:
+        steps = sorted(mngr.all_steps(), reverse=True)
+        if not steps:
+            raise InputError(f"{d}: no complete checkpoint in this directory")
+        if step is not None:
+            if step not in steps:
+                raise InputError(f"{d}: no checkpoint for step {step} (have {sorted(steps)})")
+            order = [step]
+        else:
+            best = mngr.best_step()
+            order = ([best] if best is not None else []) + [s for s in steps if s != best]
+        errors = []
+        for s in order:
+            problem = verify_step(d / str(s))
+            if problem is not None:
+                errors.append(f"step {s}: {problem}")
+                continue
+            try:
+                out = mngr.restore(
+                    s,
+                    args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                    ),
+                )
+            except Exception as e:  # noqa: BLE001 - any failure means this step is unreadable
+                errors.append(f"step {s}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+                continue
+            if errors:
+                warnings.warn(
+                    f"{d}: checkpoint(s) unreadable ({'; '.join(errors)}); loaded step {s} instead",
+                    stacklevel=2,
+                )
+            meta = dict(out["meta"] or {})
+            params = out["state"].params
+            break
+        else:
+            raise InputError(f"{d}: no readable checkpoint ({'; '.join(errors)})")
+    info = encoding_info(cfg)
+    meta = {
+        **info, "step": int(s), "format": "orbax", "path": str(root),
+        "epoch": meta.get("epoch"), "best_val_loss": meta.get("best_val_loss"),
+        **_calibration(root, d),
+    }
+    return LoadedModel(cfg, params, meta)
+
+
+def _load_npz(d: pathlib.Path) -> LoadedModel:
+    cfg = _read_config(d / "config.json")
+    try:
+        with np.load(d / "params.npz", allow_pickle=False) as z:
+            flat = {k: np.asarray(z[k]) for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as e:
+        raise InputError(f"{d / 'params.npz'}: cannot read the weights ({type(e).__name__}: {e})") from None
+    params = _unflatten({k: jnp.asarray(v, jnp.float32) for k, v in flat.items()})
+    from imupose.network import model
+
+    expected = jax.eval_shape(lambda k: model.init(k, cfg.model, impl=_impl_of(params)), jax.random.key(0))
+    got = jax.tree.map(lambda a: a.shape, params)
+    if jax.tree.map(lambda a: a.shape, expected) != got:
+        raise InputError(f"{d / 'params.npz'}: the weights do not match config.json (partial or corrupt?)")
+    extra = _read_json(d / "meta.json", "model metadata") if (d / "meta.json").is_file() else {}
+    meta = {
+        **encoding_info(cfg), "step": extra.get("step"), "format": "npz", "path": str(d),
+        **_calibration(d),
+    }
+    return LoadedModel(cfg, params, meta)
+
+
+def _impl_of(params) -> str:
+    from imupose.network import model
+
+    return model.detect_impl(params)
+
+
+def _flatten(tree, prefix: str = "") -> dict:
+    out = {}
+    for k, v in tree.items():
+        key = f"{prefix}{k}"
+        if hasattr(v, "items"):
+            out.update(_flatten(v, key + "/"))
+        else:
+            out[key] = v
+    return out
+
+
+def _unflatten(flat: dict) -> dict:
+    out: dict = {}
+    for key, v in flat.items():
+        node = out
+        *parents, leaf = key.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return out
+
+
+def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
+    """Stores a fitted sigma scale in the model directory's calibration.json; returns that file.
+
+    `novelty` (an `imupose.inference.novelty.InputNovelty` fitted jointly with `s`) is stored with it; without it a
+    previously stored one is removed, since its exponent belongs to the scale it was fitted with.
+    """
+    s = float(s)
+    if not (math.isfinite(s) and s > 0):
+        raise ValueError(f"sigma scale must be a positive finite number, got {s}")
+    d = resolve(path_or_name)
+    if d.name.isdigit() and (d.parent / "config.json").is_file():  # a step dir: WORKDIR/ckpt/<step>
+        d = d.parent
+    if d.name == CKPT_SUBDIR and not (d / CKPT_SUBDIR).is_dir() and not (d / "params.npz").is_file():
+        d = d.parent  # the workdir, where load_model looks first
+    f = d / "calibration.json"
+    data = _read_json(f, "calibration") if f.is_file() else {}
+    data["sigma_scale"] = s
+    data.pop("novelty", None)
+    if novelty is not None:
+        data["novelty"] = novelty.to_dict()
+    # One line per key: the novelty statistics (a D x D matrix) stay on one line instead of D*D.
+    keys = sorted(data, key=lambda k: (k != "sigma_scale", k))  # the scale first, for a reader
+    body = ",\n".join(f"  {json.dumps(k)}: {json.dumps(data[k])}" for k in keys)
+    _atomic_write(f, "{\n" + body + "\n}\n")
+    return f
+
+
+_MODEL_CARD = """# imupose model: {name}
+
+BiRAE (Butt et al., IEEE Access 2021) trained with imupose {version}.
+
+- config: `{name}` (see config.json); inputs `{input_kind}` ({input_dim} per frame), outputs `{output_kind}`
+  ({output_dim} per frame) with a per-component sigma
+- parameters: {num_params} stored as {dtype} (loaded as float32)
+- exported from: `{source}`, step {step}
+- sigma scale: {sigma_scale}
+
+Training data, validation results and intended use: TODO(maintainer): fill in before shipping.
+"""
+
+
+def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
+    """Writes a small self-contained shipped-weights directory from a trained model.
+
+    Args:
+      workdir: anything `load_model` accepts (its best checkpoint is exported).
+      out_dir: directory to write (created; existing files are replaced): params.npz (params cast to
+        `dtype`), config.json, meta.json, README.md (model card stub) and calibration.json if calibrated.
+      dtype: storage dtype, "float16" (default, half the size) or "float32" (npz cannot hold bfloat16).
+
+    Returns:
+      out_dir as a Path.
+    """
+    if dtype not in ("float16", "float32"):
+        raise ValueError(f"export dtype must be float16 or float32, got {dtype!r}")
+    loaded = load_model(workdir)
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    flat = {k: np.asarray(v).astype(dtype) for k, v in _flatten(jax.device_get(loaded.params)).items()}
+    tmp = out / "params.tmp.npz"
+    np.savez_compressed(tmp, **flat)
+    tmp.replace(out / "params.npz")
+    _atomic_write(out / "config.json", configs.to_json(loaded.config))
+    from imupose import __version__
+    from imupose.network import model
+
+    meta = {
+        "format": SHIPPED_FORMAT, "dtype": dtype, "step": loaded.meta.get("step"),
+        "source": str(loaded.meta.get("path")), "num_params": model.num_params(loaded.params),
+        "imupose_version": __version__, **encoding_info(loaded.config),
+    }
+    _atomic_write(out / "meta.json", json.dumps(meta, indent=2, sort_keys=True))
+    card = _MODEL_CARD.format(
+        name=loaded.config.name, version=__version__, dtype=dtype, sigma_scale=loaded.meta["sigma_scale"],
+        **{k: meta[k] for k in ("input_kind", "input_dim", "output_kind", "output_dim", "num_params", "source",
+                                 "step")},
+    )
+    if not (out / "README.md").exists():
+        (out / "README.md").write_text(card)
+    src_cal = pathlib.Path(loaded.meta["path"]) / "calibration.json"
+    if src_cal.is_file() and src_cal.resolve() != (out / "calibration.json").resolve():
+        shutil.copyfile(src_cal, out / "calibration.json")
+    return out
