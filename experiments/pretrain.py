@@ -24,7 +24,7 @@ import pathlib
 import sys
 import time
 
-from imupose import __version__
+from imupose.core.version import __version__
 from imupose.apps import bench
 from imupose.training import checkpoint, train
 from imupose.core import configs

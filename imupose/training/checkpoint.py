@@ -533,7 +533,7 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
     np.savez_compressed(tmp, **flat)
     tmp.replace(out / "params.npz")
     _atomic_write(out / "config.json", configs.to_json(loaded.config))
-    from imupose import __version__
+    from imupose.core.version import __version__
     from imupose.network import model
 
     meta = {
