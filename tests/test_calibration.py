@@ -135,7 +135,7 @@ def test_json_round_trip_and_errors(ipose_motion, tmp_path):
     rec, _, _ = _raw(R_W_B, acc_W, 1)
     calib = calibration.calibrate(rec)
     calib.save(tmp_path / "c.json")
-    back = calibration.Calibration.load(tmp_path / "c.json")
+    back = calibration.SensorCalibration.load(tmp_path / "c.json")
     np.testing.assert_allclose(back.R_B_S, calib.R_B_S, atol=1e-7)
     np.testing.assert_allclose(calibration.apply(back, rec).ori, calibration.apply(calib, rec).ori, atol=1e-5)
     d = json.loads((tmp_path / "c.json").read_text())
@@ -146,9 +146,9 @@ def test_json_round_trip_and_errors(ipose_motion, tmp_path):
                        (json.dumps({k: v for k, v in d.items() if k != "R_T_I"}), "malformed")]:
         (tmp_path / "bad.json").write_text(bad)
         with pytest.raises(InputError, match=match):
-            calibration.Calibration.load(tmp_path / "bad.json")
+            calibration.SensorCalibration.load(tmp_path / "bad.json")
     with pytest.raises(InputError, match="not found"):
-        calibration.Calibration.load(tmp_path / "missing.json")
+        calibration.SensorCalibration.load(tmp_path / "missing.json")
 
 
 def test_argument_errors(ipose_motion):
@@ -178,7 +178,7 @@ def test_cli_calibrate(ipose_motion, tmp_path, capsys):
     recording.write_npz(tmp_path / "raw.npz", rec)
     assert cli.main(["calibrate", "--input", str(tmp_path / "raw.npz"), "--out", str(tmp_path / "c.json")]) == 0
     assert "residual" in capsys.readouterr().out
-    calib = calibration.Calibration.load(tmp_path / "c.json")
+    calib = calibration.SensorCalibration.load(tmp_path / "c.json")
     back = recording.read_recording(tmp_path / "raw.npz")
     assert _deg(_root_relative(calibration.apply(calib, back).ori), _root_relative(R_W_B)).max() < 1.0
     code = cli.main(["calibrate", "--input", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "d.json")])

@@ -181,7 +181,7 @@ def test_run_stream_applies_calibration(tiny, frames):
     rng = np.random.default_rng(0)
     R_T_I = np.asarray(rotations.so3_exp(rng.normal(size=(6, 3)).astype(np.float32)), np.float64)
     R_B_S = np.asarray(rotations.so3_exp(rng.normal(size=(6, 3)).astype(np.float32)), np.float64)
-    cal = calibration.Calibration(R_T_I=R_T_I, R_B_S=R_B_S)
+    cal = calibration.SensorCalibration(R_T_I=R_T_I, R_B_S=R_B_S)
     seg = frames[:9].astype(np.float64)
     raw = np.einsum("sji,tsjk,skl->tsil", R_T_I, seg, R_B_S)  # R_I_S = R_T_I^T R_T_B R_B_S
 

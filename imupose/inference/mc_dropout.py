@@ -123,20 +123,20 @@ def model_apply_fn(config: configs.ModelConfig) -> ApplyFn:
     return functools.partial(model.apply, config=config)
 
 
-class Calibration(NamedTuple):
+class SigmaCalibration(NamedTuple):
     """Stored sigma calibration of a model: scale, and the input-novelty term (None when absent)."""
 
     scale: float = 1.0
     novelty: Any = None  # novelty.InputNovelty
 
 
-def calibration_of(model) -> Calibration:
+def calibration_of(model) -> SigmaCalibration:
     """The stored calibration of a LoadedModel (meta["sigma_scale"], meta["novelty"]); 1.0 / None otherwise."""
     meta = (getattr(model, "meta", None) or {}) if hasattr(model, "params") else {}
-    return Calibration(float(meta.get("sigma_scale") or 1.0), meta.get("novelty"))
+    return SigmaCalibration(float(meta.get("sigma_scale") or 1.0), meta.get("novelty"))
 
 
-def _resolve(model) -> tuple[ApplyFn, int | None, Any, Calibration]:
+def _resolve(model) -> tuple[ApplyFn, int | None, Any, SigmaCalibration]:
     """(apply_fn, input dim or None, params, stored calibration) of a model argument.
 
     Accepts a LoadedModel, a (Config or ModelConfig, params) pair, or an (apply_fn, params)
@@ -153,11 +153,11 @@ def _resolve(model) -> tuple[ApplyFn, int | None, Any, Calibration]:
     return model_apply_fn(cfg), cfg.input_dim, params, cal
 
 
-def _prediction(means, sigmas, cal: Calibration, sigma_scale: float | None, x) -> Prediction:
+def _prediction(means, sigmas, cal: SigmaCalibration, sigma_scale: float | None, x) -> Prediction:
     """Eq. 7-8 and the calibration: `sigma_scale` (when given) replaces the stored one and drops novelty."""
     mean, total, epi, ale = combine_mc(means, sigmas)
     if sigma_scale is not None:
-        cal = Calibration(float(sigma_scale), None)
+        cal = SigmaCalibration(float(sigma_scale), None)
     dist, f = None, cal.scale
     if cal.novelty is not None:
         dist = novelty.distance(cal.novelty, x)

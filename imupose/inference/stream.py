@@ -57,7 +57,7 @@ class StreamResult(NamedTuple):
     window: tuple[int, int]
 
 
-def _resolve(model) -> tuple[configs.Config, Any, infer.Calibration]:
+def _resolve(model) -> tuple[configs.Config, Any, infer.SigmaCalibration]:
     """(full config, params, stored calibration) of a LoadedModel or a (Config, params) pair."""
     if hasattr(model, "params") and hasattr(model, "config"):
         cfg, params = model.config, model.params
@@ -330,7 +330,7 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int = 130, fut
       past, future, stride, mc_samples: as for `StreamingPredictor`.
       seed: dropout seed.
       fmt: output format; only "json" (JSON lines).
-      calibration: None, an `imupose.io.sensor_calibration.Calibration`, or the path of its JSON file.
+      calibration: None, an `imupose.io.sensor_calibration.SensorCalibration`, or the path of its JSON file.
 
     Returns:
       {"frames": frames read, "poses": poses written, "windows": windows run, "compute_s_mean": ...}
@@ -371,7 +371,7 @@ def _load_calibration(calibration):
         return None
     from imupose.io import sensor_calibration as cal_lib
 
-    return calibration if isinstance(calibration, cal_lib.Calibration) else cal_lib.load(calibration)
+    return calibration if isinstance(calibration, cal_lib.SensorCalibration) else cal_lib.load(calibration)
 
 
 def _apply_calibration(cal, ori, acc, lineno: int, need_acc: bool):

@@ -129,7 +129,7 @@ def _mT(a):
 
 
 @dataclasses.dataclass(frozen=True)
-class Calibration:
+class SensorCalibration:
     """Per-sensor calibration, applied by `apply`.
 
     Attributes:
@@ -174,7 +174,7 @@ class Calibration:
         }
 
     @classmethod
-    def from_dict(cls, d: dict, where: str = "calibration") -> Calibration:
+    def from_dict(cls, d: dict, where: str = "calibration") -> SensorCalibration:
         if not isinstance(d, dict) or d.get("format") != "imupose-calibration":
             raise InputError(f"{where}: not an imupose calibration file")
         if d.get("version") != FORMAT_VERSION:
@@ -217,17 +217,17 @@ class Calibration:
             raise
 
     @classmethod
-    def load(cls, path) -> Calibration:
+    def load(cls, path) -> SensorCalibration:
         where = os.fspath(path)
         return cls.from_dict(read_json(where, "a calibration JSON file"), where)
 
 
-def load(path) -> Calibration:
+def load(path) -> SensorCalibration:
     """Reads a calibration JSON written by `save` / `imupose calibrate`."""
-    return Calibration.load(path)
+    return SensorCalibration.load(path)
 
 
-def save(calib: Calibration, path) -> None:
+def save(calib: SensorCalibration, path) -> None:
     """Writes `calib` as JSON (atomically)."""
     calib.save(path)
 
@@ -260,7 +260,7 @@ def _alignment_mean(alignment, present) -> np.ndarray:
 
 
 def calibrate(rec: _recording.Recording, pose: str = "ipose", seconds: float = 1.0, *, up=None,
-              root_forward="+z", heading: str = "root", alignment=None, alignment_pose=None) -> Calibration:
+              root_forward="+z", heading: str = "root", alignment=None, alignment_pose=None) -> SensorCalibration:
     """Calibrates from a static pose at the start of `rec` (see the module docstring for the assumptions).
 
     Args:
@@ -276,7 +276,7 @@ def calibrate(rec: _recording.Recording, pose: str = "ipose", seconds: float = 1
       alignment_pose: (3, 3) R_G_box of that common orientation; default identity.
 
     Returns:
-      The `Calibration`; warns when a residual is implausible.
+      The `SensorCalibration`; warns when a residual is implausible.
 
     Raises:
       InputError: an already calibrated recording, bad arguments, window longer than the recording, root sensor
@@ -352,7 +352,7 @@ def calibrate(rec: _recording.Recording, pose: str = "ipose", seconds: float = 1
         g_T = np.einsum("sij,sj->si", _mm(R_T_I, R_mean), acc_mean)
         cos = g_T[:, 1] / np.maximum(np.linalg.norm(g_T, axis=-1), 1e-9)
         gravity = np.where(present, np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), np.nan)
-    calib = Calibration(R_T_I=R_T_I, R_B_S=R_B_S, pose=pose, present=present, residual_deg=residual,
+    calib = SensorCalibration(R_T_I=R_T_I, R_B_S=R_B_S, pose=pose, present=present, residual_deg=residual,
                         gravity_deg=gravity, frames=frames, heading=heading,
                         root_forward=str(root_forward) if isinstance(root_forward, str) else
                         ",".join(f"{x:g}" for x in _axis(root_forward, "root_forward")),
@@ -362,7 +362,7 @@ def calibrate(rec: _recording.Recording, pose: str = "ipose", seconds: float = 1
     return calib
 
 
-def _warn_implausible(calib: Calibration, where: str) -> None:
+def _warn_implausible(calib: SensorCalibration, where: str) -> None:
     for i, name in enumerate(SENSOR_NAMES):
         if not calib.present[i]:
             continue
@@ -377,7 +377,7 @@ def _warn_implausible(calib: Calibration, where: str) -> None:
                           f"was accelerating", stacklevel=3)
 
 
-def apply(calib: Calibration, rec: _recording.Recording) -> _recording.Recording:
+def apply(calib: SensorCalibration, rec: _recording.Recording) -> _recording.Recording:
     """Calibrated segment orientations R_T_Bi(t) = R_T_Ii R_Ii_Si(t) R_Bi_Si^-1 (eq. 2) in the SMPL frame.
 
     Accelerations become free accelerations in T (acc_frame "world"): sensor-axis specific force f is mapped
@@ -411,7 +411,7 @@ def apply(calib: Calibration, rec: _recording.Recording) -> _recording.Recording
                                acc_frame="world")
 
 
-def format_report(calib: Calibration) -> str:
+def format_report(calib: SensorCalibration) -> str:
     """A small table of residuals, one line per sensor."""
     lines = [f"calibration ({calib.pose}, {calib.seconds:g} s, frames={calib.frames}, heading={calib.heading}):"]
     for i, name in enumerate(SENSOR_NAMES):
@@ -426,7 +426,7 @@ def format_report(calib: Calibration) -> str:
     return "\n".join(lines)
 
 
-def run_calibrate(input, format="auto", out=None, pose="ipose", seconds=1.0, sensor_map=None) -> Calibration:
+def run_calibrate(input, format="auto", out=None, pose="ipose", seconds=1.0, sensor_map=None) -> SensorCalibration:
     """CLI back-end of `imupose calibrate`: read, calibrate, print the residuals, write the JSON.
 
     MVNX files are calibrated from their raw sensor orientations (source="sensors").
