@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from imupose.core import errors
-from imupose.geometry import skeleton
+from imupose.geometry import rotations_np, skeleton
 from imupose.io import amass
 
 
@@ -29,12 +29,12 @@ def test_read_amass(tmp_path, width, rate_key):
     m = amass.read_amass(p)
     assert m.rot.shape == (T, 24, 3, 3) and m.rot.dtype == np.float32
     assert m.fps == 120.0 and m.source_fps == 120.0 and str(p) in m.name
-    R_body = amass.axis_angle_to_matrix(poses[:, 3:66].reshape(T, 21, 3))
+    R_body = rotations_np.axis_angle_to_matrix(poses[:, 3:66].reshape(T, 21, 3))
     np.testing.assert_allclose(m.rot[:, 1:22], R_body, atol=1e-6)
-    R_root = amass.axis_angle_to_matrix(poses[:, :3])
+    R_root = rotations_np.axis_angle_to_matrix(poses[:, :3])
     np.testing.assert_allclose(m.rot[:, 0], amass.R_YUP_ZUP @ R_root, atol=1e-6)
     if width == 72:
-        np.testing.assert_allclose(m.rot[:, 22], amass.axis_angle_to_matrix(poses[:, 66:69]), atol=1e-6)
+        np.testing.assert_allclose(m.rot[:, 22], rotations_np.axis_angle_to_matrix(poses[:, 66:69]), atol=1e-6)
     else:
         np.testing.assert_allclose(m.rot[:, 22:], np.broadcast_to(np.eye(3), (T, 2, 3, 3)), atol=1e-7)
     # the pelvis lands at C (J0 + trans): SMPL's trans semantics in the rotated world
@@ -46,7 +46,7 @@ def test_zup_to_yup_is_upright():
     # AMASS subjects stand with their body's up axis (SMPL +y) along world +z: the root pose
     # Rx(+90 deg) in Z-up becomes identity-like upright in Y-up.
     root = np.array([[np.pi / 2, 0.0, 0.0]])
-    R = amass.R_YUP_ZUP @ amass.axis_angle_to_matrix(root)[0]
+    R = amass.R_YUP_ZUP @ rotations_np.axis_angle_to_matrix(root)[0]
     np.testing.assert_allclose(R @ [0, 1, 0], [0, 1, 0], atol=1e-12)
 
 

@@ -9,6 +9,7 @@ import pytest
 from imupose.data import bank
 from imupose.apps import cli
 from imupose.core import errors
+from imupose.geometry import rotations_np
 from imupose.io import amass, bvh
 from imupose.io.motion import Motion
 from test_bvh import _angle_deg, random_motion
@@ -109,7 +110,7 @@ def test_parallel_matches_serial_and_amass(tmp_path):
 def test_flagged_sequences(tmp_path):
     m = random_motion(T=5, seed=0)
     rot = np.array(m.rot)
-    rot[2, 18] = amass.axis_angle_to_matrix(np.array([0.0, np.deg2rad(170.0), 0.0]))
+    rot[2, 18] = rotations_np.axis_angle_to_matrix(np.array([0.0, np.deg2rad(170.0), 0.0]))
     src = tmp_path / "src"
     src.mkdir()
     bvh.write_smpl_bvh(Motion(rot=rot, fps=30.0, name="big", trans=m.trans), src / "big.bvh")
@@ -194,17 +195,6 @@ def test_cli_prepare_and_info(tmp_path, capsys):
     assert cli.main(["info", str(tmp_path / "nobank")]) == 2
     err = capsys.readouterr().err
     assert "no such motion bank" in err and err.count("\n") == 1
-
-
-def test_host_resampling_matches_rotations(src=30.0, dst=60.0):
-    from imupose.geometry import rotations
-    from imupose.io import resample as rs
-
-    R = random_motion(T=17, seed=2).rot[:, :3].astype(np.float64)
-    ours = rs.quat_to_matrix(rs.resample_quats(rs.matrix_to_quat(R), src, dst))
-    ref = np.asarray(rotations.resample_rotations(R.astype(np.float32), src, dst), np.float64)
-    assert ours.shape == ref.shape
-    assert _angle_deg(ours, ref).max() < 0.05
 
 
 def test_prepare_from_tar_xz(tmp_path):

@@ -5,7 +5,8 @@ import pytest
 
 from imupose.core import errors
 from imupose.io import retarget
-from imupose.io import amass, bvh
+from imupose.geometry import rotations_np
+from imupose.io import bvh
 from imupose.io.motion import Motion
 
 _TWO_JOINT = """HIERARCHY
@@ -38,7 +39,7 @@ def _angle_deg(A, B):
 
 def random_motion(T=20, seed=0, fps=30.0, name="synthetic"):
     rng = np.random.default_rng(seed)
-    rot = amass.axis_angle_to_matrix(rng.normal(0.0, 0.5, (T, 24, 3))).astype(np.float32)
+    rot = rotations_np.axis_angle_to_matrix(rng.normal(0.0, 0.5, (T, 24, 3))).astype(np.float32)
     trans = rng.normal(0, 0.3, (T, 3)).astype(np.float32)
     return Motion(rot=rot, fps=fps, name=name, trans=trans, source_fps=fps)
 
@@ -49,8 +50,8 @@ def test_euler_round_trip(order):
     a = rng.uniform(-3, 3, (200, 3))
     a[:, 1] = rng.uniform(-1.5, 1.5, 200)
     a[:3, 1] = np.pi / 2  # gimbal lock
-    R = bvh.euler_to_matrix(a, order)
-    np.testing.assert_allclose(bvh.euler_to_matrix(bvh.matrix_to_euler(R, order), order), R, atol=1e-9)
+    R = rotations_np.euler_to_matrix(a, order)
+    np.testing.assert_allclose(rotations_np.euler_to_matrix(rotations_np.matrix_to_euler(R, order), order), R, atol=1e-9)
 
 
 def test_parse_channel_orders_and_positions():
@@ -60,10 +61,10 @@ def test_parse_channel_orders_and_positions():
     assert d.num_frames == 2 and d.fps == 30.0
     L = d.local_rotations()
     r = np.deg2rad
-    np.testing.assert_allclose(L[0, 0], bvh._axis_rot(r(10), 2) @ bvh._axis_rot(r(20), 0)
-                               @ bvh._axis_rot(r(30), 1), atol=1e-12)
-    np.testing.assert_allclose(L[0, 1], bvh._axis_rot(r(40), 0) @ bvh._axis_rot(r(50), 1)
-                               @ bvh._axis_rot(r(60), 2), atol=1e-12)
+    np.testing.assert_allclose(L[0, 0], rotations_np.axis_rotation(r(10), 2) @ rotations_np.axis_rotation(r(20), 0)
+                               @ rotations_np.axis_rotation(r(30), 1), atol=1e-12)
+    np.testing.assert_allclose(L[0, 1], rotations_np.axis_rotation(r(40), 0) @ rotations_np.axis_rotation(r(50), 1)
+                               @ rotations_np.axis_rotation(r(60), 2), atol=1e-12)
     np.testing.assert_allclose(L[1], np.broadcast_to(np.eye(3), (2, 3, 3)), atol=1e-12)
     tr = d.translations()
     np.testing.assert_allclose(tr[0, 0], [1, 2, 3])

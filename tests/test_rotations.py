@@ -10,6 +10,7 @@ from jax.test_util import check_grads
 from scipy.spatial.transform import Rotation, Slerp
 
 from imupose.geometry import rotations as rot
+from imupose.geometry import rotations_np
 from conftest import rand_rot
 
 SHAPES = [(), (1,), (3, 1, 2)]
@@ -298,7 +299,7 @@ def test_resample_shapes_and_constant_rate(x64, T, src, dst):
     R0 = rand_rot((4,), seed=20)
     R = np.asarray(rot.so3_exp(times[:, None] * omega[None, :]))[:, None] @ R0[None]
     out = rot.resample_rotations(R, src, dst)
-    n = math.floor((T - 1) * dst / src + 1e-9) + 1
+    n = math.floor((T - 1) * dst / src + rotations_np.RESAMPLE_TOL) + 1
     assert out.shape == (n, 4, 3, 3)
     t_out = np.arange(n) / dst
     ref = np.asarray(rot.so3_exp(t_out[:, None] * omega[None, :]))[:, None] @ R0[None]
@@ -418,3 +419,68 @@ def test_shape_errors():
         rot.quat_to_matrix(np.zeros((2, 3)))
     with pytest.raises(ValueError):
         rot.so3_exp(np.zeros((2, 4)))
+
+
+# ----------------------------------------------------------------------------- host-side NumPy twin
+
+
+def _np_inputs(seed=40):
+    """Rotation vectors (N, 3): uniform random, near identity (1e-9 .. 1e-4 rad), near and at a half turn."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(14, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    angles = np.array([1e-9, 1e-7, 1e-4, 0.3, 1.5, 3.0, np.pi - 1e-6, np.pi, np.pi - 1e-3, 2.0, 0.0, 1e-5, 2.9, 1.0])
+    return np.concatenate([rand_rotvec((12,), seed=seed), axes * angles[:, None]])
+
+
+def _same_quat(a, b):
+    """Distance between quaternions up to the sign (q ~ -q), (...)."""
+    return np.minimum(np.abs(a - b).max(-1), np.abs(a + b).max(-1))
+
+
+def _case(name):
+    w = _np_inputs()
+    R = np.asarray(rot.so3_exp(w))
+    q = np.asarray(rot.matrix_to_quat(R))
+    if name == "axis_angle_to_matrix":
+        return rotations_np.axis_angle_to_matrix(w), rot.axis_angle_to_matrix(w)
+    if name == "matrix_to_quat":
+        return _same_quat(rotations_np.matrix_to_quat(R), rot.matrix_to_quat(R)), 0.0
+    if name == "quat_to_matrix":  # not unit norm: both normalise
+        s = np.linspace(0.5, 2.0, len(q))[:, None]
+        return rotations_np.quat_to_matrix(s * q), rot.quat_to_matrix(s * q)
+    if name == "quat_slerp":  # relative angles up to pi - 1e-3 (at exactly pi the short path is ambiguous)
+        rel = np.asarray(rot.matrix_to_quat(rot.so3_exp(_np_inputs(seed=41) * (1 - 1e-3 / np.pi))))
+        q1 = np.asarray(rot.quat_mul(q, rel))
+        t = np.linspace(0.0, 1.0, len(q))
+        return _same_quat(rotations_np.quat_slerp(q, q1, t), rot.quat_slerp(q, q1, t)), 0.0
+    if name == "project_to_so3":
+        M = R + 0.05 * np.random.default_rng(42).normal(size=R.shape)
+        return rotations_np.project_to_so3(M), rot.project_to_so3(M)
+    if name == "axis_rotation":
+        a = w[:, 0] * 3.0
+        return (np.stack([rotations_np.axis_rotation(a, k) for k in range(3)]),
+                np.stack([rot.rot_x(a), rot.rot_y(a), rot.rot_z(a)]))
+    if name == "euler_to_matrix":  # BVH's intrinsic "ZYX" is yaw-pitch-roll
+        return rotations_np.euler_to_matrix(w, "ZYX"), rot.yaw_pitch_roll_to_matrix(w)
+    if name == "matrix_to_euler":
+        return rotations_np.matrix_to_euler(R[:12], "ZYX"), rot.matrix_to_yaw_pitch_roll(R[:12])
+    if name == "resample":  # quaternion slerp on the host == matrix slerp in JAX, same frames
+        Rt = np.asarray(rot.so3_exp(np.cumsum(0.4 * w.reshape(-1, 2, 3), axis=0)))  # (13, 2, 3, 3)
+        out = []
+        for src, dst in ((30.0, 60.0), (120.0, 60.0), (100.0, 60.0), (59.94, 60.0), (60.0, 60.0)):
+            host = rotations_np.quat_to_matrix(rotations_np.resample_quats(rotations_np.matrix_to_quat(Rt), src, dst))
+            out.append((host, np.asarray(rot.resample_rotations(Rt, src, dst))))
+        assert [a.shape[0] for a, _ in out] == [25, 7, 8, 13, 13]
+        return np.concatenate([a for a, _ in out]), np.concatenate([b for _, b in out])
+    raise KeyError(name)
+
+
+@pytest.mark.parametrize("name", ["axis_angle_to_matrix", "matrix_to_quat", "quat_to_matrix", "quat_slerp",
+                                  "project_to_so3", "axis_rotation", "euler_to_matrix", "matrix_to_euler",
+                                  "resample"])
+def test_rotations_np_matches_jax(x64, name):
+    """`rotations_np` (host, NumPy) and `rotations` (JAX) agree in float64 on random, near-identity, near-pi input."""
+    ours, ref = _case(name)
+    assert np.asarray(ours).dtype == np.float64
+    np.testing.assert_allclose(ours, np.broadcast_to(ref, np.shape(ours)), atol=1e-9)

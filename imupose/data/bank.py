@@ -33,8 +33,8 @@ import numpy as np
 
 from imupose.core import errors
 from imupose.data.batch import RawBatch
+from imupose.geometry import rotations_np
 from imupose.io import archives
-from imupose.io import resample as rs
 from imupose.io.motion import Motion
 
 FORMAT_VERSION = 1
@@ -66,11 +66,11 @@ def _convert(name: str, data: bytes, skeleton, fps: float | None):
         src_fps, skel = d.fps, jm.name
     if not (np.all(np.isfinite(rot)) and np.all(np.isfinite(trans))):
         raise errors.InputError(f"{name}: NaN values after retargeting")
-    q = rs.matrix_to_quat(rot)
+    q = rotations_np.matrix_to_quat(rot)
     trans = np.asarray(trans, np.float64)
     if fps is not None and abs(fps - src_fps) > 1e-6 * fps:
-        q = rs.resample_quats(q, src_fps, fps)
-        trans = rs.resample_linear(trans, src_fps, fps)
+        q = rotations_np.resample_quats(q, src_fps, fps)
+        trans = rotations_np.resample_linear(trans, src_fps, fps)
     return q, trans, float(src_fps), skel
 
 
@@ -89,7 +89,7 @@ def load_motion(name: str, data: bytes, skeleton="auto", fps: float | None = Non
         q, trans, src_fps, _ = _convert(name, data, skeleton, fps)
     except errors.InputError as e:
         raise _named(name, e) from None
-    return Motion(rot=rs.quat_to_matrix(q).astype(np.float32), fps=float(fps or src_fps),
+    return Motion(rot=rotations_np.quat_to_matrix(q).astype(np.float32), fps=float(fps or src_fps),
                   name=name, trans=trans.astype(np.float32), source_fps=src_fps)
 
 
@@ -490,7 +490,7 @@ class Bank(_BankBase):
 
     def frames(self, i, start=0, stop=None):
         a, b = self._range(i, start, stop)
-        return rs.quat_to_matrix(self.quat[a:b]).astype(np.float32)
+        return rotations_np.quat_to_matrix(self.quat[a:b]).astype(np.float32)
 
     def motion(self, i: int) -> Motion:
         a, b = self._range(i, 0, None)

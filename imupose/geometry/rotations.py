@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from imupose.geometry import rotations_np
 
 Array = jax.Array
 
@@ -548,10 +548,11 @@ def resample_rotations(R, src_fps: float, dst_fps: float) -> Array:
     """Resample a rotation sequence in time by slerp between neighbouring frames.
 
     Output frame k sits at source time k * src_fps / dst_fps (in source frames);
-    T' = floor((T - 1) * dst_fps / src_fps) + 1, so the output never
-    extrapolates past the last source frame. Works for up- and downsampling.
-    Frame times are computed with numpy on the host (static shapes), then a
-    gather and one batched slerp.
+    T' = floor((T - 1) * dst_fps / src_fps + 1e-6) + 1, so the output never
+    extrapolates past the last source frame (the rule of
+    `rotations_np.resample_times`, shared with the host-side resampling).
+    Works for up- and downsampling. Frame times are computed with numpy on the
+    host (static shapes), then a gather and one batched slerp.
 
     Args:
       R: (T, ..., 3, 3) rotations, time axis first.
@@ -570,15 +571,11 @@ def resample_rotations(R, src_fps: float, dst_fps: float) -> Array:
         raise ValueError(
             f"resample_rotations: fps must be > 0, got src={src_fps} dst={dst_fps}"
         )
-    T = R.shape[0]
-    if T == 1:
+    nb = rotations_np.resample_neighbours(R.shape[0], float(src_fps), float(dst_fps))
+    if nb is None:
         return R
-    # Small tolerance so that e.g. (T-1) * 30 / 60 == 2.9999999 still gives 3 frames.
-    n_out = math.floor((T - 1) * dst_fps / src_fps + 1e-9) + 1
-    times = np.arange(n_out, dtype=np.float64) * (float(src_fps) / float(dst_fps))
-    i0 = np.clip(np.floor(times + 1e-9).astype(np.int64), 0, T - 2)
-    frac = np.clip(times - i0, 0.0, 1.0)
-    frac = jnp.asarray(frac.reshape((n_out,) + (1,) * (R.ndim - 3)), dtype=R.dtype)
+    i0, frac = nb
+    frac = jnp.asarray(frac.reshape((len(i0),) + (1,) * (R.ndim - 3)), dtype=R.dtype)
     R0, R1 = R[jnp.asarray(i0)], R[jnp.asarray(i0 + 1)]
     return slerp_matrix(R0, R1, jnp.broadcast_to(frac, R0.shape[:-2]))
 

@@ -8,28 +8,11 @@ import os
 import numpy as np
 
 from imupose.core import errors
+from imupose.geometry import rotations_np
 from imupose.io.motion import Motion
 
 # AMASS stores motion in a Z-up world; R_yup_zup maps Z-up coordinates to Y-up ones.
 R_YUP_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-
-
-def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
-    """(..., 3) axis-angle (radians) -> (..., 3, 3) by Rodrigues, float64 NumPy."""
-    aa = np.asarray(aa, np.float64)
-    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
-    small = theta < 1e-8
-    axis = aa / np.where(small, 1.0, theta)
-    x, y, z = np.moveaxis(axis, -1, 0)
-    zero = np.zeros_like(x)
-    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(aa.shape[:-1] + (3, 3))
-    s = np.sin(theta)[..., None]
-    c = np.cos(theta)[..., None]
-    R = np.eye(3) + s * K + (1 - c) * (K @ K)
-    # First order for tiny angles: R = I + [aa]x.
-    ax, ay, az = np.moveaxis(aa, -1, 0)
-    R1 = np.eye(3) + np.stack([zero, -az, ay, az, zero, -ax, -ay, ax, zero], -1).reshape(R.shape)
-    return np.where(small[..., None], R1, R)
 
 
 def read_amass(source, name: str | None = None) -> Motion:
@@ -84,7 +67,7 @@ def read_amass(source, name: str | None = None) -> Motion:
     aa[:, :22] = poses[:, :66].reshape(T, 22, 3)
     if poses.shape[1] == 72:
         aa[:, 22:] = poses[:, 66:72].reshape(T, 2, 3)
-    R = axis_angle_to_matrix(aa)
+    R = rotations_np.axis_angle_to_matrix(aa)
     R[:, 0] = R_YUP_ZUP @ R[:, 0]
     # SMPL puts the pelvis at J0 + trans (J0: rest pelvis position). Rotating the whole Z-up
     # world gives pelvis_yup = C (J0 + trans), so trans_yup = C (J0 + trans) - J0 (neutral J0).

@@ -9,8 +9,9 @@ import re
 import numpy as np
 
 from imupose.core import errors
+from imupose.geometry import rotations_np
 
-_AXES = {"X": 0, "Y": 1, "Z": 2}
+_AXES = rotations_np.AXES
 _ROT_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
 _POS_CHANNELS = ("Xposition", "Yposition", "Zposition")
 
@@ -84,7 +85,7 @@ class BVHData:
             joints = [j for j, _ in items]
             cols = np.array([c for _, c in items])  # (n, k)
             angles = np.deg2rad(self.values[:, cols])  # (T, n, k)
-            out[:, joints] = euler_to_matrix(angles, order)
+            out[:, joints] = rotations_np.euler_to_matrix(angles, order)
         return out
 
     def translations(self) -> np.ndarray:
@@ -100,51 +101,6 @@ class BVHData:
                     out[:, j, _AXES[c[0]]] = self.values[:, col + i]
             col += len(chans)
         return out
-
-
-def _axis_rot(angle: np.ndarray, axis: int) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    o, z = np.ones_like(angle), np.zeros_like(angle)
-    if axis == 0:
-        m = [o, z, z, z, c, -s, z, s, c]
-    elif axis == 1:
-        m = [c, z, s, z, o, z, -s, z, c]
-    else:
-        m = [c, -s, z, s, c, z, z, z, o]
-    return np.stack(m, axis=-1).reshape(angle.shape + (3, 3))
-
-
-def euler_to_matrix(angles: np.ndarray, order: str) -> np.ndarray:
-    """(..., k) radians about the axes named by `order` (e.g. "ZXY") -> (..., 3, 3).
-
-    Intrinsic composition as in BVH: R = R_order[0](a0) @ R_order[1](a1) @ ...
-    """
-    out = None
-    for i, ax in enumerate(order):
-        m = _axis_rot(angles[..., i], _AXES[ax])
-        out = m if out is None else out @ m
-    return out
-
-
-def matrix_to_euler(R: np.ndarray, order: str) -> np.ndarray:
-    """Inverse of `euler_to_matrix` for a 3-axis Tait-Bryan `order`; (..., 3, 3) -> (..., 3) rad."""
-    i, j, k = (_AXES[a] for a in order)
-    if len({i, j, k}) != 3:
-        raise ValueError(f"order {order!r}: three distinct axes required")
-    # sign of the permutation (i, j, k): +1 for cyclic XYZ/YZX/ZXY.
-    sgn = 1.0 if (j - i) % 3 == 1 else -1.0
-    # For R = R_i(a) R_j(b) R_k(c): R[i,k] = sgn*sin(b); R[j,k], R[k,k] give a; R[i,j], R[i,i] give c.
-    sb = np.clip(sgn * R[..., i, k], -1.0, 1.0)
-    b = np.arcsin(sb)
-    a = np.arctan2(-sgn * R[..., j, k], R[..., k, k])
-    c = np.arctan2(-sgn * R[..., i, j], R[..., i, i])
-    # Gimbal lock (|sin b| ~ 1): put everything into a; c = 0.
-    lock = np.abs(sb) > 1.0 - 1e-9
-    if np.any(lock):
-        a_l = np.arctan2(sgn * R[..., k, j], R[..., j, j])
-        a = np.where(lock, a_l, a)
-        c = np.where(lock, 0.0, c)
-    return np.stack([a, b, c], axis=-1)
 
 
 def _err(name: str, msg: str) -> errors.InputError:
@@ -399,7 +355,7 @@ def write_smpl_bvh(motion, path: str | os.PathLike, *, order: str = "ZXY") -> No
             walk(c)
 
     walk(0)
-    eul = np.rad2deg(matrix_to_euler(rot[:, order_idx], order))  # (T, J, 3)
+    eul = np.rad2deg(rotations_np.matrix_to_euler(rot[:, order_idx], order))  # (T, J, 3)
     frame = np.concatenate([root_pos, eul.reshape(T, -1)], axis=1)
     body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in frame)
     with open(path, "w") as f:

@@ -48,7 +48,7 @@ import zlib
 
 import numpy as np
 
-from imupose.geometry import skeleton
+from imupose.geometry import rotations_np, skeleton
 from imupose.core.errors import InputError
 
 SENSOR_NAMES: tuple[str, ...] = tuple(skeleton.SENSOR_NAMES)
@@ -200,23 +200,6 @@ def _check_finite(x: np.ndarray, where: str, what: str) -> None:
                          f"{int(frames[0])}")
 
 
-# Readers stay in numpy (float64, no JAX tracing per file shape: the MVNX fuzz test parses 1,000 files); the
-# JAX versions of these maths live in `imupose.geometry.rotations`.
-def _ortho_error(R: np.ndarray) -> np.ndarray:
-    """(...,) max |R^T R - I| per matrix."""
-    R = R.astype(np.float64)
-    return np.abs(np.einsum("...ji,...jk->...ik", R, R) - np.eye(3)).max(axis=(-2, -1))
-
-
-def _project_so3(R: np.ndarray) -> np.ndarray:
-    """Nearest rotation (Frobenius) by SVD, det forced to +1."""
-    u, _, vt = np.linalg.svd(R.astype(np.float64))
-    d = np.sign(np.linalg.det(u @ vt))
-    u = u.copy()
-    u[..., :, 2] *= d[..., None]
-    return u @ vt
-
-
 def validate_rotations(R: np.ndarray, where: str) -> np.ndarray:
     """Checks (..., 3, 3) rotation matrices; re-orthonormalises small errors with a warning.
 
@@ -225,7 +208,7 @@ def validate_rotations(R: np.ndarray, where: str) -> np.ndarray:
     """
     R = np.asarray(R)
     _check_finite(R, where, "orientations")
-    err = _ortho_error(R)
+    err = rotations_np.max_orthonormality_error(R)
     worst = float(err.max()) if err.size else 0.0
     if worst > ORTHO_MAX:
         idx = np.unravel_index(int(np.argmax(err)), err.shape)
@@ -237,7 +220,7 @@ def validate_rotations(R: np.ndarray, where: str) -> np.ndarray:
     if worst > ORTHO_WARN:
         warnings.warn(f"{where}: {int((err > ORTHO_WARN).sum())} orientation matrices were not orthonormal "
                       f"(max |R^T R - I| = {worst:.2g}); re-orthonormalised", stacklevel=3)
-        return _project_so3(R).astype(R.dtype)
+        return rotations_np.project_to_so3(R).astype(R.dtype)
     return R
 
 
@@ -262,12 +245,7 @@ def quats_to_matrices(q: np.ndarray, where: str) -> np.ndarray:
     if worst > QUAT_NORM_WARN:
         warnings.warn(f"{where}: {int((dev > QUAT_NORM_WARN).sum())} quaternions were not of unit norm "
                       f"(max |norm - 1| = {worst:.2g}); normalised", stacklevel=3)
-    w, x, y, z = np.moveaxis(q / n[..., None], -1, 0)
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=-1).reshape(q.shape[:-1] + (3, 3))
+    return rotations_np.quat_to_matrix(q)
 
 
 def fill_missing(ori: np.ndarray, present: np.ndarray) -> np.ndarray:
