@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import tempfile
 import warnings
 from typing import NamedTuple
 
@@ -14,6 +12,7 @@ import numpy as np
 
 from imupose.geometry import features, rotations, skeleton
 from imupose.inference import mc_dropout as infer
+from imupose.core import fileio
 from imupose.core.errors import InputError
 
 # Per-frame confidence = exp(-rms(sigma) / CONFIDENCE_SIGMA_REF): 1 with no uncertainty, 1/e when the
@@ -154,20 +153,6 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     return PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps))
 
 
-def _atomic(path: pathlib.Path, write) -> None:
-    """Calls write(tmp_path) and renames it over `path`, so a failure leaves nothing partial."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> pathlib.Path:
     """Writes a prediction as .npz (arrays), .json (nested lists) or .bvh (SMPL skeleton), by suffix."""
     out = pathlib.Path(out)
@@ -203,7 +188,7 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
             bvh.write_smpl_bvh(motion, tmp)
     else:
         raise InputError(f"--out {out}: unknown output type {suffix or '(none)'!r}; use .npz, .json or .bvh")
-    _atomic(out, write)
+    fileio.atomic_write(out, write)
     return out
 
 

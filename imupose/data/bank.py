@@ -31,7 +31,7 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
-from imupose.core import errors
+from imupose.core import errors, fileio
 from imupose.data.batch import RawBatch
 from imupose.geometry import rotations_np
 from imupose.io import archives
@@ -96,7 +96,7 @@ def load_motion(name: str, data: bytes, skeleton="auto", fps: float | None = Non
 def read_motion(path, skeleton="auto", fps: float | None = None) -> Motion:
     """`load_motion` for a file path (.bvh or .npz)."""
     path = os.fspath(path)
-    return load_motion(path, errors.read_bytes(path), skeleton, fps)
+    return load_motion(path, fileio.read_bytes(path), skeleton, fps)
 
 
 def _work(args):

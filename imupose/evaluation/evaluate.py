@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pathlib
 import sys
-import tempfile
 import warnings
 from typing import NamedTuple
 
@@ -18,6 +16,7 @@ from imupose.training import checkpoint
 from imupose.geometry import features, rotations, skeleton
 from imupose.inference import mc_dropout as infer, novelty
 from imupose.evaluation import metrics
+from imupose.core import fileio
 from imupose.core.errors import InputError
 
 # Joints shown in the sigma-band plot (paper, Figs. 7-10 show limbs and head).
@@ -225,22 +224,6 @@ def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: f
     return written
 
 
-def _write_json(path, obj) -> None:
-    """Writes JSON atomically (a temp file in the same folder, then rename)."""
-    p = pathlib.Path(path)
-    if p.parent and not p.parent.exists():
-        p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True, allow_nan=True)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _is_workdir(ckpt) -> bool:
     """A user's model directory (not a shipped model), where a fitted sigma scale may be stored."""
     try:
@@ -345,7 +328,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=rate,
                                                     sigma_scale=scale)]
     if json_out:
-        _write_json(json_out, res)
+        fileio.write_text_atomic(json_out, json.dumps(res, indent=2, sort_keys=True, allow_nan=True))
     if not quiet:
         print(format_table(res))
         if saved:

@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 
-from imupose.core import errors
+from imupose.core import errors, fileio
 from imupose.geometry import rotations_np
 
 _AXES = rotations_np.AXES
@@ -274,7 +274,7 @@ def parse_bvh(data: bytes | str, name: str = "<bvh>") -> BVHData:
 def read_bvh(path: str | os.PathLike) -> BVHData:
     """Reads and parses a BVH file (see `parse_bvh`)."""
     path = os.fspath(path)
-    return parse_bvh(errors.read_bytes(path), name=path)
+    return parse_bvh(fileio.read_bytes(path), name=path)
 
 
 def read_motion(path: str | os.PathLike, skeleton="auto", fps: float | None = None):

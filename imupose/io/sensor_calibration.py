@@ -37,13 +37,13 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import warnings
 
 import numpy as np
 
 from imupose.geometry import rotations, skeleton
-from imupose.core.errors import InputError, read_json
+from imupose.core import fileio
+from imupose.core.errors import InputError
 from imupose.io import recording as _recording
 
 SENSOR_NAMES = tuple(skeleton.SENSOR_NAMES)
@@ -203,23 +203,12 @@ class SensorCalibration:
 
     def save(self, path) -> None:
         """Writes the JSON atomically (a temporary file renamed into place)."""
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(prefix=".calib-", suffix=".json", dir=folder)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(self.to_dict(), f, indent=1)
-                f.write("\n")
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        fileio.write_text_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n")
 
     @classmethod
     def load(cls, path) -> SensorCalibration:
         where = os.fspath(path)
-        return cls.from_dict(read_json(where, "a calibration JSON file"), where)
+        return cls.from_dict(fileio.read_json(where, "a calibration JSON file"), where)
 
 
 def load(path) -> SensorCalibration:

@@ -13,7 +13,8 @@ import os
 import re
 
 from imupose.geometry import skeleton
-from imupose.core.errors import InputError, read_json
+from imupose.core.errors import InputError
+from imupose.core.fileio import read_json
 
 SENSOR_NAMES: tuple[str, ...] = tuple(skeleton.SENSOR_NAMES)
 

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from imupose.core import configs
+from imupose.core import configs, fileio
 from imupose.core.errors import InputError
 
 # Layout of a training workdir:
@@ -145,14 +145,8 @@ def write_run_files(workdir, cfg: configs.Config) -> None:
     d.mkdir(parents=True, exist_ok=True)
     text = configs.to_json(cfg)
     for path in (pathlib.Path(workdir) / "config.json", d / "config.json"):
-        _atomic_write(path, text)
-    _atomic_write(d / "model.json", json.dumps(encoding_info(cfg), indent=2, sort_keys=True))
-
-
-def _atomic_write(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+        fileio.write_text_atomic(path, text)
+    fileio.write_text_atomic(d / "model.json", json.dumps(encoding_info(cfg), indent=2, sort_keys=True))
 
 
 def finite_or_big(v: float) -> float:
@@ -195,7 +189,7 @@ def write_manifest(d: pathlib.Path) -> None:
     """Records size and sha256 of every file of the committed step directory `d` that restoring reads."""
     files = {f.relative_to(d).as_posix(): {"size": f.stat().st_size, "sha256": _sha256(f)}
              for item in _MANIFEST_ITEMS for f in sorted((d / item).rglob("*")) if f.is_file()}
-    _atomic_write(d / MANIFEST, json.dumps({"format": "imupose-ckpt-files-v1", "files": files}, indent=1,
+    fileio.write_text_atomic(d / MANIFEST, json.dumps({"format": "imupose-ckpt-files-v1", "files": files}, indent=1,
                                            sort_keys=True))
 
 
@@ -304,18 +298,11 @@ def resolve(path_or_name) -> pathlib.Path:
     raise InputError(f"{name}: no such checkpoint directory or shipped model; shipped models: {shipped}")
 
 
-def _read_json(path: pathlib.Path, what: str) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read the {what} ({e})") from None
-
-
 def _read_config(*candidates: pathlib.Path) -> configs.Config:
     for c in candidates:
         if c.is_file():
             try:
-                return configs.from_dict(_read_json(c, "model config"))
+                return configs.from_dict(fileio.read_json(c, "a model config JSON file"))
             except (KeyError, TypeError) as e:
                 raise InputError(f"{c}: not an imupose config ({e})") from None
     raise InputError(f"{candidates[0].parent}: no config.json (is this an imupose checkpoint directory?)")
@@ -328,7 +315,7 @@ def _calibration(*dirs: pathlib.Path) -> dict:
     for d in dirs:
         f = d / "calibration.json"
         if f.is_file():
-            data = _read_json(f, "calibration")
+            data = fileio.read_json(f, "a calibration JSON file")
             try:
                 nov = novelty.InputNovelty.from_dict(data["novelty"]) if data.get("novelty") else None
             except (KeyError, TypeError, ValueError) as e:
@@ -434,7 +421,7 @@ def _load_npz(d: pathlib.Path) -> LoadedModel:
     got = jax.tree.map(lambda a: a.shape, params)
     if jax.tree.map(lambda a: a.shape, expected) != got:
         raise InputError(f"{d / 'params.npz'}: the weights do not match config.json (partial or corrupt?)")
-    extra = _read_json(d / "meta.json", "model metadata") if (d / "meta.json").is_file() else {}
+    extra = fileio.read_json(d / "meta.json", "a model metadata JSON file") if (d / "meta.json").is_file() else {}
     meta = {
         **encoding_info(cfg), "step": extra.get("step"), "format": "npz", "path": str(d),
         **_calibration(d),
@@ -485,7 +472,7 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     if d.name == CKPT_SUBDIR and not (d / CKPT_SUBDIR).is_dir() and not (d / "params.npz").is_file():
         d = d.parent  # the workdir, where load_model looks first
     f = d / "calibration.json"
-    data = _read_json(f, "calibration") if f.is_file() else {}
+    data = fileio.read_json(f, "a calibration JSON file") if f.is_file() else {}
     data["sigma_scale"] = s
     data.pop("novelty", None)
     if novelty is not None:
@@ -493,7 +480,7 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     # One line per key: the novelty statistics (a D x D matrix) stay on one line instead of D*D.
     keys = sorted(data, key=lambda k: (k != "sigma_scale", k))  # the scale first, for a reader
     body = ",\n".join(f"  {json.dumps(k)}: {json.dumps(data[k])}" for k in keys)
-    _atomic_write(f, "{\n" + body + "\n}\n")
+    fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
     return f
 
 
@@ -532,7 +519,7 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
     tmp = out / "params.tmp.npz"
     np.savez_compressed(tmp, **flat)
     tmp.replace(out / "params.npz")
-    _atomic_write(out / "config.json", configs.to_json(loaded.config))
+    fileio.write_text_atomic(out / "config.json", configs.to_json(loaded.config))
     from imupose.core.version import __version__
     from imupose.network import model
 
@@ -541,7 +528,7 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
         "source": str(loaded.meta.get("path")), "num_params": model.num_params(loaded.params),
         "imupose_version": __version__, **encoding_info(loaded.config),
     }
-    _atomic_write(out / "meta.json", json.dumps(meta, indent=2, sort_keys=True))
+    fileio.write_text_atomic(out / "meta.json", json.dumps(meta, indent=2, sort_keys=True))
     card = _MODEL_CARD.format(
         name=loaded.config.name, version=__version__, dtype=dtype, sigma_scale=loaded.meta["sigma_scale"],
         **{k: meta[k] for k in ("input_kind", "input_dim", "output_kind", "output_dim", "num_params", "source",

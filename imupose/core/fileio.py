@@ -1,0 +1,65 @@
+"""File helpers: reading with a one-line `InputError`, and the one atomic writer."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import tempfile
+from collections.abc import Callable
+
+from imupose.core.errors import InputError
+
+
+def read_bytes(path) -> bytes:
+    """The bytes of a file, or an `InputError` naming it."""
+    where = os.fspath(path)
+    try:
+        with open(where, "rb") as f:
+            return f.read()
+    except OSError as e:
+        raise InputError(f"{where}: cannot read ({e.strerror or e})") from None
+
+
+def read_json(path, what: str = "a JSON file"):
+    """A parsed JSON file, or an `InputError` naming it and saying what it should have been
+    (`what` reads after "not": e.g. "a calibration JSON file")."""
+    where = os.fspath(path)
+    try:
+        with open(where, encoding="utf-8") as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise InputError(f"{where}: file not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{where}: not {what} ({e})") from None
+
+
+def atomic_write(path, write: Callable[[str], None]) -> pathlib.Path:
+    """Calls write(tmp) for a fresh temporary path in `path`'s folder, then renames it over `path`.
+
+    The folder is created when missing. Readers see the old file or the whole new one, never a part; on any error
+    the temporary file is removed and the error propagates. The temporary name keeps the suffix (.npz, .json, ...)
+    for writers that dispatch on it. Returns `path` as a `pathlib.Path`.
+    """
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_text_atomic(path, text: str) -> pathlib.Path:
+    """Writes `text` (UTF-8) to `path` with `atomic_write`."""
+
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+
+    return atomic_write(path, write)
