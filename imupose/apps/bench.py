@@ -81,6 +81,7 @@ def machine_info() -> dict:
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
         "thp_mode": hugepages.thp_mode(),
         "avx512_bf16": "avx512_bf16" in flags.split(), "amx_bf16": "amx_bf16" in flags.split(),
+        "amx_tile": "amx_tile" in flags.split(),
     }
     try:
         import torch
@@ -244,13 +245,15 @@ def time_torch(cfg: configs.Config, b: int, t: int, repeats: int, warmup: int) -
     m = cfg.model
     kw = dict(batch=b, frames=t, input_dim=m.input_dim, dense=m.dense, hidden=m.hidden, num_layers=m.num_layers,
               output_dim=m.output_dim, dropout=m.dropout, repeats=repeats, warmup=warmup)
-    r = bench_torch.time_train_and_forward(**kw)
-    if r["torch_threads"] > 1:
-        # One intra-op thread as well: on a loaded machine OpenMP's spinning barriers can cost PyTorch more
-        # than its second thread gains; the ratios use the default-threads numbers, this is for context.
-        one = bench_torch.time_train_and_forward(**kw, threads=1)
-        r["torch_1thread_train_step_s"] = one["torch_train_step_s"]
-        r["torch_1thread_forward_s"] = one["torch_forward_s"]
+    r = {}
+    for prefix, autocast in (("torch", False), ("torch_bf16", True)):  # float32, then bf16 autocast
+        r.update(bench_torch.time_train_and_forward(**kw, bf16_autocast=autocast))
+        if r["torch_threads"] > 1:
+            # One intra-op thread as well: on a loaded machine OpenMP's spinning barriers can cost PyTorch more
+            # than its second thread gains; the ratios use the default-threads numbers, this is for context.
+            one = bench_torch.time_train_and_forward(**kw, threads=1, bf16_autocast=autocast)
+            r[f"{prefix}_1thread_train_step_s"] = one[f"{prefix}_train_step_s"]
+            r[f"{prefix}_1thread_forward_s"] = one[f"{prefix}_forward_s"]
     return r
 
 
@@ -324,6 +327,19 @@ def _derive(r: dict) -> None:
             r["ratio_train_bf16_vs_torch_best_threads"] = best_t / r["train_step_bf16_s"]
         if "reference_train_step_s" in r:
             r["ratio_reference_train_vs_torch"] = r["torch_train_step_s"] / r["reference_train_step_s"]
+        r["ratio_forward_bf16"] = r["torch_forward_s"] / r["forward_bf16_s"]
+    if "torch_bf16_train_step_s" in r:
+        # JAX bf16 matmuls against PyTorch bf16 autocast, and against the fastest PyTorch setting of all
+        # (float32 or bf16 autocast, default threads or one thread): the issue's peer to beat.
+        r["ratio_train_bf16_vs_torch_bf16"] = r["torch_bf16_train_step_s"] / r["train_step_bf16_s"]
+        r["ratio_forward_bf16_vs_torch_bf16"] = r["torch_bf16_forward_s"] / r["forward_bf16_s"]
+        for m in ("train_step", "forward"):
+            best = min(r[k] for k in (f"torch_{m}_s", f"torch_1thread_{m}_s", f"torch_bf16_{m}_s",
+                                      f"torch_bf16_1thread_{m}_s") if k in r)
+            r[f"torch_best_{m}_s"] = best
+        r["ratio_train_bf16_vs_torch_best"] = r["torch_best_train_step_s"] / r["train_step_bf16_s"]
+        r["ratio_forward_bf16_vs_torch_best"] = r["torch_best_forward_s"] / r["forward_bf16_s"]
+        r["torch_bf16_train_step_gflops"] = r["train_step_gflop"] / r["torch_bf16_train_step_s"]
     # Targets against the faster of PyTorch's default threads and one thread (the conservative reading).
     def ratio(name):
         return r.get(f"{name}_vs_torch_best_threads", r.get(name, float("nan")))
@@ -331,10 +347,22 @@ def _derive(r: dict) -> None:
     def at_least(v, t):  # None = not measured (no PyTorch in this install)
         return None if math.isnan(v) else bool(v >= t)
 
+    def torch_fp32_best(m):  # the faster PyTorch float32 thread setting
+        return min(r.get(f"torch_{m}_s", math.nan), r.get(f"torch_1thread_{m}_s", math.inf))
+
+    amx = bool(r["machine"].get("amx_bf16"))
     r["targets"] = {
         "train_ratio>=1.0": at_least(ratio("ratio_train"), 1.0),
         "forward_ratio>=1.0": at_least(ratio("ratio_forward"), 1.0),
         "bf16_train_ratio>=1.25": at_least(ratio("ratio_train_bf16"), 1.25),
+        # Issue 17: bf16 against the faster of PyTorch float32 and bf16 autocast; on AMX also 2x PyTorch float32
+        # (None = not measured: no PyTorch, or no AMX for the 2x rows).
+        "bf16_train>=1.0x_torch_best": at_least(r.get("ratio_train_bf16_vs_torch_best", math.nan), 1.0),
+        "bf16_forward>=1.0x_torch_best": at_least(r.get("ratio_forward_bf16_vs_torch_best", math.nan), 1.0),
+        "bf16_train>=2x_torch_fp32_amx": at_least(
+            torch_fp32_best("train_step") / r["train_step_bf16_s"] if amx else math.nan, 2.0),
+        "bf16_forward>=2x_torch_fp32_amx": at_least(
+            torch_fp32_best("forward") / r["forward_bf16_s"] if amx else math.nan, 2.0),
         "mc_vmapped>=3x_loop": r["ratio_mc_loop_vs_vmapped"] >= 3.0,
         "stream>=60poses/s_latency<=1s": (r.get("stream_poses_per_s", 0.0) >= 60.0
                                           and r.get("stream_latency_ms", 1e9) <= 1000.0),
@@ -369,7 +397,19 @@ def format_table(r: dict) -> str:
             "ratio_train_vs_torch_best_threads")
         row("forward, PyTorch 1 thread", "forward_s", "torch_1thread_forward_s", "ratio_forward_vs_torch_best_threads")
     row("train step bf16 matmuls", "train_step_bf16_s", "torch_train_step_s", "ratio_train_bf16")
-    row("forward bf16 matmuls", "forward_bf16_s")
+    row("forward bf16 matmuls", "forward_bf16_s", "torch_forward_s", "ratio_forward_bf16")
+    if "torch_bf16_train_step_s" in r:  # JAX bf16 against PyTorch bf16 autocast
+        row("train step, PyTorch bf16 autocast", "train_step_bf16_s", "torch_bf16_train_step_s",
+            "ratio_train_bf16_vs_torch_bf16")
+        row("forward, PyTorch bf16 autocast", "forward_bf16_s", "torch_bf16_forward_s",
+            "ratio_forward_bf16_vs_torch_bf16")
+        if "torch_bf16_1thread_train_step_s" in r:
+            row("train step, bf16 autocast 1 thread", "train_step_bf16_s", "torch_bf16_1thread_train_step_s")
+            row("forward, bf16 autocast 1 thread", "forward_bf16_s", "torch_bf16_1thread_forward_s")
+        row("train step bf16 vs fastest PyTorch", "train_step_bf16_s", "torch_best_train_step_s",
+            "ratio_train_bf16_vs_torch_best")
+        row("forward bf16 vs fastest PyTorch", "forward_bf16_s", "torch_best_forward_s",
+            "ratio_forward_bf16_vs_torch_best")
     row("plain Flax train step", "reference_train_step_s", "torch_train_step_s", "ratio_reference_train_vs_torch")
     row("plain Flax forward", "reference_forward_s")
     row(f"MC M={r['mc_samples']} vmapped", "mc_vmapped_s")
@@ -379,8 +419,12 @@ def format_table(r: dict) -> str:
     row("prepare", "prepare_s")
     lines.append("")
     torch_rate = f"; PyTorch {r['torch_train_step_gflops']:.1f} GFLOP/s" if "torch_train_step_gflops" in r else ""
+    if "torch_bf16_train_step_gflops" in r:
+        torch_rate += f", bf16 autocast {r['torch_bf16_train_step_gflops']:.1f}"
     lines.append(f"train step: {r['train_step_gflop']:.1f} GFLOP, {r['train_step_gflops']:.1f} GFLOP/s "
                  f"({100 * r['train_step_peak_fraction']:.0f}% of peak){torch_rate}")
+    lines.append(f"train step bf16 matmuls: {r['train_step_bf16_gflops']:.1f} GFLOP/s "
+                 f"({100 * r['train_step_bf16_gflops'] / r['matmul_peak_bf16_gflops']:.0f}% of the bf16 peak)")
     if "stream_stride" in r:
         lines.append(f"stream: window [130, 30], M=4, stride {r['stream_stride']}")
     for k in ("stream_note", "torch_note", "prepare_note"):
