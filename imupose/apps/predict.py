@@ -62,13 +62,12 @@ def _read_input(path, format: str, sensor_map):
     p = pathlib.Path(path)
     if not p.is_file():
         raise InputError(f"{p}: file not found")
-    try:
-        with np.load(p, allow_pickle=False) as d:
-            if "ori" not in d.files or "fps" not in d.files:
-                raise InputError(f"{p}: npz needs 'ori' (T, 6, 3, 3) and 'fps'")
-            ori, fps = np.asarray(d["ori"], np.float32), float(d["fps"])
-    except (ValueError, OSError, EOFError) as e:
-        raise InputError(f"{p}: cannot read as npz ({e})") from None
+    from imupose.core import npz
+
+    d = npz.load_npz(p)
+    if "ori" not in d or "fps" not in d:
+        raise InputError(f"{p}: npz needs 'ori' (T, 6, 3, 3) and 'fps'")
+    ori, fps = np.asarray(d["ori"], np.float32), float(d["fps"])
     if ori.ndim != 4 or ori.shape[1:] != (6, 3, 3) or ori.shape[0] == 0:
         raise InputError(f"{p}: ori must be (T, 6, 3, 3), got {ori.shape}")
     if not np.all(np.isfinite(ori)):

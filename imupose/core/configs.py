@@ -167,8 +167,9 @@ def get_config(name: str, overrides: tuple[str, ...] | list[str] = ()) -> Config
     if name not in _CONFIGS:
         raise ValueError(f"unknown config {name!r}; choose one of {', '.join(CONFIG_NAMES)}")
     cfg = _CONFIGS[name]()
-    cfg = apply_overrides(cfg, overrides)
-    return _with_dims(cfg)
+    cfg = _with_dims(apply_overrides(cfg, overrides))
+    check_memory(cfg, "--set" if overrides else f"config {name}")
+    return cfg
 
 
 def _parse_value(text: str, current: Any, key: str):
@@ -190,16 +191,20 @@ def _parse_value(text: str, current: Any, key: str):
     raise ValueError(f"--set {key}: cannot override a field of type {type(current).__name__}")
 
 
-# Allowed ranges of overridable values: (low, high, low inclusive); None = unbounded. Floats must be finite.
+# Allowed ranges of config values: (low, high, low inclusive); None = unbounded. Floats must be finite; every int
+# is also below INT_MAX (the seed and step counters feed 32-bit JAX integers). docs/errors_and_recovery.md
+# lists these; a model's memory is checked separately (`check_memory`).
+INT_MAX = 2**31 - 1
 _RANGES = {
-    "dense": (1, None, True), "hidden": (1, None, True), "num_layers": (1, None, True),
-    "dropout": (0.0, 0.99, True), "sigma_floor": (0.0, None, False),
-    "fps": (0.0, 10000.0, False), "window": (1, None, True), "min_length": (0, None, True),
-    "batch_size": (1, None, True), "learning_rate": (0.0, None, True), "decay_rate": (0.0, None, False),
+    "input_dim": (1, 4096, True), "output_dim": (1, 4096, True), "aux_dim": (0, 4096, True),
+    "dense": (1, 16384, True), "hidden": (1, 8192, True), "num_layers": (1, 16, True),
+    "dropout": (0.0, 0.99, True), "sigma_floor": (0.0, 10.0, False),
+    "fps": (0.0, 10000.0, False), "window": (1, 1_000_000, True), "min_length": (0, 1_000_000, True),
+    "batch_size": (1, 65536, True), "learning_rate": (0.0, 100.0, True), "decay_rate": (0.0, None, False),
     "decay_steps": (1, None, True), "clip_norm": (0.0, None, False), "max_epochs": (0, None, True),
     "max_steps": (0, None, True), "max_minutes": (0.0, None, True), "patience": (1, None, True),
-    "eval_every": (0, None, True), "aux_weight": (0.0, None, True),
-    "impulse_prob": (0.0, 1.0, True), "mirror_prob": (0.0, 1.0, True),
+    "eval_every": (0, None, True), "aux_weight": (0.0, None, True), "seed": (0, INT_MAX, True),
+    "impulse_prob": (0.0, 1.0, True), "mirror_prob": (0.0, 1.0, True), "time_warp": (0.0, 0.9, True),
 }
 _CHOICES = {"input_kind": ("paper6", "zhou6", "pitchroll3", "rotmat9"),
             "output_kind": ("expmap", "zhou6", "rotmat9"), "matmul_dtype": ("float32", "bfloat16")}
@@ -208,6 +213,9 @@ _CHOICES = {"input_kind": ("paper6", "zhou6", "pitchroll3", "rotmat9"),
 def _check_value(obj, name: str, value, key: str) -> None:
     if isinstance(value, float) and not math.isfinite(value):
         raise ValueError(f"--set {key}: must be a finite number, got {value}")
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > INT_MAX:
+        raise ValueError(f"--set {key}: must be at most {INT_MAX} in magnitude, got {str(value)[:30]}"
+                         f"{'...' if len(str(value)) > 30 else ''}")
     if name in _CHOICES and value not in _CHOICES[name]:
         raise ValueError(f"--set {key}: expected one of {', '.join(_CHOICES[name])}, got {value!r}")
     if isinstance(obj, AugmentConfig) and isinstance(value, (int, float)) and name not in _RANGES:
@@ -255,16 +263,104 @@ def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def _checked(cls, d, where: str):
+    """`cls(**d)` with every field of the type and range a `--set` override would need."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r} in {cls.__name__}")
+    defaults = cls()
+    out = {}
+    for name, value in d.items():
+        current = getattr(defaults, name)
+        if dataclasses.is_dataclass(current):
+            continue
+        key = f"{where}.{name}"
+        if isinstance(current, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(current, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(current, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            value = float(value) if ok else value
+        else:
+            ok = isinstance(value, str)
+        if not ok:
+            raise ValueError(f"{key}: expected {type(current).__name__}, got {json.dumps(value)[:40]}")
+        _check_value(defaults, name, value, key)
+        out[name] = value
+    return out
+
+
 def from_dict(d: dict) -> Config:
-    """Inverse of `to_dict` (used to restore the config stored with a checkpoint)."""
-    data = dict(d["data"])
-    data["augment"] = AugmentConfig(**data["augment"])
-    return Config(
-        name=d["name"],
-        model=ModelConfig(**d["model"]),
-        data=DataConfig(**data),
-        train=TrainConfig(**d["train"]),
-    )
+    """Inverse of `to_dict` (used to restore the config stored with a checkpoint).
+
+    Raises:
+      ValueError: a missing section, an unknown key, or a value of the wrong type or out of range (the same
+        ranges as `--set`); the message names the key.
+    """
+    if not isinstance(d, dict):
+        raise ValueError(f"config: expected a JSON object, got {type(d).__name__}")
+    try:
+        data = _checked(DataConfig, d["data"], "data")
+        data["augment"] = AugmentConfig(**_checked(AugmentConfig, d["data"].get("augment", {}), "data.augment"))
+        name = d["name"]
+        model, train = (_checked(ModelConfig, d["model"], "model"), _checked(TrainConfig, d["train"], "train"))
+    except KeyError as e:
+        raise ValueError(f"config: missing section {e}") from None
+    if not isinstance(name, str):
+        raise ValueError(f"name: expected str, got {json.dumps(name)[:40]}")
+    cfg = Config(name=name, model=ModelConfig(**model), data=DataConfig(**data), train=TrainConfig(**train))
+    check_memory(cfg, "config")
+    return cfg
+
+
+def param_count(m: ModelConfig) -> int:
+    """Parameters of a BiRAE of config `m` (dense layer, BiLSTM stack, heads); matches `model.num_params`."""
+    n = m.input_dim * m.dense + m.dense
+    width = m.dense
+    for _ in range(m.num_layers):
+        n += 2 * (4 * m.hidden * (width + m.hidden) + 4 * m.hidden)
+        width = 2 * m.hidden
+    n += 2 * (width * m.output_dim + m.output_dim)
+    if m.aux_dim:
+        n += width * m.aux_dim + m.aux_dim
+    return int(n)
+
+
+def activation_bytes(m: ModelConfig, frames: float, sequences: float = 1.0, *, training: bool = False) -> float:
+    """A rough upper estimate of the float32 activations of `sequences` x `frames` frames through model `m`
+    (the dense output, and per layer the gate pre-activations and both directions' outputs; training keeps
+    every layer's for the backward pass, and about triples that)."""
+    per_layer = 4 * m.hidden * 2 + 2 * m.hidden * 3
+    per_frame = m.dense + m.input_dim + 3 * m.output_dim + per_layer * (m.num_layers if training else 2)
+    return 4.0 * float(frames) * float(sequences) * per_frame * (3 if training else 1)
+
+
+def check_memory(cfg: Config, where: str, *, frames: float | None = None, sequences: float | None = None) -> None:
+    """Refuses a model whose parameters (x4 with the optimiser state and gradients) or training batch would not
+    fit the memory budget (`imupose.core.limits`), before XLA sees it (it aborts natively on huge buffers).
+
+    Args:
+      cfg: the config; frames, sequences: the activation shape to check instead of the training batch
+        (window x batch_size).
+
+    Raises:
+      InputError: naming the estimate, the budget and IMUPOSE_MEMORY_BUDGET.
+    """
+    from imupose.core import limits
+
+    m = cfg.model
+    limits.check_bytes(4.0 * 4 * param_count(m), where, f"a model of {param_count(m):,} parameters (dense "
+                                                        f"{m.dense}, hidden {m.hidden}, {m.num_layers} layers)")
+    if frames is None:
+        limits.check_bytes(activation_bytes(m, cfg.data.window, cfg.train.batch_size, training=True), where,
+                           f"a training batch of {cfg.train.batch_size} x {cfg.data.window} frames")
+    else:
+        limits.check_bytes(activation_bytes(m, frames, sequences or 1), where,
+                           f"inference on {sequences or 1:g} x {frames:g} frames")
 
 
 def to_json(cfg: Config) -> str:

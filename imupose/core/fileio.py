@@ -8,6 +8,7 @@ import pathlib
 import tempfile
 from collections.abc import Callable
 
+from imupose.core import limits
 from imupose.core.errors import InputError
 
 
@@ -21,17 +22,26 @@ def read_bytes(path) -> bytes:
         raise InputError(f"{where}: cannot read ({e.strerror or e})") from None
 
 
-def read_json(path, what: str = "a JSON file"):
+def read_json(path, what: str = "a JSON file", *, expect: type | None = None):
     """A parsed JSON file, or an `InputError` naming it and saying what it should have been
-    (`what` reads after "not": e.g. "a calibration JSON file")."""
+    (`what` reads after "not": e.g. "a calibration JSON file").
+
+    The nesting depth is checked before parsing (`limits.loads_json`, IMUPOSE_JSON_MAX_DEPTH); with `expect`
+    (e.g. dict) the top-level value must be of that type.
+    """
     where = os.fspath(path)
     try:
         with open(where, encoding="utf-8") as f:
-            return json.load(f)
+            text = f.read()
     except FileNotFoundError:
         raise InputError(f"{where}: file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{where}: not {what} ({e})") from None
+    data = limits.loads_json(text, where, what)
+    if expect is not None and not isinstance(data, expect):
+        kind = {dict: "a JSON object", list: "a JSON array"}.get(expect, expect.__name__)
+        raise InputError(f"{where}: not {what} (expected {kind}, got {type(data).__name__})")
+    return data
 
 
 def atomic_write(path, write: Callable[[str], None]) -> pathlib.Path:

@@ -31,7 +31,7 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
-from imupose.core import errors, fileio
+from imupose.core import errors, fileio, limits
 from imupose.data.batch import RawBatch
 from imupose.geometry import rotations_np
 from imupose.io import archives
@@ -257,9 +257,9 @@ def prepare(sources, out, *, fps: float = 60.0, skeleton="auto", split=(70, 20, 
     if os.path.isfile(meta_path):
         try:
             with open(meta_path) as f:
-                if json.load(f).get("cache_key") == key:
+                if limits.loads_json(f.read(), meta_path).get("cache_key") == key:
                     return Bank(out).summary()
-        except (OSError, ValueError, errors.InputError):
+        except (OSError, ValueError, AttributeError, errors.InputError):
             pass
     if os.path.exists(out) and not _replaceable(out):
         raise errors.InputError(f"{out}: exists and is not a motion bank; refusing to replace it")
@@ -299,7 +299,7 @@ def _replaceable(out: str) -> bool:
         return True
     try:
         with open(os.path.join(out, "meta.json")) as f:
-            return json.load(f).get("format") == "imupose-bank"
+            return limits.loads_json(f.read(), out).get("format") == "imupose-bank"
     except (OSError, ValueError, AttributeError):
         return False
 
@@ -437,12 +437,12 @@ class Bank(_BankBase):
             raise errors.InputError(f"{self.path}: no such motion bank (make one with `imupose prepare SRC --out {self.path}`)")
         try:
             with open(meta_path) as f:
-                self.meta = json.load(f)
+                self.meta = limits.loads_json(f.read(), meta_path, "a bank meta.json")
         except FileNotFoundError:
             raise errors.InputError(f"{self.path}: not a motion bank (no meta.json)") from None
         except (OSError, ValueError) as e:
             raise errors.InputError(f"{self.path}: unreadable bank meta.json ({e})") from None
-        if self.meta.get("format") != "imupose-bank":
+        if not isinstance(self.meta, dict) or self.meta.get("format") != "imupose-bank":
             raise errors.InputError(f"{self.path}: not an imupose motion bank")
         try:
             self.quat = np.load(os.path.join(self.path, "quat.npy"), mmap_mode="r", allow_pickle=False)

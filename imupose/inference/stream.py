@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose.core import configs
+from imupose.core import configs, limits
 from imupose.geometry import features, rotations, skeleton
 from imupose.inference import mc_dropout as infer, novelty
 from imupose.core.errors import InputError
@@ -250,10 +250,16 @@ def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.
     """(ori (6, 3, 3), acc (6, 3) | None) of one input line (JSON object or CSV numbers)."""
     where = f"line {lineno}"
     if text.startswith("{"):
+        depth, cap = limits.json_depth(text), limits.json_max_depth()
+        if depth > cap:
+            raise InputError(f"{where}: JSON nested {depth} levels deep, over the limit of {cap} (raise it with "
+                             f"IMUPOSE_JSON_MAX_DEPTH)")
         try:
             obj = json.loads(text)
         except json.JSONDecodeError as e:
             raise InputError(f"{where}: invalid JSON ({e.msg} at column {e.colno})") from None
+        except RecursionError:
+            raise InputError(f"{where}: JSON nested too deeply") from None
         if not isinstance(obj, dict) or "ori" not in obj:
             raise InputError(f'{where}: expected a JSON object with "ori" (six 3x3 matrices)')
         ori = _numbers(obj["ori"], (6, 3, 3), where, "ori")

@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from imupose.core import errors
+from imupose.core import errors, npz
 from imupose.geometry import rotations_np
 from imupose.io.motion import Motion
 
@@ -31,23 +31,22 @@ def read_amass(source, name: str | None = None) -> Motion:
         name = os.fspath(source) if isinstance(source, (str, os.PathLike)) else "<npz>"
     src = io.BytesIO(source) if isinstance(source, (bytes, bytearray, memoryview)) else source
     try:
-        with np.load(src, allow_pickle=False) as z:
-            keys = set(z.files)
-            if "poses" not in keys:
-                raise errors.InputError(f"{name}: not an AMASS motion (no 'poses' key; keys: "
-                                        f"{', '.join(sorted(keys)) or 'none'})")
-            poses = np.asarray(z["poses"], np.float64)
-            trans = np.asarray(z["trans"], np.float64) if "trans" in keys else None
-            fps = None
-            for k in ("mocap_framerate", "mocap_frame_rate"):
-                if k in keys:
-                    fps = float(np.asarray(z[k]).reshape(-1)[0])
-    except errors.InputError:
-        raise
-    except (OSError, ValueError, EOFError) as e:
-        raise errors.InputError(f"{name}: cannot read npz ({e})") from None
-    except Exception as e:  # zipfile.BadZipFile and friends
-        raise errors.InputError(f"{name}: cannot read npz ({type(e).__name__}: {e})") from None
+        z = npz.load_npz(src, name)
+    except errors.InputError as e:
+        raise errors.InputError(f"{name}: cannot read npz ({str(e).removeprefix(name + ': ')})") from None
+    keys = set(z)
+    if "poses" not in keys:
+        raise errors.InputError(f"{name}: not an AMASS motion (no 'poses' key; keys: "
+                                f"{', '.join(sorted(keys)) or 'none'})")
+    try:
+        poses = np.asarray(z["poses"], np.float64)
+        trans = np.asarray(z["trans"], np.float64) if "trans" in keys else None
+        fps = None
+        for k in ("mocap_framerate", "mocap_frame_rate"):
+            if k in keys:
+                fps = float(np.asarray(z[k]).reshape(-1)[0])
+    except (ValueError, TypeError, IndexError) as e:
+        raise errors.InputError(f"{name}: cannot read npz (bad array: {type(e).__name__}: {e})") from None
     if fps is None:
         raise errors.InputError(f"{name}: no 'mocap_framerate' or 'mocap_frame_rate' key")
     if not fps > 0 or not np.isfinite(fps):

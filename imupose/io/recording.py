@@ -43,11 +43,10 @@ import dataclasses
 import os
 import pathlib
 import warnings
-import zipfile
-import zlib
 
 import numpy as np
 
+from imupose.core import npz
 from imupose.geometry import rotations_np, skeleton
 from imupose.core.errors import InputError
 
@@ -305,18 +304,7 @@ def _check_rate(timestamps, fps, where: str) -> None:
 
 def load_npz_arrays(path) -> dict[str, np.ndarray]:
     """All arrays of an .npz with `allow_pickle=False`; any corruption is an `InputError`."""
-    where = str(path)
-    try:
-        with np.load(path, allow_pickle=False) as d:
-            if not hasattr(d, "files"):
-                raise InputError(f"{where}: a single .npy array, expected an .npz archive")
-            return {k: d[k] for k in d.files}
-    except InputError:
-        raise
-    except ValueError as e:  # object arrays need pickle: refused
-        raise InputError(f"{where}: not a plain npz file ({e})") from None
-    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError, KeyError) as e:
-        raise InputError(f"{where}: cannot read as npz ({type(e).__name__}: {e})") from None
+    return npz.load_npz(path, str(path))
 
 
 def read_npz(path, fps: float | None = None) -> Recording:

@@ -30,7 +30,6 @@ JSON files (see `load_joint_map`). `detect` picks a built-in map from the joint 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 
 import numpy as np
@@ -189,11 +188,7 @@ def load_joint_map(path: str | os.PathLike) -> JointMap:
     "world": [[1,0,0],[0,1,0],[0,0,1]]}. Only "joints" (with "pelvis") is required.
     """
     path = os.fspath(path)
-    try:
-        with open(path) as f:
-            d = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise errors.InputError(f"{path}: cannot read joint map ({e})") from None
+    d = errors.read_json(path, "a joint-map JSON file")
     if not isinstance(d, dict) or not isinstance(d.get("joints"), dict):
         raise errors.InputError(f"{path}: joint map needs a 'joints' object (SMPL name -> BVH name)")
     bad = [k for k in d["joints"] if k not in SMPL]

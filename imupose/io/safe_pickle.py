@@ -4,6 +4,13 @@
 here resolve only an allow-list of globals -- numpy array/dtype/scalar reconstruction, builtin containers and
 scalars -- and refuse everything else with `InputError` before anything is called.
 
+Allowed globals are not trusted either: numpy's reconstruction takes dtype flags, shapes and raw bytes from the
+file, and an object dtype whose state says otherwise reads file bytes as pointers (a native crash). So every
+dtype is rebuilt from its type string alone (byte order is the only state taken from the file) and must be
+plain: bool, int, uint, float, complex or a fixed-width string (no object, structured or void dtypes); every
+array's shape must match the bytes it comes with; `bytes(n)`/`bytearray(n)` and `numpy.ndarray(...)` cannot
+allocate from a count; and the whole file is read first, so no declared length exceeds it.
+
 torch zip files (torch.save since 1.6): a zip with `<prefix>/data.pkl` (the object graph), `<prefix>/data/<key>`
 (raw little-endian storage bytes) and optionally `<prefix>/byteorder`. Tensors appear in data.pkl as
 `torch._utils._rebuild_tensor_v2(persistent_id('storage', torch.<Type>Storage, key, location, numel),
@@ -17,18 +24,112 @@ import builtins
 import collections
 import io
 import pickle
+import struct
 import types
 import zipfile
 import zlib
 
 import numpy as np
 
+from imupose.core import limits
 from imupose.core.errors import InputError
 
 # Found from numpy itself so the names match both numpy 1 (numpy.core) and numpy 2 (numpy._core) pickles.
-_reconstruct = np.ndarray.__reduce__(np.zeros(1))[0]
-_scalar = np.float64(0).__reduce__()[0]
-_frombuffer = np.zeros(2).__reduce_ex__(5)[0]
+_np_reconstruct = np.ndarray.__reduce__(np.zeros(1))[0]
+_np_scalar = np.float64(0).__reduce__()[0]
+_np_frombuffer = np.zeros(2).__reduce_ex__(5)[0]
+_PLAIN_KINDS = "biufcSU"  # no pointers inside: bool, int, uint, float, complex, fixed-width bytes/str
+
+
+class _Refused(pickle.UnpicklingError):
+    pass
+
+
+def _plain(dtype) -> np.dtype:
+    if not isinstance(dtype, np.dtype):
+        raise _Refused(f"expected a numpy dtype, got {type(dtype).__name__}")
+    if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None or dtype.kind not in _PLAIN_KINDS:
+        raise _Refused(f"refusing dtype {dtype}: only plain numeric or string arrays")
+    return dtype
+
+
+def _dtype(spec, align=False, copy=False):
+    """`numpy.dtype` from a type string only ('f8', 'i4', 'U2', ...); its state is applied in `_build`."""
+    if not isinstance(spec, str) or len(spec) > 8:
+        raise _Refused(f"refusing dtype spec {type(spec).__name__}")
+    try:
+        return _plain(np.dtype(spec))
+    except TypeError as e:
+        raise _Refused(f"bad dtype {spec!r} ({e})") from None
+
+
+def _count(shape) -> int:
+    if isinstance(shape, int):
+        shape = (shape,)
+    if not isinstance(shape, tuple) or len(shape) > 32 or not all(isinstance(s, int) and s >= 0 for s in shape):
+        raise _Refused("bad array shape")
+    n = 1
+    for s in shape:
+        n *= s
+    return n
+
+
+class _NDArrayClass:
+    """Stands in for `numpy.ndarray` as `_reconstruct`'s first argument; calling it directly is refused."""
+
+    def __call__(self, *args, **kwargs):
+        raise _Refused("refusing numpy.ndarray(...) from a pickle (only as _reconstruct's class)")
+
+
+_NDARRAY = _NDArrayClass()
+
+
+def _reconstruct(cls, shape, dtype):
+    if cls is not _NDARRAY:
+        raise _Refused("_reconstruct of a class other than numpy.ndarray")
+    if isinstance(dtype, bytes):
+        dtype = dtype.decode("latin1")
+    dtype = _dtype(dtype) if isinstance(dtype, str) else _plain(dtype)
+    if _count(shape) * dtype.itemsize > (1 << 20):
+        raise _Refused("_reconstruct of a large placeholder array")
+    return _np_reconstruct(np.ndarray, shape, dtype)
+
+
+def _scalar(dtype, data=None):
+    dtype = _plain(dtype)
+    if not isinstance(data, bytes) or len(data) != dtype.itemsize:
+        raise _Refused(f"numpy scalar of dtype {dtype} needs {dtype.itemsize} bytes")
+    return _np_scalar(dtype, data)
+
+
+def _frombuffer(buf, dtype, shape, order="C"):
+    dtype = _plain(dtype)
+    if not isinstance(buf, (bytes, bytearray, memoryview)) or _count(shape) * dtype.itemsize != len(buf):
+        raise _Refused("numpy buffer does not match its shape and dtype")
+    return _np_frombuffer(buf, dtype, shape, order)
+
+
+def _no_count(typ):
+    def make(*args):
+        if args and isinstance(args[0], int):
+            raise _Refused(f"refusing {typ.__name__}(int) from a pickle")
+        return typ(*args)
+
+    return make
+
+
+def _build_ndarray(arr: np.ndarray, state) -> None:
+    if not (isinstance(state, tuple) and len(state) == 5):
+        raise _Refused("bad ndarray state")
+    _version, shape, dtype, fortran, data = state
+    dtype = _plain(dtype)
+    n = _count(shape)
+    if isinstance(data, str):  # Python-2 pickles: the raw bytes as a latin-1 str
+        data = data.encode("latin1")
+    if not isinstance(data, (bytes, bytearray)) or len(data) != n * dtype.itemsize:
+        raise _Refused(f"array of shape {shape} and dtype {dtype} does not match its {len(data)} data bytes"
+                       if isinstance(data, (bytes, bytearray)) else "array data is not raw bytes")
+    arr.__setstate__((_version, shape, dtype, bool(fortran), bytes(data)))
 
 
 def _codecs_encode(obj, encoding="utf-8", errors="strict"):
@@ -43,39 +144,57 @@ _NUMPY_GLOBALS = {
     **{(m, "_reconstruct"): _reconstruct for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
     **{(m, "scalar"): _scalar for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
     **{(m, "_frombuffer"): _frombuffer for m in ("numpy.core.numeric", "numpy._core.numeric")},
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
+    ("numpy", "ndarray"): _NDARRAY,
+    ("numpy", "dtype"): _dtype,
     ("_codecs", "encode"): _codecs_encode,
 }
-_BUILTINS = ("dict", "list", "tuple", "set", "frozenset", "int", "float", "complex", "str", "bytes",
-             "bytearray", "bool", "slice", "range")
+_BUILTINS = ("dict", "list", "tuple", "set", "frozenset", "int", "float", "complex", "str", "bool", "slice")
 for _m in ("builtins", "__builtin__"):
     _NUMPY_GLOBALS.update({(_m, n): getattr(builtins, n) for n in _BUILTINS})
+    _NUMPY_GLOBALS.update({(_m, t.__name__): _no_count(t) for t in (bytes, bytearray)})
 _NUMPY_GLOBALS[("collections", "OrderedDict")] = collections.OrderedDict
-# numpy dtype classes (numpy >= 1.25 pickles dtypes as numpy.dtypes.Float32DType etc.).
-for _name in dir(getattr(np, "dtypes", None) or ()):
-    if _name.endswith("DType"):
-        _NUMPY_GLOBALS[("numpy.dtypes", _name)] = getattr(np.dtypes, _name)
 
 
-class RestrictedUnpickler(pickle.Unpickler):
+class RestrictedUnpickler(pickle._Unpickler):
     """Unpickler that resolves only numpy array reconstruction and builtin containers/scalars.
+
+    The pure-Python unpickler, so that BUILD (`__setstate__` with state from the file) can be checked: numpy
+    dtypes take only their byte order from it, arrays only a shape and dtype that match their bytes.
 
     Raises:
       pickle.UnpicklingError: for any other global (caught and turned into `InputError` by the loaders).
     """
 
     allowed = types.MappingProxyType(_NUMPY_GLOBALS)  # read-only: the allow-list is not extensible at runtime
+    dispatch = dict(pickle._Unpickler.dispatch)
 
     def find_class(self, module, name):
         try:
-            return self.allowed[(module, name)]
+            return self.allowed[(str(module), str(name))]
         except KeyError:
-            raise pickle.UnpicklingError(f"refusing to load global {module}.{name}: only numpy arrays and "
-                                         f"builtin containers are allowed") from None
+            raise pickle.UnpicklingError(f"refusing to load global {str(module)[:60]}.{str(name)[:60]}: only "
+                                         f"numpy arrays and builtin containers are allowed") from None
 
     def persistent_load(self, pid):
         raise pickle.UnpicklingError("persistent ids are not allowed in this file")
+
+    def _build(self):
+        stack = self.stack
+        state = stack.pop()
+        inst = stack[-1]
+        if isinstance(inst, np.dtype):
+            order = state[1] if isinstance(state, tuple) and len(state) > 1 else "|"
+            if order not in ("<", ">", "=", "|"):
+                raise _Refused("bad dtype byte order")
+            stack[-1] = inst.newbyteorder(order) if order in "<>" and inst.itemsize > 1 else inst
+        elif isinstance(inst, np.ndarray):
+            _build_ndarray(inst, state)
+        elif isinstance(inst, (dict, list, set, collections.OrderedDict)) and not state:
+            pass
+        else:
+            raise _Refused(f"refusing to set the state of a {type(inst).__name__}")
+
+    dispatch[pickle.BUILD[0]] = _build
 
 
 def load(fileobj, *, where: str = "pickle", encoding: str = "latin1"):
@@ -91,12 +210,18 @@ def load(fileobj, *, where: str = "pickle", encoding: str = "latin1"):
       InputError: a disallowed global, a corrupt or truncated pickle.
     """
     try:
-        return RestrictedUnpickler(fileobj, encoding=encoding).load()
+        data = fileobj.read()
+        limits.check_bytes(len(data), where, "the pickle")
+        return RestrictedUnpickler(io.BytesIO(data), encoding=encoding).load()
     except pickle.UnpicklingError as e:
-        raise InputError(f"{where}: unsafe or invalid pickle ({e})") from None
+        raise InputError(f"{where}: unsafe or invalid pickle ({str(e)[:300]})") from None
+    except RecursionError:
+        raise InputError(f"{where}: corrupt pickle (nested too deeply)") from None
     except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, MemoryError,
-            OverflowError, UnicodeDecodeError, ImportError) as e:
-        raise InputError(f"{where}: corrupt pickle ({type(e).__name__}: {e})") from None
+            OverflowError, UnicodeDecodeError, ImportError, struct.error) as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(f"{where}: corrupt pickle ({type(e).__name__}: {str(e)[:200]})") from None
 
 
 def load_path(path, **kwargs):
@@ -129,6 +254,8 @@ def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=Fals
     offset = int(storage_offset)
     if any(s == 0 for s in size):
         return np.zeros(size, storage.dtype)
+    if float(np.prod([float(s) for s in size])) * storage.dtype.itemsize > limits.memory_budget():
+        raise pickle.UnpicklingError(f"tensor of size {size} is over the memory budget (IMUPOSE_MEMORY_BUDGET)")
     last = offset + sum((n - 1) * s for n, s in zip(size, stride))
     if offset < 0 or last >= storage.size:
         raise pickle.UnpicklingError(f"tensor of size {size} does not fit its storage of {storage.size} elements")
@@ -152,13 +279,15 @@ class _TorchUnpickler(RestrictedUnpickler):
 
     def persistent_load(self, pid):
         if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
-                and isinstance(pid[1], _StorageType)):
-            raise pickle.UnpicklingError(f"unsupported persistent id {pid!r:.80}")
+                and isinstance(pid[1], _StorageType) and isinstance(pid[2], (str, int))
+                and isinstance(pid[4], int) and pid[4] >= 0):
+            raise pickle.UnpicklingError(f"unsupported persistent id (a {type(pid).__name__})")
         _, stype, key, _location, numel = pid
         key = str(key)
         if key not in self._cache:
             name = f"{self._prefix}data/{key}"
             try:
+                limits.check_bytes(self._zf.getinfo(name).file_size, name, "a tensor storage")
                 raw = self._zf.read(name)
             except KeyError:
                 raise pickle.UnpicklingError(f"missing storage entry {name}") from None
@@ -193,12 +322,20 @@ def load_torch_zip(path):
             raise InputError(f"{where}: torch zip without a <name>/data.pkl entry")
         prefix = pkls[0][: -len("data.pkl")]
         try:
-            order = zf.read(prefix + "byteorder").decode().strip() if prefix + "byteorder" in zf.namelist() \
-                else "little"
+            order = "little"
+            if prefix + "byteorder" in zf.namelist():
+                if zf.getinfo(prefix + "byteorder").file_size > 16:
+                    raise InputError(f"{where}: corrupt torch file (byteorder entry too large)")
+                order = zf.read(prefix + "byteorder").decode().strip()
+            limits.check_bytes(zf.getinfo(pkls[0]).file_size, where, "the torch file's data.pkl")
             data = zf.read(pkls[0])
             return _TorchUnpickler(io.BytesIO(data), zf, prefix, order).load()
+        except InputError:
+            raise
         except pickle.UnpicklingError as e:
-            raise InputError(f"{where}: unsafe or invalid torch file ({e})") from None
+            raise InputError(f"{where}: unsafe or invalid torch file ({str(e)[:300]})") from None
+        except RecursionError:
+            raise InputError(f"{where}: corrupt torch file (nested too deeply)") from None
         except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, MemoryError,
                 OverflowError, UnicodeDecodeError, zipfile.BadZipFile, ImportError, NotImplementedError, OSError,
                 zlib.error) as e:

@@ -10,8 +10,6 @@ import math
 import pathlib
 import shutil
 import warnings
-import zipfile
-import zlib
 from typing import Any, NamedTuple
 
 import jax
@@ -19,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from imupose.core import configs, fileio
+from imupose.core import configs, fileio, limits, npz
 from imupose.core.errors import InputError
 
 # Layout of a training workdir:
@@ -103,7 +101,7 @@ def _check_metrics(d: pathlib.Path, *, move_aside: bool) -> None:
         if not f.is_file():
             continue
         try:
-            ok = isinstance(json.loads(f.read_text()), dict)
+            ok = isinstance(limits.loads_json(f.read_text(), str(f)), dict)
             problem = "" if ok else "not a JSON object"
         except (OSError, ValueError) as e:
             problem = _first_line(e)
@@ -203,7 +201,7 @@ def verify_step(d: pathlib.Path) -> str | None:
     if not m.is_file():
         return None
     try:
-        files = json.loads(m.read_text())["files"]
+        files = limits.loads_json(m.read_text(), str(m))["files"]
         items = [(str(rel), int(info["size"]), str(info["sha256"])) for rel, info in files.items()]
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         return f"unreadable {MANIFEST} ({type(e).__name__})"
@@ -301,10 +299,11 @@ def resolve(path_or_name) -> pathlib.Path:
 def _read_config(*candidates: pathlib.Path) -> configs.Config:
     for c in candidates:
         if c.is_file():
+            data = fileio.read_json(c, "a model config JSON file", expect=dict)
             try:
-                return configs.from_dict(fileio.read_json(c, "a model config JSON file"))
-            except (KeyError, TypeError) as e:
-                raise InputError(f"{c}: not an imupose config ({e})") from None
+                return configs.from_dict(data)
+            except (KeyError, TypeError, ValueError) as e:
+                raise InputError(f"{c}: not a valid imupose config ({e})") from None
     raise InputError(f"{candidates[0].parent}: no config.json (is this an imupose checkpoint directory?)")
 
 
@@ -315,7 +314,7 @@ def _calibration(*dirs: pathlib.Path) -> dict:
     for d in dirs:
         f = d / "calibration.json"
         if f.is_file():
-            data = fileio.read_json(f, "a calibration JSON file")
+            data = fileio.read_json(f, "a calibration JSON file", expect=dict)
             try:
                 nov = novelty.InputNovelty.from_dict(data["novelty"]) if data.get("novelty") else None
             except (KeyError, TypeError, ValueError) as e:
@@ -410,9 +409,8 @@ def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None)
 def _load_npz(d: pathlib.Path) -> LoadedModel:
     cfg = _read_config(d / "config.json")
     try:
-        with np.load(d / "params.npz", allow_pickle=False) as z:
-            flat = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as e:
+        flat = npz.load_npz(d / "params.npz")
+    except OSError as e:
         raise InputError(f"{d / 'params.npz'}: cannot read the weights ({type(e).__name__}: {e})") from None
     params = _unflatten({k: jnp.asarray(v, jnp.float32) for k, v in flat.items()})
     from imupose.network import model
@@ -421,7 +419,7 @@ def _load_npz(d: pathlib.Path) -> LoadedModel:
     got = jax.tree.map(lambda a: a.shape, params)
     if jax.tree.map(lambda a: a.shape, expected) != got:
         raise InputError(f"{d / 'params.npz'}: the weights do not match config.json (partial or corrupt?)")
-    extra = fileio.read_json(d / "meta.json", "a model metadata JSON file") if (d / "meta.json").is_file() else {}
+    extra = fileio.read_json(d / "meta.json", "a model metadata JSON file", expect=dict) if (d / "meta.json").is_file() else {}
     meta = {
         **encoding_info(cfg), "step": extra.get("step"), "format": "npz", "path": str(d),
         **_calibration(d),
@@ -472,7 +470,7 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     if d.name == CKPT_SUBDIR and not (d / CKPT_SUBDIR).is_dir() and not (d / "params.npz").is_file():
         d = d.parent  # the workdir, where load_model looks first
     f = d / "calibration.json"
-    data = fileio.read_json(f, "a calibration JSON file") if f.is_file() else {}
+    data = fileio.read_json(f, "a calibration JSON file", expect=dict) if f.is_file() else {}
     data["sigma_scale"] = s
     data.pop("novelty", None)
     if novelty is not None:

@@ -22,7 +22,7 @@ import optax
 from flax.training import train_state
 
 from imupose.training import checkpoint
-from imupose.core import configs
+from imupose.core import configs, limits
 from imupose.network import model
 from imupose.data.batch import Batch
 from imupose.core.errors import InputError
@@ -301,8 +301,8 @@ def _check_resumable(workdir: pathlib.Path, cfg: configs.Config) -> None:
     if not saved.is_file():
         return
     try:
-        old = configs.from_dict(json.loads(saved.read_text()))
-    except (ValueError, KeyError, TypeError):
+        old = configs.from_dict(limits.loads_json(saved.read_text(), str(saved)))
+    except (ValueError, KeyError, TypeError, OSError):
         return
     if old.model != cfg.model:
         raise InputError(

@@ -1,0 +1,134 @@
+"""Limits on what an input file or argument may make imupose allocate or parse, in one place.
+
+Every reader checks the sizes a file declares (frame counts, array headers, archive members, nesting) against
+these before allocating, and refuses with an `InputError` that names the limit and how to raise it. Each limit
+has one environment variable (read at call time, so a test or a shell can raise it):
+
+  IMUPOSE_MEMORY_BUDGET        bytes one input may make imupose allocate (default 4G; suffixes K, M, G, T)
+  IMUPOSE_JSON_MAX_DEPTH       nesting depth of any JSON input (default 64)
+  IMUPOSE_ARCHIVE_MEMBER_MAX   decompressed bytes of one archive member (default 1G)
+  IMUPOSE_ARCHIVE_TOTAL_MAX    decompressed bytes of all members of one archive (default 64G)
+  IMUPOSE_MAX_UPSAMPLE         largest resampling factor (target fps / source fps, default 100)
+
+`docs/errors_and_recovery.md` lists them with the config ranges.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from imupose.core.errors import InputError
+
+_SUFFIX = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+_DEFAULTS = {
+    "IMUPOSE_MEMORY_BUDGET": "4G",
+    "IMUPOSE_JSON_MAX_DEPTH": "64",
+    "IMUPOSE_ARCHIVE_MEMBER_MAX": "1G",
+    "IMUPOSE_ARCHIVE_TOTAL_MAX": "64G",
+    "IMUPOSE_MAX_UPSAMPLE": "100",
+}
+
+
+def _parse_size(text: str) -> float:
+    t = text.strip().upper().removesuffix("B").removesuffix("I")
+    unit = t[-1:] if t[-1:] in _SUFFIX and t[-1:] else ""
+    num = float(t[: len(t) - len(unit)] if unit else t)
+    if not (np.isfinite(num) and num > 0):
+        raise ValueError(text)
+    return num * _SUFFIX[unit]
+
+
+def limit(name: str) -> float:
+    """The current value of limit `name` (one of the IMUPOSE_* variables above)."""
+    text = os.environ.get(name, "").strip() or _DEFAULTS[name]
+    try:
+        return _parse_size(text)
+    except (ValueError, IndexError):
+        raise InputError(f"{name}={text!r}: expected a positive number (bytes may end in K, M, G or T)") from None
+
+
+def memory_budget() -> int:
+    """Bytes one input may make imupose allocate (IMUPOSE_MEMORY_BUDGET, default 4 GiB)."""
+    return int(limit("IMUPOSE_MEMORY_BUDGET"))
+
+
+def _human(n: float) -> str:
+    for unit, size in (("TiB", 1 << 40), ("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{int(n)} bytes"
+
+
+def check_bytes(nbytes: float, where: str, what: str) -> None:
+    """Refuses an allocation of `nbytes` for `what` (read from `where`) above the memory budget.
+
+    Raises:
+      InputError: naming the size, the budget and IMUPOSE_MEMORY_BUDGET.
+    """
+    budget = memory_budget()
+    if not np.isfinite(nbytes) or nbytes > budget:
+        raise InputError(f"{where}: {what} would need {_human(nbytes) if np.isfinite(nbytes) else 'unbounded'} "
+                         f"of memory, over the memory budget of {_human(budget)} (raise it with "
+                         f"IMUPOSE_MEMORY_BUDGET=8G, see docs/errors_and_recovery.md)")
+
+
+def check_elements(shape, itemsize: int, where: str, what: str) -> None:
+    """`check_bytes` for an array of `shape` with `itemsize` bytes per element."""
+    n = 1.0
+    for s in shape:
+        n *= float(s)
+    check_bytes(n * itemsize, where, what)
+
+
+def json_max_depth() -> int:
+    return int(limit("IMUPOSE_JSON_MAX_DEPTH"))
+
+
+def json_depth(text: str | bytes) -> int:
+    """The deepest nesting of arrays/objects in JSON text (brackets inside strings are not counted)."""
+    raw = text.encode("utf-8", "surrogatepass") if isinstance(text, str) else bytes(text)
+    if b"[" not in raw and b"{" not in raw:
+        return 0
+    b = np.frombuffer(raw, np.uint8)
+    # Characters inside strings: a quote not preceded by an odd run of backslashes toggles the state.
+    quote = b == ord('"')
+    if quote.any():
+        bs = (b == ord("\\")).astype(np.int64)
+        # run length of backslashes ending just before each position
+        idx = np.arange(b.size)
+        last_non = np.maximum.accumulate(np.where(bs == 0, idx, -1))
+        run_before = np.empty(b.size, np.int64)
+        run_before[0] = 0
+        run_before[1:] = idx[:-1] - last_non[:-1]
+        real = quote & (run_before % 2 == 0)
+        inside = (np.cumsum(real) - real) % 2 == 1
+    else:
+        inside = np.zeros(b.size, bool)
+    step = np.zeros(b.size, np.int64)
+    step[(b == ord("[")) | (b == ord("{"))] = 1
+    step[(b == ord("]")) | (b == ord("}"))] = -1
+    step[inside] = 0
+    return int(np.max(np.cumsum(step), initial=0))
+
+
+def loads_json(text: str | bytes, where: str, what: str = "a JSON file", *, allow_nan: bool = True):
+    """`json.loads` with the nesting depth checked first (IMUPOSE_JSON_MAX_DEPTH).
+
+    Raises:
+      InputError: too deep, not JSON (or NaN/Infinity constants when not `allow_nan`), naming `where`.
+    """
+    depth, cap = json_depth(text), json_max_depth()
+    if depth > cap:
+        raise InputError(f"{where}: JSON nested {depth} levels deep, over the limit of {cap} (raise it with "
+                         f"IMUPOSE_JSON_MAX_DEPTH)")
+
+    def no_constant(name):
+        raise ValueError(f"{name} is not valid JSON")
+
+    try:
+        return json.loads(text, **({} if allow_nan else {"parse_constant": no_constant}))
+    except (ValueError, UnicodeDecodeError, RecursionError) as e:
+        raise InputError(f"{where}: not {what} ({type(e).__name__}: {str(e)[:200]})") from None
