@@ -222,6 +222,14 @@ def main(argv: list[str] | None = None) -> int:
         signum = int(getattr(e, "signum", signal.SIGINT))
         print(f"imupose {args.command}: interrupted" + (f" ({e})" if str(e) else ""), file=sys.stderr)
         return 128 + signum
+    except (RecursionError, MemoryError) as e:
+        # Last line of defence: the readers check nesting and sizes first (imupose.core.limits).
+        if args.debug:
+            raise
+        what = "an input is nested too deeply" if isinstance(e, RecursionError) else "out of memory"
+        print(f"imupose {args.command}: error: {what} ({type(e).__name__}); see the limits in "
+              f"docs/errors_and_recovery.md", file=sys.stderr)
+        return 2
     except (InputError, ValueError, FileNotFoundError, PermissionError, IsADirectoryError, OSError) as e:
         if args.debug:
             raise
