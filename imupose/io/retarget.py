@@ -34,7 +34,7 @@ import os
 
 import numpy as np
 
-from imupose.core import errors
+from imupose.core import errors, fileio
 from imupose.geometry import skeleton
 from imupose.io import bvh as bvh_io
 
@@ -188,7 +188,7 @@ def load_joint_map(path: str | os.PathLike) -> JointMap:
     "world": [[1,0,0],[0,1,0],[0,0,1]]}. Only "joints" (with "pelvis") is required.
     """
     path = os.fspath(path)
-    d = errors.read_json(path, "a joint-map JSON file")
+    d = fileio.read_json(path, "a joint-map JSON file")
     if not isinstance(d, dict) or not isinstance(d.get("joints"), dict):
         raise errors.InputError(f"{path}: joint map needs a 'joints' object (SMPL name -> BVH name)")
     bad = [k for k in d["joints"] if k not in SMPL]

@@ -419,7 +419,8 @@ def _load_npz(d: pathlib.Path) -> LoadedModel:
     got = jax.tree.map(lambda a: a.shape, params)
     if jax.tree.map(lambda a: a.shape, expected) != got:
         raise InputError(f"{d / 'params.npz'}: the weights do not match config.json (partial or corrupt?)")
-    extra = fileio.read_json(d / "meta.json", "a model metadata JSON file", expect=dict) if (d / "meta.json").is_file() else {}
+    meta_file = d / "meta.json"
+    extra = fileio.read_json(meta_file, "a model metadata JSON file", expect=dict) if meta_file.is_file() else {}
     meta = {
         **encoding_info(cfg), "step": extra.get("step"), "format": "npz", "path": str(d),
         **_calibration(d),
