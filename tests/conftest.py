@@ -4,7 +4,6 @@ import os
 import pathlib
 
 import jax
-import numpy as np
 import pytest
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -14,7 +13,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = pathlib.Path(os.environ.get("IMUPOSE_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def shared_data() -> pathlib.Path:
     """The read-only shared data folder; skips the test when it is absent."""
     if not SHARED_DATA.is_dir():
@@ -38,9 +37,11 @@ def fast_compile():
     jax.config.update("jax_disable_most_optimizations", old)
 
 
-def rand_rot(shape, seed=0):
-    """Uniform random rotations (..., 3, 3) float64 from scipy, the independent reference."""
-    from scipy.spatial.transform import Rotation
 
-    n = int(np.prod(shape)) if shape else 1
-    return Rotation.random(n, random_state=seed).as_matrix().reshape(tuple(shape) + (3, 3))
+@pytest.fixture(scope="session")
+def content_bank(tmp_path_factory):
+    """A small on-disk bank of Bandai-style named procedural clips (tests/helpers/banks.py), made once per
+    session (per xdist worker) for the experiment-script tests."""
+    from helpers.banks import write_content_bank
+
+    return write_content_bank(tmp_path_factory.mktemp("content-bank"))

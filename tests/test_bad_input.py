@@ -25,6 +25,8 @@ from imupose.simulation import synth
 from imupose.core.errors import InputError
 from imupose.io import bvh, recording
 
+from helpers.models import write_untrained_model
+
 ROOT = os.geteuid() == 0 if hasattr(os, "geteuid") else False
 
 
@@ -96,13 +98,7 @@ def d(tmp_path_factory):
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory):
     """A shipped-format model (untrained tiny weights; no training needed to test input handling)."""
-    out = tmp_path_factory.mktemp("model")
-    cfg = configs.get_config("tiny")
-    params = model.init(jax.random.key(0), cfg.model)
-    np.savez(out / "params.npz", **{k: np.asarray(v) for k, v in checkpoint._flatten(jax.device_get(params)).items()})
-    (out / "config.json").write_text(configs.to_json(cfg))
-    checkpoint.load_model(out)
-    return out
+    return write_untrained_model(tmp_path_factory.mktemp("model"), configs.get_config("tiny"))
 
 
 @pytest.fixture(scope="module")

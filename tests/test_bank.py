@@ -12,7 +12,8 @@ from imupose.core import errors
 from imupose.geometry import rotations_np
 from imupose.io import amass, bvh
 from imupose.io.motion import Motion
-from test_bvh import _angle_deg, random_motion
+from helpers.motions import random_motion
+from helpers.rotations import angle_deg as _angle_deg
 
 KEYS = {"sequences", "frames", "fps", "split", "skipped"}
 

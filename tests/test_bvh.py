@@ -7,7 +7,9 @@ from imupose.core import errors
 from imupose.io import retarget
 from imupose.geometry import rotations_np
 from imupose.io import bvh
-from imupose.io.motion import Motion
+
+from helpers.motions import random_motion
+from helpers.rotations import angle_deg as _angle_deg
 
 _TWO_JOINT = """HIERARCHY
 ROOT Hips
@@ -30,18 +32,6 @@ Frame Time: 0.0333333
 1 2 3 10 20 30 40 50 60
 0 0 0 0 0 0 0 0 0
 """
-
-
-def _angle_deg(A, B):
-    c = (np.trace(np.swapaxes(A, -1, -2) @ B, axis1=-2, axis2=-1) - 1) / 2
-    return np.rad2deg(np.arccos(np.clip(c, -1, 1)))
-
-
-def random_motion(T=20, seed=0, fps=30.0, name="synthetic"):
-    rng = np.random.default_rng(seed)
-    rot = rotations_np.axis_angle_to_matrix(rng.normal(0.0, 0.5, (T, 24, 3))).astype(np.float32)
-    trans = rng.normal(0, 0.3, (T, 3)).astype(np.float32)
-    return Motion(rot=rot, fps=fps, name=name, trans=trans, source_fps=fps)
 
 
 @pytest.mark.parametrize("order", ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"])

@@ -7,7 +7,7 @@ import shutil
 import jax
 import numpy as np
 import pytest
-from test_train import FakeSource
+from helpers.fakes import FakeSource
 
 from imupose.training import checkpoint, train
 from imupose.core import configs

@@ -9,18 +9,10 @@ from scipy.spatial.transform import Rotation
 
 from imupose.geometry import encodings as enc
 from imupose.geometry import rotations as rot
-from conftest import rand_rot
+from helpers.rotations import all_finite as _finite, assert_rotation, rand_rot
 
 SHAPES = [(), (1,), (3, 1, 2)]
 KINDS = ["paper6", "zhou6", "pitchroll3", "rotmat9"]
-
-
-def assert_rotation(R, atol=1e-12):
-    R = np.asarray(R)
-    assert np.all(np.isfinite(R))
-    eye = np.broadcast_to(np.eye(3), R.shape)
-    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, eye, atol=atol)
-    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=atol)
 
 
 def degenerate(sign, gamma):
@@ -206,10 +198,6 @@ def test_decode_arbitrary_input_is_rotation(kind, dtype):
 
 
 # ----------------------------------------------------------------------------- gradients, transforms
-
-
-def _finite(tree):
-    return all(bool(np.all(np.isfinite(x))) for x in jax.tree_util.tree_leaves(tree))
 
 
 def test_decode_gradients_finite(x64):

@@ -11,10 +11,8 @@ NUM_CLIPS = 10
 
 
 @pytest.fixture(scope="module")
-def bandai_clips(tmp_path_factory):
-    from conftest import SHARED_DATA
-
-    tar = SHARED_DATA / "bandai-namco-ds2" / "ds2_bvh.tar.xz"
+def bandai_clips(tmp_path_factory, shared_data):
+    tar = shared_data / "bandai-namco-ds2" / "ds2_bvh.tar.xz"
     if not tar.is_file():
         pytest.skip(f"shared Bandai archive not found at {tar}")
     out = tmp_path_factory.mktemp("bandai")

@@ -3,15 +3,15 @@
 import dataclasses
 import json
 
-import jax
 import numpy as np
 import pytest
 
 from imupose.apps import cli, predict
 from imupose.core import configs
 from imupose.data import pipeline as data
-from imupose.network import model
 from imupose.simulation import sensors, synth
+
+from helpers.models import write_untrained_model
 
 TINY = dataclasses.replace(
     configs.get_config("tiny"),
@@ -19,24 +19,10 @@ TINY = dataclasses.replace(
 TINY = dataclasses.replace(TINY, model=dataclasses.replace(TINY.model, dense=8, hidden=4))
 
 
-def _flatten(tree, prefix=""):
-    out = {}
-    for k, v in tree.items():
-        if hasattr(v, "items"):
-            out.update(_flatten(v, f"{prefix}{k}/"))
-        else:
-            out[f"{prefix}{k}"] = np.asarray(v)
-    return out
-
-
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory):
     """A shipped-weights style directory (params.npz + config.json) of an untrained tiny model."""
-    d = tmp_path_factory.mktemp("model")
-    params = model.init(jax.random.key(0), TINY.model)
-    np.savez(d / "params.npz", **_flatten(jax.device_get(params)))
-    (d / "config.json").write_text(configs.to_json(TINY))
-    return d
+    return write_untrained_model(tmp_path_factory.mktemp("model"), TINY)
 
 
 @pytest.fixture

@@ -3,7 +3,6 @@
 import pickle
 import struct
 import warnings
-import zipfile
 
 import numpy as np
 import pytest
@@ -11,6 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from imupose.core.errors import InputError
 from imupose.io import dip, mvnx, recording, transpose, xsens_mt
+
+from helpers.torch_zip import write_torch_zip
 
 
 def _rots(*shape, seed=0):
@@ -23,18 +24,7 @@ def _wxyz(R):
 
 
 def _torch_zip(path, arr):
-    arr = np.ascontiguousarray(arr, np.float32)
-
-    def tup(vals):
-        return b"(" + b"".join(b"J" + struct.pack("<i", v) for v in vals) + b"t"
-
-    stride = [int(s // 4) for s in arr.strides]
-    pkl = (b"\x80\x02ctorch._utils\n_rebuild_tensor_v2\n((X\x07\x00\x00\x00storagectorch\nFloatStorage\n"
-           b"X\x01\x00\x00\x000X\x03\x00\x00\x00cpuJ" + struct.pack("<i", arr.size) + b"tQK\x00" + tup(arr.shape)
-           + tup(stride) + b"\x89ccollections\nOrderedDict\n)RtR.")
-    with zipfile.ZipFile(path, "w") as z:
-        z.writestr("archive/data.pkl", pkl)
-        z.writestr("archive/data/0", arr.tobytes())
+    write_torch_zip(path, np.asarray(arr, np.float32))
 
 
 # ---------------------------------------------------------------------------------------------- TransPose

@@ -10,7 +10,8 @@ from imupose.core import errors
 from imupose.io import retarget
 from imupose.geometry import skeleton
 from imupose.io import bvh
-from test_bvh import _angle_deg, random_motion
+from helpers.motions import random_motion
+from helpers.rotations import angle_deg as _angle_deg
 
 J = skeleton.JOINT_INDEX
 

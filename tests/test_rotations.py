@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from imupose.geometry import rotations as rot
 from imupose.geometry import rotations_np
-from conftest import rand_rot
+from helpers.rotations import all_finite as _finite, assert_rotation, rand_rot
 
 SHAPES = [(), (1,), (3, 1, 2)]
 
@@ -26,13 +26,6 @@ def rand_rotvec(shape, seed=0, scale=1.0):
 def to_wxyz(q_xyzw):
     q = np.concatenate([q_xyzw[..., 3:], q_xyzw[..., :3]], axis=-1)
     return np.where(q[..., :1] < 0, -q, q)
-
-
-def assert_rotation(R, atol=1e-12):
-    R = np.asarray(R)
-    eye = np.broadcast_to(np.eye(3), R.shape)
-    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, eye, atol=atol)
-    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=atol)
 
 
 def half_turns():
@@ -337,10 +330,6 @@ def test_orthonormality_error(x64):
 
 
 # ----------------------------------------------------------------------------- gradients, transforms
-
-
-def _finite(tree):
-    return all(bool(np.all(np.isfinite(x))) for x in jax.tree_util.tree_leaves(tree))
 
 
 @pytest.mark.parametrize("scale", [0.0, 1e-7, 1.0, np.pi])

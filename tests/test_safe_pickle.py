@@ -3,7 +3,6 @@
 import io
 import os
 import pickle
-import struct
 import zipfile
 
 import numpy as np
@@ -11,6 +10,8 @@ import pytest
 
 from imupose.core.errors import InputError
 from imupose.io import safe_pickle
+
+from helpers.torch_zip import write_torch_zip as _torch_zip
 
 
 class _Evil:
@@ -61,25 +62,6 @@ def test_corrupt_pickles():
     for bad in (b"", good[: len(good) // 2], b"not a pickle at all", b"\x80\x02K\x01K\x02\x86."[:-1]):
         with pytest.raises(InputError):
             safe_pickle.load(io.BytesIO(bad))
-
-
-def _torch_zip(path, arr: np.ndarray, storage="FloatStorage", extra_global=None, stride=None):
-    """A torch.save-style zip of one tensor, written by hand (protocol 2, like torch)."""
-    arr = np.ascontiguousarray(arr)
-    shape = arr.shape
-    stride = stride or tuple(int(s // arr.itemsize) for s in arr.strides)
-
-    def tup(vals):
-        return b"(" + b"".join(b"J" + struct.pack("<i", v) for v in vals) + b"t"
-
-    glob = extra_global or b"torch._utils\n_rebuild_tensor_v2\n"
-    pkl = (b"\x80\x02c" + glob + b"((X\x07\x00\x00\x00storagec" + f"torch\n{storage}\n".encode()
-           + b"X\x01\x00\x00\x000X\x03\x00\x00\x00cpuJ" + struct.pack("<i", arr.size) + b"tQK\x00"
-           + tup(shape) + tup(stride) + b"\x89ccollections\nOrderedDict\n)RtR.")
-    with zipfile.ZipFile(path, "w") as z:
-        z.writestr("archive/data.pkl", pkl)
-        z.writestr("archive/data/0", arr.tobytes())
-        z.writestr("archive/version", "3\n")
 
 
 def test_torch_zip_tensor(tmp_path):
