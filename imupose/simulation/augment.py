@@ -346,4 +346,4 @@ def apply_sensor_noise(key: Array, ori: Array, fps: float, cfg: configs.AugmentC
     return impulse_noise(k_impulse, ori, cfg.impulse_prob, cfg.impulse_deg)
 
 
-apply = apply_sensor_noise  # the name in docs/contracts.md
+apply = apply_sensor_noise  # the older short name, kept for callers outside the package
