@@ -210,3 +210,17 @@ def test_prepare_from_tar_xz(tmp_path):
     assert s["sequences"] == 2 and s["frames"] == 13
     b = bank.Bank(tmp_path / "bank")
     assert b.names == [f"{arc}:data/m0.bvh", f"{arc}:data/m1.bvh"]
+
+
+def test_prepare_at_the_source_rate(tmp_path):
+    """`--fps source` keeps the capture rate (no resampling); files of different rates are refused."""
+    motions = _write_set(tmp_path / "src")
+    s = bank.prepare([tmp_path / "src"], tmp_path / "bank", fps="source", workers=1, progress=False)
+    assert s["fps"] == 30.0 and s["frames"] == sum(m.num_frames for m in motions)
+    b = bank.Bank(tmp_path / "bank")
+    assert _angle_deg(b.motion(0).rot, motions[0].rot).max() < 0.1
+    assert cli.main(["prepare", str(tmp_path / "src"), "--out", str(tmp_path / "b2"), "--fps", "source",
+                     "--workers", "1", "--json"]) == 0
+    _write_set(tmp_path / "src" / "fast", lengths=(9,), fps=60.0)
+    with pytest.raises(errors.InputError, match="different rates"):
+        bank.prepare([tmp_path / "src"], tmp_path / "bank3", fps="source", workers=1, progress=False)

@@ -21,6 +21,30 @@ def _window(text: str) -> tuple[int, int]:
     return past, future
 
 
+def _window_seconds(text: str) -> tuple[float, float]:
+    try:
+        past, future = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--window-seconds: expected PAST,FUTURE (e.g. 2.17,0.5), got {text!r}")
+    if not (past >= 0 and future >= 0):
+        raise argparse.ArgumentTypeError(f"--window-seconds: durations must be >= 0, got {text!r}")
+    return past, future
+
+
+_WINDOW_HELP = ("online window PAST,FUTURE in frames at the model's rate (default: 2.17 s and 0.5 s, "
+                "i.e. 130,30 for a 60 Hz model, 65,15 for a 30 Hz one)")
+_WINDOW_S_HELP = "online window PAST,FUTURE in seconds (instead of --window)"
+
+
+def _fps_or_source(text: str):
+    if text.strip().lower() == "source":
+        return "source"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fps: expected a rate in Hz or 'source', got {text!r}") from None
+
+
 def _split(text: str) -> tuple[float, float, float]:
     try:
         parts = tuple(float(v) for v in text.split(","))
@@ -84,7 +108,7 @@ def _cmd_evaluate(a):
     evaluate.run_evaluate(
         checkpoint=a.checkpoint, data=a.data, split=a.split, mode=a.mode, window=a.window,
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
-        seed=a.seed, novelty_alpha=a.novelty_alpha,
+        seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds,
     )
 
 
@@ -94,7 +118,7 @@ def _cmd_predict(a):
     predict.run_predict(
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
-        sensor_map=a.sensor_map, seed=a.seed, stride=a.stride,
+        sensor_map=a.sensor_map, seed=a.seed, stride=a.stride, window_seconds=a.window_seconds, fps=a.fps,
     )
 
 
@@ -136,7 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("prepare", parents=[common], help="mocap files/archives -> motion bank (SMPL-24, resampled, split)")
     s.add_argument("sources", nargs="+", help="BVH/AMASS files, directories, or .tar/.tar.xz/.tar.gz/.zip")
     s.add_argument("--out", required=True, help="bank directory to write")
-    s.add_argument("--fps", type=float, default=60.0, help="target frame rate (default: %(default)s)")
+    s.add_argument("--fps", type=_fps_or_source, default=60.0,
+                   help="target frame rate in Hz, or 'source' to keep the files' capture rate (30 for the Bandai "
+                        "sets; all files must share it) (default: %(default)s)")
     s.add_argument("--skeleton", default="auto", help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file")
     s.add_argument("--split", type=_split, default=(70.0, 20.0, 10.0), help="train,val,test percentages")
     s.add_argument("--seed", type=int, default=0, help="split seed")
@@ -163,9 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--data", required=True, help="motion bank")
     s.add_argument("--split", default="test", choices=["train", "val", "test"])
     s.add_argument("--mode", default="offline", choices=["offline", "online"])
-    s.add_argument("--window", type=_window, default=(130, 30), help="online window PAST,FUTURE")
+    s.add_argument("--window", type=_window, default=None, help=_WINDOW_HELP)
+    s.add_argument("--window-seconds", type=_window_seconds, default=None, metavar="PAST,FUTURE", help=_WINDOW_S_HELP)
     s.add_argument("--mc-samples", type=int, default=20, help="MC dropout passes (1 = dropout off)")
-    s.add_argument("--fps", type=float, default=None, help="resample inputs and truth to this rate")
+    s.add_argument("--fps", type=float, default=None,
+                   help="sensor rate in Hz: the motion and truth are resampled to it, sensors synthesised at it, "
+                        "converted to the model's rate and the predictions back (default: the bank's rate)")
     s.add_argument("--perturb", default="none", choices=["none", "noise", "magnetic"])
     s.add_argument("--json", default=None, metavar="OUT", help="write metrics JSON here")
     s.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots here")
@@ -181,11 +210,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
     s.add_argument("--out", default=None, help=".npz, .json or .bvh output")
     s.add_argument("--mode", default="offline", choices=["offline", "online"])
-    s.add_argument("--window", type=_window, default=(130, 30))
+    s.add_argument("--window", type=_window, default=None, help=_WINDOW_HELP)
+    s.add_argument("--window-seconds", type=_window_seconds, default=None, metavar="PAST,FUTURE", help=_WINDOW_S_HELP)
     s.add_argument("--mc-samples", type=int, default=None, help="MC dropout passes (default 20; 4 with --stream)")
     s.add_argument("--stream", action="store_true",
                    help="read frames line by line (JSON or 54 CSV numbers) from --input or stdin, write JSON lines")
-    s.add_argument("--stride", type=int, default=None, help="--stream: poses per window run (default 20)")
+    s.add_argument("--stride", type=int, default=None,
+                   help="--stream: poses per window run, frames at the model's rate (default 1/3 s: 20 at 60 Hz)")
+    s.add_argument("--fps", type=float, default=None,
+                   help="--stream: rate of the input lines in Hz (default: the model's); a recording file "
+                        "carries its own. Output: one pose per input frame")
     s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate`")
     s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...)")
     s.add_argument("--seed", type=int, default=0)

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 import pathlib
-import warnings
 from typing import NamedTuple
 
 import jax
 import numpy as np
 
 from imupose.geometry import features, rotations, skeleton
-from imupose.inference import mc_dropout as infer
+from imupose.geometry import rate
+from imupose.inference import mc_dropout as infer, rates
 from imupose.core import fileio
 from imupose.core.errors import InputError
 
@@ -99,35 +99,33 @@ def _calibrate(rec, calibration, where: str):
     raise InputError("--calibration: this version of imupose.io.sensor_calibration has no load/apply")
 
 
-def _resample(rec, dst_fps: float):
-    """Orientations (and acc, linearly) resampled to the model's rate."""
-    ori = np.asarray(rotations.resample_rotations(np.asarray(rec.ori, np.float32), rec.fps, dst_fps), np.float32)
-    acc = None
-    if rec.acc is not None:
-        t_src = np.arange(rec.acc.shape[0]) / rec.fps
-        t_dst = np.arange(ori.shape[0]) / dst_fps
-        flat = np.asarray(rec.acc, np.float64).reshape(rec.acc.shape[0], -1)
-        acc = np.stack([np.interp(t_dst, t_src, flat[:, c]) for c in range(flat.shape[1])], 1)
-        acc = acc.reshape((ori.shape[0],) + rec.acc.shape[1:]).astype(np.float32)
-    return ori, acc
-
-
-def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline", window=(130, 30),
+def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline", window=None,
                       mc_samples: int = 20, seed: int = 0) -> PosePrediction:
-    """Runs the model on calibrated sensor orientations at the model's rate.
+    """Runs the model on calibrated sensor orientations at any rate; one pose per input frame.
+
+    Inputs at another rate than the model's (`config.data.fps`, the rate it was trained at) are converted to
+    it (slerp; accelerations linearly) and the outputs back to the input's frames (`imupose.inference.rates`:
+    slerp for the pose, linear for sigma and the input distance), so a 30 Hz model serves 60 Hz sensors.
 
     Args:
       loaded: `checkpoint.LoadedModel`.
       ori: (T, 6, 3, 3) R_world_segment in the SMPL frame, sensors in `skeleton.SENSOR_NAMES` order.
-      fps: rate of `ori` (should be the model's `config.data.fps`; `run_predict` resamples).
-      acc: (T, 6, 3) accelerations for models with acceleration inputs, else None.
-      mode, window, mc_samples, seed: as for `imupose predict`.
+      fps: rate of `ori` (Hz).
+      acc: (T, 6, 3) accelerations (m/s^2) for models with acceleration inputs, else None.
+      mode, mc_samples, seed: as for `imupose predict`.
+      window: online (past, future) in frames at the model's rate; None = `rate.ONLINE_WINDOW_S` (2.17 s, 0.5 s).
+
+    Returns:
+      `PosePrediction` of T frames at `fps`.
     """
     cfg = loaded.config
     if cfg.data.use_acc and acc is None:
         raise InputError(f"model {cfg.name!r} needs accelerations, and the recording has none")
-    x = features.model_inputs(np.asarray(ori, np.float32)[None], cfg.data, fps,
-                              acc=None if acc is None or not cfg.data.use_acc else np.asarray(acc)[None])
+    m_fps = rates.model_fps(loaded)
+    window = rate.window_frames(rate.ONLINE_WINDOW_S, m_fps) if window is None else tuple(window)
+    T = int(np.shape(ori)[0])
+    ori_m, acc_m = rates.sensors_to_model_rate(ori, acc if cfg.data.use_acc else None, fps, m_fps)
+    x = features.model_inputs(ori_m[None], cfg.data, m_fps, acc=None if acc_m is None else np.asarray(acc_m)[None])
     x = np.asarray(x)[0]
     key = jax.random.key(seed)
     if mode == "offline":
@@ -138,7 +136,7 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
         p = infer.predict_online(loaded, x, key=key, num_samples=mc_samples, past=window[0], future=window[1])
     else:
         raise InputError(f"--mode: expected offline|online, got {mode!r}")
-    T = x.shape[0]
+    p = rates.prediction_to_frames(p, cfg.data.output_kind, m_fps, T, fps)
     R15 = features.targets_to_rotations(np.asarray(p.mean), cfg.data.output_kind)
     R24 = np.array(features.full_pose(R15))
     R24[:, 0] = np.eye(3, dtype=R24.dtype)
@@ -191,21 +189,23 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
     return out
 
 
-def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=(130, 30),
+def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=None,
                 mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
-                stride=None) -> PosePrediction | dict:
+                stride=None, *, window_seconds=None, fps=None) -> PosePrediction | dict:
     """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
 
-    The recording is resampled to the model's frame rate when it differs (the output is at that rate).
-    With `stream`, frames are read line by line from `input` (default stdin) and one JSON line per pose
-    is written to stdout as soon as it is available (`stream.run_stream`); `mc_samples` defaults to 4
-    there and to 20 otherwise.
+    The output has one pose per input frame, at the recording's rate: a model trained at another rate gets the
+    recording converted to its rate and its output converted back (`predict_recording`). `window` (online
+    PAST, FUTURE) and `stride` are frames at the model's rate; `window_seconds` gives the window in seconds
+    instead (default `rate.ONLINE_WINDOW_S`, 2.17 s and 0.5 s). With `stream`, frames are read line by line from
+    `input` (default stdin) at `fps` (default: the model's rate) and one JSON line per input frame is written to
+    stdout as soon as it is available (`stream.run_stream`); `mc_samples` defaults to 4 there and to 20 otherwise.
     """
     from imupose.training import checkpoint as ckpt_lib
 
     if stream:
         return _run_stream(checkpoint, input, window, 4 if mc_samples is None else mc_samples, seed,
-                           calibration, stride)
+                           calibration, stride, window_seconds, fps)
     mc_samples = 20 if mc_samples is None else mc_samples
     if input is None or input == "-":
         raise InputError("--input: a recording file is required")
@@ -218,21 +218,20 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     # The recording first: its errors need no model, and they are the likelier ones.
     rec = _calibrate(_read_input(input, format, sensor_map), calibration, str(input))
     loaded = ckpt_lib.load_model(checkpoint)
-    model_fps = float(loaded.config.data.fps)
-    if abs(rec.fps - model_fps) > 1e-3 * model_fps:
-        warnings.warn(f"{input}: resampling from {rec.fps:g} Hz to the model's {model_fps:g} Hz")
-        ori, acc = _resample(rec, model_fps)
-    else:
-        ori, acc = np.asarray(rec.ori, np.float32), rec.acc
-    pred = predict_recording(loaded, ori, model_fps, acc=acc, mode=mode, window=window,
-                             mc_samples=mc_samples, seed=seed)
+    model_fps = rates.model_fps(loaded)
+    window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds, model_fps) \
+        if window is None else tuple(window)
+    pred = predict_recording(loaded, np.asarray(rec.ori, np.float32), float(rec.fps), acc=rec.acc, mode=mode,
+                             window=window, mc_samples=mc_samples, seed=seed)
     info = {"checkpoint": str(checkpoint), "input": str(input), "mode": mode, "window": list(window),
+            "window_seconds": [w / model_fps for w in window], "model_fps": model_fps,
             "mc_samples": int(mc_samples), "seed": int(seed), "input_fps": float(rec.fps),
             "sigma_scale": float(loaded.meta.get("sigma_scale", 1.0)),
             "novelty_alpha": None if loaded.meta.get("novelty") is None else float(loaded.meta["novelty"].alpha),
             "confidence": "exp(-rms(sigma) / 10 deg) per frame"}
     path = write_prediction(pred, out, info=info)
-    print(f"imupose predict: {pred.pose.shape[0]} frames @ {pred.fps:g} Hz, mean confidence "
+    via = "" if rate.same_rate(rec.fps, model_fps) else f" (model at {model_fps:g} Hz; converted both ways)"
+    print(f"imupose predict: {pred.pose.shape[0]} frames @ {pred.fps:g} Hz{via}, mean confidence "
           f"{float(pred.confidence.mean()):.3f}, mean sigma {np.degrees(pred.sigma.mean()):.2f} deg -> {path}")
     novel = novelty_summary(pred.input_distance)
     if novel:
@@ -256,7 +255,8 @@ def novelty_summary(input_distance) -> str:
     return line
 
 
-def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride) -> dict:
+def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride, window_seconds=None,
+                fps=None) -> dict:
     import sys
 
     from imupose.training import checkpoint as ckpt_lib
@@ -264,16 +264,19 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
 
     if mc_samples < 1:
         raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    if fps is not None and not fps > 0:
+        raise InputError(f"--fps: must be a positive number, got {fps}")
     loaded = ckpt_lib.load_model(checkpoint)
+    if window is None:
+        window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds,
+                                    rates.model_fps(loaded))
+    settings = dict(outfile=sys.stdout, past=window[0], future=window[1], stride=stride, mc_samples=mc_samples,
+                    seed=seed, calibration=calibration, fps=fps)
     if input in (None, "-"):
-        summary = stream_lib.run_stream(loaded, infile=sys.stdin, outfile=sys.stdout, past=window[0],
-                                        future=window[1], stride=stride, mc_samples=mc_samples, seed=seed,
-                                        calibration=calibration)
+        summary = stream_lib.run_stream(loaded, infile=sys.stdin, **settings)
     else:
         with open(input, encoding="utf-8") as src:
-            summary = stream_lib.run_stream(loaded, infile=src, outfile=sys.stdout, past=window[0],
-                                            future=window[1], stride=stride, mc_samples=mc_samples,
-                                            seed=seed, calibration=calibration)
+            summary = stream_lib.run_stream(loaded, infile=src, **settings)
     print(f"imupose predict --stream: {summary.get('poses')} poses from {summary.get('frames')} frames",
           file=sys.stderr)
     return summary

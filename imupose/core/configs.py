@@ -55,8 +55,9 @@ class DataConfig:
     output_kind: str = "expmap"  # expmap | zhou6 | rotmat9
     use_rate: bool = False  # append root-frame angular rates (pitchroll3+rate)
     use_acc: bool = False  # append root-frame accelerations (dip9acc)
-    fps: float = 60.0
-    window: int = 300  # training subsequence length (frames)
+    fps: float = 60.0  # the rate the model is trained at (Hz); inference converts other input rates to it
+    window: int = 300  # training subsequence length (frames at `fps`), unless window_s is set
+    window_s: float = 0.0  # > 0: the training window in seconds (window_frames converts it at `fps`)
     min_length: int = 0  # drop subsequences shorter than this (paper: 200); 0 = pad and mask
     augment: AugmentConfig = AugmentConfig()
 
@@ -89,6 +90,11 @@ ENCODING_DIMS = {"paper6": 6, "zhou6": 6, "pitchroll3": 3, "rotmat9": 9}
 OUTPUT_DIMS = {"expmap": 3, "zhou6": 6, "rotmat9": 9}
 NUM_INPUT_SENSORS = 5  # six sensors, root-relative (eq. 1) leaves five
 NUM_OUTPUT_JOINTS = 15
+
+
+def window_frames(data: DataConfig) -> int:
+    """Training window length in frames: round(window_s * fps) when window_s > 0, else `window`."""
+    return max(int(round(data.window_s * data.fps)), 1) if data.window_s > 0 else int(data.window)
 
 
 def input_dim(data: DataConfig) -> int:
@@ -199,7 +205,7 @@ _RANGES = {
     "input_dim": (1, 4096, True), "output_dim": (1, 4096, True), "aux_dim": (0, 4096, True),
     "dense": (1, 16384, True), "hidden": (1, 8192, True), "num_layers": (1, 16, True),
     "dropout": (0.0, 0.99, True), "sigma_floor": (0.0, 10.0, False),
-    "fps": (0.0, 10000.0, False), "window": (1, 1_000_000, True), "min_length": (0, 1_000_000, True),
+    "fps": (0.0, 10000.0, False), "window": (1, 1_000_000, True), "window_s": (0.0, 100_000.0, True), "min_length": (0, 1_000_000, True),
     "batch_size": (1, 65536, True), "learning_rate": (0.0, 100.0, True), "decay_rate": (0.0, None, False),
     "decay_steps": (1, None, True), "clip_norm": (0.0, None, False), "max_epochs": (0, None, True),
     "max_steps": (0, None, True), "max_minutes": (0.0, None, True), "patience": (1, None, True),

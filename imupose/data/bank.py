@@ -193,7 +193,7 @@ def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
     elif isinstance(skel, str) and os.path.isfile(skel):
         with open(skel, "rb") as f:
             skel = ["file", hashlib.sha256(f.read()).hexdigest()]
-    settings = {"v": FORMAT_VERSION, "files": files, "fps": float(fps), "skeleton": skel,
+    settings = {"v": FORMAT_VERSION, "files": files, "fps": "source" if fps is None else float(fps), "skeleton": skel,
                 "split": [float(x) for x in split], "seed": int(seed), "flag": FLAG_ANGLE_DEG}
     h.update(json.dumps(settings, sort_keys=True).encode())
     return h.hexdigest()
@@ -223,14 +223,16 @@ def _progress(total_hint: int | None, enabled: bool):
     return tqdm(total=total_hint, unit="file", desc="prepare", file=sys.stderr, leave=False)
 
 
-def prepare(sources, out, *, fps: float = 60.0, skeleton="auto", split=(70, 20, 10), seed: int = 0,
+def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70, 20, 10), seed: int = 0,
             workers: int = 0, progress: bool = True) -> dict:
     """Reads mocap files, retargets to SMPL-24, resamples to `fps` and writes a bank to `out`.
 
     Args:
       sources: files, directories, or .tar/.tar.gz/.tar.xz/.zip archives of .bvh/.npz.
       out: bank directory (replaced if it exists and the inputs changed).
-      fps: target frame rate (slerp resampling, also downsampling).
+      fps: target frame rate (slerp resampling, also downsampling), or "source": keep the files' own rate (the
+        capture rate; 30 Hz for the Bandai sets), which all files must then share. The default stays 60 Hz
+        so that existing banks and commands keep their meaning.
       skeleton: "auto" | "bandai" | "xsens" | "cmu" | "smpl" | joint map JSON path.
       split: train/val/test weights (by sequence; see `assign_splits`).
       seed: split seed.
@@ -244,8 +246,10 @@ def prepare(sources, out, *, fps: float = 60.0, skeleton="auto", split=(70, 20, 
     Raises:
       InputError: no source exists or no file could be read (no bank is written).
     """
-    if not fps or fps <= 0:
-        raise errors.InputError(f"--fps must be positive, got {fps}")
+    if isinstance(fps, str) and fps.strip().lower() == "source":
+        fps = None
+    elif isinstance(fps, str) or not fps or fps <= 0:
+        raise errors.InputError(f"--fps must be positive or 'source', got {fps}")
     _split_weights(split)
     out = os.fspath(out)
     paths = archives.list_sources(sources)
@@ -364,6 +368,12 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
         detail = "; ".join(f"{s['file']}: {s['reason']}" for s in skipped[:3])
         raise errors.InputError(f"no usable motion in the sources ({len(skipped)} file(s) failed"
                                 + (f": {detail}" if detail else "") + ")")
+    if fps is None:  # --fps source: one bank, one rate
+        rates = sorted({round(float(s["source_fps"]), 6) for s in seqs})
+        if len(rates) > 1:
+            raise errors.InputError(f"--fps source: the files have different rates ({', '.join(f'{r:g}' for r in rates)} "
+                                    "Hz); give one with --fps")
+        fps = rates[0]
     names = [s["name"] for s in seqs]
     split_ids = assign_splits([split_key(n) for n in names], split, seed)
     np.save(os.path.join(tmp, "index.npy"), np.asarray(index, np.int64).reshape(-1, 2))

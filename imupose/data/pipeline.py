@@ -14,7 +14,7 @@ import numpy as np
 from imupose.simulation import augment, sensors, synth
 from imupose.data import bank as bank_lib
 from imupose.core import configs
-from imupose.geometry import features, skeleton
+from imupose.geometry import features, rate, skeleton
 from imupose.data.batch import Batch, RawBatch
 from imupose.core.errors import InputError
 from imupose.io.motion import Motion
@@ -25,7 +25,7 @@ SYNTH_DEFAULT_SEQUENCES = 400
 SYNTH_SECONDS = 10.0
 
 
-def batch_from_motion(
+def sensor_readings(
     key: jax.Array | None,
     rot: jax.Array,
     mask: jax.Array,
@@ -35,21 +35,13 @@ def batch_from_motion(
     augment_sensors: bool,
     augment_motion: bool,
     perturb: str = "none",
-) -> Batch:
-    """Turns motion windows into model inputs and targets (pure, jit-able).
+):
+    """The motion (after motion augmentation) and its virtual sensors (after sensor noise / perturbation).
 
-    Args:
-      key: data key (augmentation); unused when nothing is augmented.
-      rot: (B, T, 24, 3, 3) SMPL-24 local rotations.
-      mask: (B, T) 1 for real frames.
-      data_cfg: encodings and augmentation settings.
-      fps: frame rate of `rot` (Hz), for rates, accelerations and drift.
-      augment_sensors: apply the sensor noise of `data_cfg.augment`.
-      augment_motion: apply mirroring, random heading and time warping of `data_cfg.augment`.
-      perturb: "none" | "noise" | "magnetic": test-time perturbations (evaluation studies).
+    Args: as `batch_from_motion`.
 
     Returns:
-      `Batch` with padded frames zeroed in x, y and aux.
+      (rot (B, T, 24, 3, 3), mask (B, T), ori (B, T, 6, 3, 3) R_world_segment, acc (B, T, 6, 3) m/s^2).
     """
     aug = data_cfg.augment
     k_mirror, k_heading, k_sensor, k_perturb = (
@@ -81,6 +73,37 @@ def batch_from_motion(
         )
     elif perturb != "none":
         raise ValueError(f"--perturb: expected none|noise|magnetic, got {perturb!r}")
+    return rot, mask, ori, acc
+
+
+def batch_from_motion(
+    key: jax.Array | None,
+    rot: jax.Array,
+    mask: jax.Array,
+    *,
+    data_cfg: configs.DataConfig,
+    fps: float,
+    augment_sensors: bool,
+    augment_motion: bool,
+    perturb: str = "none",
+) -> Batch:
+    """Turns motion windows into model inputs and targets (pure, jit-able).
+
+    Args:
+      key: data key (augmentation); unused when nothing is augmented.
+      rot: (B, T, 24, 3, 3) SMPL-24 local rotations.
+      mask: (B, T) 1 for real frames.
+      data_cfg: encodings and augmentation settings.
+      fps: frame rate of `rot` (Hz), for rates, accelerations and drift.
+      augment_sensors: apply the sensor noise of `data_cfg.augment`.
+      augment_motion: apply mirroring, random heading and time warping of `data_cfg.augment`.
+      perturb: "none" | "noise" | "magnetic": test-time perturbations (evaluation studies).
+
+    Returns:
+      `Batch` with padded frames zeroed in x, y and aux.
+    """
+    rot, mask, ori, acc = sensor_readings(key, rot, mask, data_cfg=data_cfg, fps=fps, augment_sensors=augment_sensors,
+                                          augment_motion=augment_motion, perturb=perturb)
     x = features.model_inputs(ori, data_cfg, fps, acc=acc if data_cfg.use_acc else None)
     y = features.targets(rot, data_cfg.output_kind)
     if data_cfg.use_rate:
@@ -102,8 +125,11 @@ class DataSource:
         self.cfg = cfg
         self.bank = bank
         self.fps = float(bank.fps)
+        if abs(self.fps - cfg.data.fps) > 1e-6:  # the config's rate is what the model records as its own
+            raise InputError(f"the bank is at {self.fps:g} Hz but the config expects data.fps={cfg.data.fps:g}; "
+                             f"pass --set data.fps={self.fps:g} (the model records the rate it is trained at)")
         self.sampler = bank_lib.WindowSampler(
-            bank, "train", cfg.data.window, cfg.train.batch_size, seed=cfg.train.seed,
+            bank, "train", configs.window_frames(cfg.data), cfg.train.batch_size, seed=cfg.train.seed,
             min_length=cfg.data.min_length,
         )
         if self.sampler.num_batches() == 0:
@@ -207,9 +233,42 @@ def _eval_batch_fn(data_cfg: configs.DataConfig, fps: float, perturb: str):
                                      augment_sensors=False, augment_motion=False, perturb=perturb))
 
 
+@functools.lru_cache(maxsize=None)
+def _eval_sensor_fn(data_cfg: configs.DataConfig, fps: float, perturb: str):
+    """`sensor_readings` jitted for clean (or perturbed) evaluation sensors at `fps`."""
+    return jax.jit(functools.partial(sensor_readings, data_cfg=data_cfg, fps=fps, augment_sensors=False,
+                                     augment_motion=False, perturb=perturb))
+
+
+def converted_batch(data_cfg: configs.DataConfig, readings, fps: float, model_fps: float) -> Batch:
+    """A model batch at `model_fps` from sensor readings at `fps` (`sensor_readings`' output).
+
+    Each row's orientations are slerped to the model's rate (accelerations linearly, `geometry.rate`) and its
+    inputs computed there; the targets stay at `fps`. So x and mask are (B, T', ...) at the model's rate (T'
+    a multiple of 64, rows padded and masked) while y is (B, T, O) at `fps`, masked by the readings' mask.
+    """
+    rot, mask, ori, acc = (np.asarray(a) for a in readings)
+    lengths = mask.sum(axis=1).astype(int)
+    n_model = [rate.num_frames_at(int(n), fps, model_fps) if n else 0 for n in lengths]
+    T2 = max(-(-max(n_model) // 64) * 64, 64)
+    x = np.zeros((rot.shape[0], T2, configs.input_dim(data_cfg)), np.float32)
+    m2 = np.zeros((rot.shape[0], T2), np.float32)
+    for b, (n, k) in enumerate(zip(lengths, n_model)):
+        if not k:
+            continue
+        o = np.asarray(rate.to_rate(ori[b, :n], fps, model_fps), np.float32)
+        a = rate.linear_to_rate(acc[b, :n], fps, model_fps) if data_cfg.use_acc else None
+        x[b, :k] = np.asarray(features.model_inputs(o[None], data_cfg, model_fps, acc=None if a is None else a[None]))[0]
+        m2[b, :k] = 1.0
+    y = np.asarray(features.targets(rot, data_cfg.output_kind)) * mask[..., None]
+    aux = (np.asarray(features.aux_targets(jnp.asarray(x), data_cfg)) * m2[..., None] if data_cfg.use_rate
+           else np.zeros(x.shape[:-1] + (0,), np.float32))
+    return Batch(x=x, y=y.astype(np.float32), mask=m2, aux=aux)
+
+
 def make_eval_batches(
     cfg: configs.Config, bank, split: str = "test", *, fps: float | None = None,
-    perturb: str = "none", seed: int = 0, batch_size: int = 4,
+    perturb: str = "none", seed: int = 0, batch_size: int = 4, model_fps: float | None = None,
 ) -> Iterator[tuple[Batch, EvalBatch]]:
     """Model-ready whole clips of a split (clean sensors unless `perturb`), with their motion.
 
@@ -218,13 +277,20 @@ def make_eval_batches(
     compiles sensor synthesis and the model for a handful of shapes instead of one per batch
     (on bank-ds2, compiling took ~80% of an evaluation without this).
 
+    The sensors are synthesised at `fps` (default the bank's rate). When `model_fps` (the rate the model was
+    trained at) differs from it, the model inputs are converted to `model_fps` (`converted_batch`: Batch.x
+    and Batch.mask at the model's rate, Batch.y at `fps`); the caller converts the predictions back.
+
     Yields:
-      (Batch, EvalBatch) pairs; the EvalBatch's `rot` is the padded ground truth at `fps`.
+      (Batch, EvalBatch) pairs; the EvalBatch's `rot` and `mask` are the padded ground truth at `fps`.
     """
-    make = _eval_batch_fn(cfg.data, float(fps or bank.fps), perturb)
+    rate_in = float(fps or bank.fps)
+    convert = model_fps is not None and not rate.same_rate(rate_in, model_fps)
+    make = (_eval_sensor_fn if convert else _eval_batch_fn)(cfg.data, rate_in, perturb)
     key = jax.random.key(seed)
     for i, ev in enumerate(bucketed_sequence_batches(bank, split, batch_size, fps=fps)):
-        yield make(jax.random.fold_in(key, i), ev.rot, ev.mask), ev
+        out = make(jax.random.fold_in(key, i), ev.rot, ev.mask)
+        yield (converted_batch(cfg.data, out, rate_in, float(model_fps)) if convert else out), ev
 
 
 def bucketed_sequence_batches(bank, split: str, batch_size: int, *, fps: float | None = None) -> Iterator[EvalBatch]:
@@ -245,7 +311,7 @@ def bucketed_sequence_batches(bank, split: str, batch_size: int, *, fps: float |
 def synthetic_bank(cfg: configs.Config, *, seed: int | None = None, n: int | None = None):
     """The procedural-motion bank used when no --data is given (deterministic per seed)."""
     n = n or SYNTH_SEQUENCES.get(cfg.name, SYNTH_DEFAULT_SEQUENCES)
-    seconds = SYNTH_SECONDS if cfg.name != "tiny" else max(2.0, cfg.data.window / cfg.data.fps)
+    seconds = SYNTH_SECONDS if cfg.name != "tiny" else max(2.0, configs.window_frames(cfg.data) / cfg.data.fps)
     motions = synth.generate_set(cfg.train.seed if seed is None else seed, n, seconds, cfg.data.fps)
     return bank_lib.MemoryBank(motions, seed=cfg.train.seed if seed is None else seed)
 

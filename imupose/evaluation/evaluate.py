@@ -13,8 +13,8 @@ import jax
 import numpy as np
 
 from imupose.training import checkpoint
-from imupose.geometry import features, rotations, skeleton
-from imupose.inference import mc_dropout as infer, novelty
+from imupose.geometry import features, rate, rotations, skeleton
+from imupose.inference import mc_dropout as infer, novelty, rates
 from imupose.evaluation import metrics
 from imupose.core import fileio
 from imupose.core.errors import InputError
@@ -38,36 +38,43 @@ class Sequences(NamedTuple):
 
 
 def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int = 20,
-                  key: jax.Array) -> Sequences:
+                  key: jax.Array, fps: float | None = None) -> Sequences:
     """Offline or online MC-dropout prediction over (Batch, EvalBatch) pairs, unscaled sigma.
 
     Only the first len(ev.names) rows of each batch and the first mask.sum() frames of a row are kept.
+    With `fps` (the sensors' rate) other than the model's (`pipeline.make_eval_batches(model_fps=)` then gives
+    x at the model's rate), each row's predictions are converted back to the truth's frames at `fps`
+    (`rates.prediction_to_frames`); `Sequences.x` is then the model inputs interpolated linearly to those
+    frames (for the per-frame input-novelty term).
     """
     out = Sequences([], [], [], [], [], [], [], [])
     past, future = window
+    kind, m_fps = loaded.config.data.output_kind, rates.model_fps(loaded)
+    convert = fps is not None and not rate.same_rate(fps, m_fps)
     for i, (batch, ev) in enumerate(pairs):
         k = jax.random.fold_in(key, i)
         x, y, mask = (np.asarray(a) for a in (batch.x, batch.y, batch.mask))
         lengths = mask.sum(axis=1).astype(int)[: len(ev.names)]
+        truth = np.asarray(ev.mask).sum(axis=1).astype(int)[: len(ev.names)] if convert else lengths
         if mode == "offline":
             p = infer.predict_offline(loaded, x, mask, key=k, num_samples=mc_samples, sigma_scale=1.0)
-            rows = [tuple(np.asarray(a)[b, :n] for a in (p.mean, p.sigma, p.sigma_epistemic, p.sigma_aleatoric))
-                    for b, n in enumerate(lengths)]
+            rows = [infer.Prediction(*(np.asarray(a)[b, :n] for a in p[:5]), 1.0) for b, n in enumerate(lengths)]
         elif mode == "online":
-            rows = []
-            for b, n in enumerate(lengths):
-                p = infer.predict_online(loaded, x[b, :n], key=jax.random.fold_in(k, b), num_samples=mc_samples,
-                                         past=past, future=future, sigma_scale=1.0)
-                rows.append(tuple(np.asarray(a) for a in (p.mean, p.sigma, p.sigma_epistemic, p.sigma_aleatoric)))
+            rows = [infer.predict_online(loaded, x[b, :n], key=jax.random.fold_in(k, b), num_samples=mc_samples,
+                                         past=past, future=future, sigma_scale=1.0) for b, n in enumerate(lengths)]
         else:
             raise InputError(f"--mode: expected offline|online, got {mode!r}")
-        for b, (n, r) in enumerate(zip(lengths, rows)):
+        for b, (n, r) in enumerate(zip(truth, rows)):
+            xb = x[b, : lengths[b]]
+            if convert:
+                r = rates.prediction_to_frames(r, kind, m_fps, int(n), float(fps))
+                xb = rate.linear_to_frames(xb, m_fps, int(n), float(fps))
             out.names.append(ev.names[b])
-            for lst, a in zip(out[1:5], r):
-                lst.append(a)
+            for lst, a in zip(out[1:5], r[:4]):
+                lst.append(np.asarray(a))
             out.y.append(y[b, :n])
             out.rot.append(np.asarray(ev.rot)[b, :n])
-            out.x.append(x[b, :n])
+            out.x.append(xb)
     return out
 
 
@@ -233,9 +240,9 @@ def _is_workdir(ckpt) -> bool:
     return checkpoint.WEIGHTS_DIR.resolve() not in (d, *d.parents)
 
 
-def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=(130, 30), mc_samples=20,
+def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=None, mc_samples=20,
                  fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
-                 store_scale: bool = True, quiet: bool = False) -> dict:
+                 store_scale: bool = True, quiet: bool = False, window_seconds=None) -> dict:
     """Evaluates a checkpoint on a bank split; prints a table, writes JSON and plots; returns the result.
 
     The sigma scale is fitted on the val split with the same mode, window, MC samples, fps and
@@ -249,9 +256,12 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
       checkpoint: checkpoint directory or shipped model name.
       data: motion bank directory.
       split: "train" | "val" | "test".
-      mode: "offline" | "online"; window: (past, future) frames for online mode.
+      mode: "offline" | "online"; window: (past, future) frames at the model's rate for online mode (None:
+        `window_seconds`, default `rate.ONLINE_WINDOW_S`, converted at the model's rate).
       mc_samples: MC-dropout passes (1 = dropout off).
-      fps: resample inputs and truth to this rate before inference (None = the bank's rate).
+      fps: the sensors' rate: the motion and truth are resampled to it and the sensors synthesised at it (None =
+        the bank's rate); a model trained at another rate gets its inputs converted to its rate and its
+        predictions converted back, as `imupose predict` does, so the metrics are at `fps`.
       perturb: "none" | "noise" | "magnetic" test-time sensor perturbation (seeded).
       json_out: write the result here; plots: write PNGs into this folder.
       seed: dropout and perturbation seed.
@@ -276,13 +286,16 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     bank = data_lib.open_bank(data)
     if not bank.split(split):
         raise InputError(f"{data}: the {split} split is empty")
-    rate = float(fps or bank.fps)
+    sensor_fps = float(fps or bank.fps)
+    m_fps = rates.model_fps(loaded)
+    if window is None:
+        window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds, m_fps)
     key = jax.random.key(seed)
     kind = cfg.data.output_kind
-    settings = dict(mode=mode, window=tuple(window), mc_samples=mc_samples)
+    settings = dict(mode=mode, window=tuple(window), mc_samples=mc_samples, fps=sensor_fps)
 
     def run(name, k):
-        pairs = data_lib.make_eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed)
+        pairs = data_lib.make_eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed, model_fps=m_fps)
         return predict_split(loaded, pairs, key=k, **settings)
 
     stored = float(loaded.meta.get("sigma_scale", 1.0))
@@ -309,7 +322,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         except OSError as e:
             warnings.warn(f"{ckpt_name}: could not store the sigma scale ({e})")
 
-    res = compute_metrics(seqs, output_kind=kind, fps=rate, sigma_scale=scale)
+    res = compute_metrics(seqs, output_kind=kind, fps=sensor_fps, sigma_scale=scale)
     if nov is not None:
         res["novelty"] = novelty_metrics(nov_scale, nov, seqs)
     err, sigma = sequence_errors(seqs)
@@ -318,14 +331,15 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         res["stored_scale"] = metrics.uncertainty_metrics(err, stored * sigma)
     res.update(
         checkpoint=str(ckpt_name), data=str(data), split=split, mode=mode, window=list(window),
-        mc_samples=int(mc_samples), fps=rate, bank_fps=float(bank.fps), perturb=perturb, seed=int(seed),
+        mc_samples=int(mc_samples), fps=sensor_fps, bank_fps=float(bank.fps), model_fps=m_fps,
+        window_seconds=[w / m_fps for w in window], perturb=perturb, seed=int(seed),
         config=cfg.name, output_kind=kind, sigma_scale=float(scale), sigma_scale_source=scale_source,
         sigma_scale_previous=stored, sigma_scale_saved_to=saved,
         units={"mpjae": "deg", "jerk": "deg/s^3 (exp-map components)", "nll": "nats per component (radians)",
                "ause": "deg", "sigma": "deg"},
     )
     if plots:
-        res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=rate,
+        res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=sensor_fps,
                                                     sigma_scale=scale)]
     if json_out:
         fileio.write_text_atomic(json_out, json.dumps(res, indent=2, sort_keys=True, allow_nan=True))

@@ -9,6 +9,7 @@ import jax
 import numpy as np
 
 from imupose.evaluation import evaluate, metrics
+from imupose.geometry import rate
 from imupose.inference import mc_dropout as infer, novelty
 from imupose.core.errors import InputError
 
@@ -16,11 +17,14 @@ from imupose.core.errors import InputError
 PairsFn = Callable
 
 
-def default_pairs(*, fps: float | None = None, perturb: str = "none", seed: int = 0) -> PairsFn:
-    """Clean (or `perturb`ed) whole clips at `fps` via `data.make_eval_batches`."""
+def default_pairs(*, fps: float | None = None, perturb: str = "none", seed: int = 0,
+                  convert: bool = True) -> PairsFn:
+    """Clean (or `perturb`ed) whole clips at `fps` via `data.make_eval_batches`; with `convert`, the inputs at
+    the model's rate (`config.data.fps`) when it differs (`evaluate.predict_split` converts the outputs back)."""
     from imupose.data import pipeline as data
 
-    return lambda cfg, bank, split: data.make_eval_batches(cfg, bank, split, fps=fps, perturb=perturb, seed=seed)
+    return lambda cfg, bank, split: data.make_eval_batches(cfg, bank, split, fps=fps, perturb=perturb, seed=seed,
+                                                           model_fps=cfg.data.fps if convert else None)
 
 
 def predict_split_ensemble(models: Sequence, pairs) -> evaluate.Sequences:
@@ -57,16 +61,16 @@ def _is_ensemble(model) -> bool:
     return isinstance(model, (list, tuple)) and not hasattr(model, "config")
 
 
-def _predict(model, pairs, *, mode, window, mc_samples, key) -> evaluate.Sequences:
+def _predict(model, pairs, *, mode, window, mc_samples, key, fps=None) -> evaluate.Sequences:
     if _is_ensemble(model):
         if mode != "offline":
             raise ValueError("ensembles are evaluated offline only")
         return predict_split_ensemble(model, pairs)
-    return evaluate.predict_split(model, pairs, mode=mode, window=window, mc_samples=mc_samples, key=key)
+    return evaluate.predict_split(model, pairs, mode=mode, window=window, mc_samples=mc_samples, key=key, fps=fps)
 
 
 def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str = "offline",
-                   window=(130, 30), mc_samples: int = 20, fps: float | None = None, perturb: str = "none",
+                   window=None, mc_samples: int = 20, fps: float | None = None, perturb: str = "none",
                    seed: int = 0, pairs_fn: PairsFn | None = None, sigma_scale: float | None = None,
                    fit_scale: bool = True, novelty: bool = False, novelty_alpha: float | None = None,
                    cross_alpha: float | None = None, plots=None) -> tuple[dict, evaluate.Sequences]:
@@ -98,9 +102,15 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
     """
     first = model[0] if _is_ensemble(model) else model
     cfg = first.config
-    pairs_fn = pairs_fn or default_pairs(fps=fps, perturb=perturb, seed=seed)
+    # The default pairs convert to the model's rate (outputs converted back); ensembles and a given pairs_fn are
+    # fed at the sensors' rate as they are.
+    convert = pairs_fn is None and not _is_ensemble(model)
+    pairs_fn = pairs_fn or default_pairs(fps=fps, perturb=perturb, seed=seed, convert=convert)
     key = jax.random.key(seed)
-    settings = {"mode": mode, "window": tuple(window), "mc_samples": mc_samples}
+    if window is None:
+        window = rate.window_frames(rate.ONLINE_WINDOW_S, cfg.data.fps)
+    settings = {"mode": mode, "window": tuple(window), "mc_samples": mc_samples,
+                "fps": float(fps or bank.fps) if convert else None}
     source, val = "given", None
     vb = val_bank if val_bank is not None else bank
     if (sigma_scale is None and fit_scale or novelty) and vb.split("val"):
@@ -113,14 +123,14 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
     t0 = time.perf_counter()
     seqs = _predict(model, pairs_fn(cfg, bank, split), key=jax.random.fold_in(key, 2), **settings)
     seconds = time.perf_counter() - t0
-    rate = float(fps or bank.fps)
-    res = evaluate.compute_metrics(seqs, output_kind=cfg.data.output_kind, fps=rate, sigma_scale=sigma_scale)
+    sensor_fps = float(fps or bank.fps)
+    res = evaluate.compute_metrics(seqs, output_kind=cfg.data.output_kind, fps=sensor_fps, sigma_scale=sigma_scale)
     res["unscaled"] = metrics.uncertainty_metrics(*evaluate.sequence_errors(seqs))
     res["sigma_unscaled_mean_deg"] = float(np.degrees(evaluate.sequence_errors(seqs)[1].mean()))
     res.update(split=split, mode=mode, window=list(window) if mode == "online" else None,
                mc_samples=int(mc_samples) if not _is_ensemble(model) else None,
                ensemble_size=len(model) if _is_ensemble(model) else None,
-               fps=rate, perturb=perturb, seed=int(seed), config=cfg.name, sigma_scale=float(sigma_scale),
+               fps=sensor_fps, perturb=perturb, seed=int(seed), config=cfg.name, sigma_scale=float(sigma_scale),
                sigma_scale_source=source, predict_seconds=seconds)
     if novelty and val is not None:
         res["novelty"] = evaluate.novelty_metrics(*evaluate.fit_novelty(val, novelty_alpha), seqs)
@@ -128,7 +138,7 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
             res["novelty_cross"] = evaluate.novelty_metrics(*evaluate.fit_novelty(val, cross_alpha), seqs)
     if plots:
         res["plots"] = [str(p) for p in evaluate.write_plots(plots, seqs, res, output_kind=cfg.data.output_kind,
-                                                             fps=rate, sigma_scale=sigma_scale)]
+                                                             fps=sensor_fps, sigma_scale=sigma_scale)]
     return res, seqs
 
 

@@ -165,7 +165,13 @@ def targets(local_rot: Array, output_kind: str) -> Array:
     local_rot = jnp.asarray(local_rot, jnp.float32)
     if local_rot.shape[-3:] != (skeleton.NUM_JOINTS, 3, 3):
         raise ValueError(f"targets: local_rot must be (..., 24, 3, 3), got {local_rot.shape}")
-    r15 = jnp.take(local_rot, jnp.asarray(skeleton.PREDICTED_JOINTS), axis=-3)
+    return rotations_to_targets(jnp.take(local_rot, jnp.asarray(skeleton.PREDICTED_JOINTS), axis=-3), output_kind)
+
+
+def rotations_to_targets(r15: Array, output_kind: str) -> Array:
+    """(..., 15, 3, 3) rotations of the predicted joints -> (..., O) targets (as `targets` does for them)."""
+    _check_kind(output_kind)
+    r15 = jnp.asarray(r15, jnp.float32)
     y = rotations.so3_log(r15) if output_kind == "expmap" else encodings.encode(r15, output_kind)
     return y.reshape(y.shape[:-2] + (-1,))
 

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from imupose.core import configs, limits
-from imupose.geometry import features, rotations, skeleton
+from imupose.geometry import features, rate, rotations, skeleton
 from imupose.inference import mc_dropout as infer, novelty
 from imupose.core.errors import InputError
 
@@ -30,6 +30,8 @@ from imupose.core.errors import InputError
 # (30 + 20) / 60 s = 0.83 s plus one window's compute: about 1.15 s under that load. It stays under 1 s only
 # while a window takes < 167 ms, i.e. on an otherwise idle machine (not measured here).
 DEFAULT_STRIDE = 20
+# The same in seconds (1/3 s), converted at the model's rate (`rate.seconds_to_frames`): 20 frames at 60 Hz.
+DEFAULT_STRIDE_S = DEFAULT_STRIDE / 60.0
 NUM_PREDICTED = len(skeleton.PREDICTED_JOINTS)
 CSV_VALUES = 6 * 9  # six row-major 3x3 matrices per line
 CSV_VALUES_ACC = CSV_VALUES + 6 * 3  # ... optionally followed by six 3-vectors of acceleration
@@ -116,18 +118,21 @@ class StreamingPredictor:
     Args:
       model: a `checkpoint.LoadedModel` (its stored calibration scales sigma: meta["sigma_scale"] and the
         input-novelty term meta["novelty"]) or a (configs.Config, params) pair.
-      past, future: context frames before / after each emitted pose (paper: 130, 30).
-      stride: poses per window (default `DEFAULT_STRIDE`); latency grows with it, compute per pose falls.
+      past, future: context frames (at the model's rate) before / after each emitted pose; None =
+        `rate.ONLINE_WINDOW_S` (2.17 s, 0.5 s: the paper's 130, 30 at 60 Hz).
+      stride: poses per window, frames at the model's rate (default `DEFAULT_STRIDE_S`: 20 at 60 Hz); latency
+        grows with it, compute per pose falls.
       mc_samples: MC dropout passes M (1 = dropout off, deterministic, aleatoric sigma only).
       key: dropout key; window k uses fold_in(key, k). May be None when mc_samples == 1.
 
-    Inputs are at the model's frame rate (`config.data.fps`, 60 Hz for the shipped models).
+    Inputs are at the model's frame rate (`config.data.fps`, 60 Hz for the shipped models); for sensors at another
+    rate use `imupose.inference.stream_rates.ResampledStream`, which wraps this class.
     """
 
-    def __init__(self, model, *, past: int = 130, future: int = 30, stride: int | None = None,
+    def __init__(self, model, *, past: int | None = None, future: int | None = None, stride: int | None = None,
                  mc_samples: int = 4, key: jax.Array | None = None):
         self.config, self.params, self.calibration = _resolve(model)
-        stride = DEFAULT_STRIDE if stride is None else int(stride)
+        past, future, stride = stream_sizes(self.config.data.fps, past, future, stride)
         if past < 0 or future < 0 or stride < 1:
             raise ValueError(f"need past >= 0, future >= 0, stride >= 1; got {past}, {future}, {stride}")
         if mc_samples < 1:
@@ -237,6 +242,14 @@ class StreamingPredictor:
         return out
 
 
+def stream_sizes(model_fps: float, past=None, future=None, stride=None) -> tuple[int, int, int]:
+    """(past, future, stride) in frames at the model's rate; each None is its default in seconds
+    (`rate.ONLINE_WINDOW_S`, `DEFAULT_STRIDE_S`) converted at `model_fps`."""
+    p, f = rate.window_frames(rate.ONLINE_WINDOW_S, model_fps)
+    return (p if past is None else int(past), f if future is None else int(future),
+            max(rate.seconds_to_frames(DEFAULT_STRIDE_S, model_fps), 1) if stride is None else int(stride))
+
+
 def _confidence(sigma: np.ndarray) -> np.ndarray:
     from imupose.apps import predict  # one definition for files and streams
 
@@ -314,12 +327,13 @@ def _result_json(r: StreamResult) -> str:
                        "confidence": round(r.confidence, 6)})
 
 
-def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int = 130, future: int = 30,
+def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = None, future: int | None = None,
                stride: int | None = None, mc_samples: int = 4, seed: int = 0, fmt: str = "json",
-               calibration=None) -> dict:
+               calibration=None, fps: float | None = None) -> dict:
     """Streams poses for frames read line by line (the back-end of `imupose predict --stream`).
 
-    Input lines (blank lines and lines starting with '#' are skipped), at the model's frame rate, sensors in
+    Input lines (blank lines and lines starting with '#' are skipped), at `fps` (default: the model's rate; any
+    other rate is converted to the model's and the poses back, one per input line: `stream_rates`), sensors in
     `skeleton.SENSOR_NAMES` order:
       JSON: {"ori": [[[r00, r01, r02], [..], [..]], ... six matrices], "acc": [[ax, ay, az], ... six]}
             ("acc" optional, m/s^2; flat lists of 54 / 18 numbers are accepted too), or
@@ -333,8 +347,10 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int = 130, fut
     Args:
       model: `checkpoint.LoadedModel` or (Config, params).
       infile, outfile: text streams (e.g. sys.stdin, sys.stdout).
-      past, future, stride, mc_samples: as for `StreamingPredictor`.
+      past, future, stride, mc_samples: as for `StreamingPredictor` (frames at the model's rate; None = the
+        defaults in seconds).
       seed: dropout seed.
+      fps: rate of the input lines (Hz); None = the model's.
       fmt: output format; only "json" (JSON lines).
       calibration: None, an `imupose.io.sensor_calibration.SensorCalibration`, or the path of its JSON file.
 
@@ -346,8 +362,10 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int = 130, fut
     """
     if fmt != "json":
         raise InputError(f"--stream: unknown output format {fmt!r}; only 'json' (JSON lines) is supported")
-    pred = StreamingPredictor(model, past=past, future=future, stride=stride, mc_samples=mc_samples,
-                              key=jax.random.key(seed))
+    from imupose.inference import stream_rates  # it builds on this module
+
+    pred = stream_rates.make_stream(model, fps=fps, past=past, future=future, stride=stride,
+                                    mc_samples=mc_samples, key=jax.random.key(seed))
     cal = _load_calibration(calibration)
     written = 0
 
