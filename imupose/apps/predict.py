@@ -260,7 +260,7 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
     import sys
 
     from imupose.training import checkpoint as ckpt_lib
-    from imupose.inference import stream as stream_lib
+    from imupose.inference import stream as stream_lib, stream_rates
 
     if mc_samples < 1:
         raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
@@ -270,8 +270,9 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
     if window is None:
         window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds,
                                     rates.model_fps(loaded))
-    settings = dict(outfile=sys.stdout, past=window[0], future=window[1], stride=stride, mc_samples=mc_samples,
-                    seed=seed, calibration=calibration, fps=fps)
+    pred = stream_rates.make_stream(loaded, fps=fps, past=window[0], future=window[1], stride=stride,
+                                    mc_samples=mc_samples, key=jax.random.key(seed))
+    settings = dict(outfile=sys.stdout, mc_samples=mc_samples, seed=seed, calibration=calibration, predictor=pred)
     if input in (None, "-"):
         summary = stream_lib.run_stream(loaded, infile=sys.stdin, **settings)
     else:

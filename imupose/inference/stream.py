@@ -329,11 +329,11 @@ def _result_json(r: StreamResult) -> str:
 
 def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = None, future: int | None = None,
                stride: int | None = None, mc_samples: int = 4, seed: int = 0, fmt: str = "json",
-               calibration=None, fps: float | None = None) -> dict:
+               calibration=None, predictor=None) -> dict:
     """Streams poses for frames read line by line (the back-end of `imupose predict --stream`).
 
-    Input lines (blank lines and lines starting with '#' are skipped), at `fps` (default: the model's rate; any
-    other rate is converted to the model's and the poses back, one per input line: `stream_rates`), sensors in
+    Input lines (blank lines and lines starting with '#' are skipped), at the model's rate (or at any rate with a
+    `stream_rates.ResampledStream` as `predictor`: one pose per input line), sensors in
     `skeleton.SENSOR_NAMES` order:
       JSON: {"ori": [[[r00, r01, r02], [..], [..]], ... six matrices], "acc": [[ax, ay, az], ... six]}
             ("acc" optional, m/s^2; flat lists of 54 / 18 numbers are accepted too), or
@@ -350,7 +350,8 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
       past, future, stride, mc_samples: as for `StreamingPredictor` (frames at the model's rate; None = the
         defaults in seconds).
       seed: dropout seed.
-      fps: rate of the input lines (Hz); None = the model's.
+      predictor: the predictor to push the lines into (e.g. `stream_rates.make_stream(model, fps=...)`); None =
+        a `StreamingPredictor` of `model` with the settings above.
       fmt: output format; only "json" (JSON lines).
       calibration: None, an `imupose.io.sensor_calibration.SensorCalibration`, or the path of its JSON file.
 
@@ -362,10 +363,8 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
     """
     if fmt != "json":
         raise InputError(f"--stream: unknown output format {fmt!r}; only 'json' (JSON lines) is supported")
-    from imupose.inference import stream_rates  # it builds on this module
-
-    pred = stream_rates.make_stream(model, fps=fps, past=past, future=future, stride=stride,
-                                    mc_samples=mc_samples, key=jax.random.key(seed))
+    pred = predictor if predictor is not None else StreamingPredictor(
+        model, past=past, future=future, stride=stride, mc_samples=mc_samples, key=jax.random.key(seed))
     cal = _load_calibration(calibration)
     written = 0
 
