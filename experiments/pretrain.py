@@ -6,6 +6,12 @@ One short script (bank, config, checkpoint out) that runs the same on a 2-core C
     python experiments/pretrain.py --bank runs/bank-ds2 --config paper6 --workdir runs/pretrain-paper6 \
         --clean-minutes 60 --finetune-minutes 25 --export imupose/weights/paper6
 
+The training recipe is float32 matmuls at batch 16 (the config's). `--precision bfloat16` and
+`--batch-size B` choose another (both phases; the learning rate and its decay follow `--lr-rule`, by default
+lr x sqrt(B / 16)); `benchmarks/throughput.py` measures which setting trains fastest to the best accuracy
+(benchmarks/README.md, "Training throughput"). The default stays until that has been measured on a quiet
+machine.
+
 Each phase resumes from its own workdir after an interruption (re-run the same command); a phase whose
 `result.json` exists is skipped. Progress goes to WORKDIR/PHASE/metrics.jsonl.
 
@@ -26,7 +32,7 @@ import time
 
 from imupose.core.version import __version__
 from imupose.apps import bench
-from imupose.training import checkpoint, train
+from imupose.training import batch_scaling, checkpoint, train
 from imupose.core import configs
 from imupose.data import pipeline as data, subsets
 from imupose.network import model
@@ -83,6 +89,14 @@ def main(argv=None):
     p.add_argument("--finetune-minutes", type=float, default=25.0)
     p.add_argument("--eval-every", type=int, default=250, help="steps between validation passes")
     p.add_argument("--set", action="append", default=[], help="extra config overrides (both phases)")
+    p.add_argument("--precision", default=None, choices=sorted(model.MATMUL_DTYPES),
+                   help="matmul precision, model.matmul_dtype (default: the config's, float32)")
+    p.add_argument("--batch-size", type=int, default=None, metavar="B",
+                   help="sequences per step (default: the config's, 16); both phases' learning rate and decay "
+                        "steps follow --lr-rule (imupose.training.batch_scaling)")
+    p.add_argument("--lr-rule", default="sqrt", choices=batch_scaling.RULES,
+                   help="learning rate for --batch-size: lr x sqrt(B / 16) (sqrt, the default), x B / 16 "
+                        "(linear) or unchanged (none)")
     p.add_argument("--export", default=None, help="write fp16 weights + model card here")
     p.add_argument("--mc", type=int, default=20, help="MC-dropout samples of the test evaluation")
     p.add_argument("--val-clips", type=int, default=200, help="val clips for fitting the sigma scale")
@@ -97,11 +111,10 @@ def main(argv=None):
 
     bank = data.open_bank(a.bank)
     common = [f"train.eval_every={a.eval_every}", *a.set]
-    clean = configs.get_config(a.config, [*common, *CLEAN_AUGMENT, f"train.max_minutes={a.clean_minutes}"])
+    clean = _with_recipe(a, [*common, *CLEAN_AUGMENT, f"train.max_minutes={a.clean_minutes}"])
     r1 = _phase("clean", clean, a.workdir, bank)
-    fine = configs.get_config(
-        a.config, [*common, *FINETUNE_AUGMENT, f"train.max_minutes={a.finetune_minutes}",
-                   "train.learning_rate=0.0005"]
+    fine = _with_recipe(
+        a, [*common, *FINETUNE_AUGMENT, f"train.max_minutes={a.finetune_minutes}", "train.learning_rate=0.0005"]
     )
     r2 = _phase("finetune", fine, a.workdir, bank, init_from=str(pathlib.Path(a.workdir) / "clean"))
     print(json.dumps({"clean": {k: r1[k] for k in ("best_step", "best_val_loss")},
@@ -113,6 +126,20 @@ def main(argv=None):
             out = checkpoint.export_weights(pathlib.Path(a.workdir) / "finetune", a.export, dtype="float16")
             print(f"exported weights to {out}", flush=True)
         evaluate_and_card(out, pathlib.Path(a.workdir), bank, a, {"clean": r1, "finetune": r2})
+
+
+def _recipe(a, base: configs.TrainConfig) -> list[str]:
+    """The overrides of --precision and --batch-size (learning rate scaled from the phase's own)."""
+    out = [] if a.precision is None else [f"model.matmul_dtype={a.precision}"]
+    if a.batch_size is not None:
+        out += batch_scaling.scaled_train_overrides(base, a.batch_size, a.lr_rule)
+    return out
+
+
+def _with_recipe(a, overrides: list[str]) -> configs.Config:
+    """A phase's config: its overrides, then those of --precision/--batch-size (which win over --set)."""
+    base = configs.get_config(a.config, overrides)
+    return configs.get_config(a.config, [*overrides, *_recipe(a, base.train)])
 
 
 def _row(res: dict) -> str:
@@ -155,7 +182,8 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
         layers=cfg.model.num_layers, fps=bank.fps, window=cfg.data.window, input_kind=cfg.data.input_kind,
         output_kind=cfg.data.output_kind, num_params=f"{model.num_params(shipped.params):,}",
-        overrides=", ".join(f"`{s}`" for s in a.set) or "none", minutes=minutes, steps=steps, train_min=train_min,
+        overrides=", ".join(f"`{s}`" for s in [*a.set, *_recipe(a, configs.get_config(a.config, a.set).train)])
+        or "none", minutes=minutes, steps=steps, train_min=train_min,
         cpu=m["cpu"], cores=m["cores"],
         backend=m["backend"], command=report["command"], mc=a.mc, val_clips=a.val_clips,
         recal=f"\n- Calibration and metrics re-measured with: `{report['recalibrate_command']}`"

@@ -171,3 +171,20 @@ def test_limit_spreads_clips_over_the_split():
     assert subsets.spread([3, 4], 5) == [3, 4] and subsets.spread([1, 2], 0) == []
     contents = {subsets.content_of(names[i]) for i in subsets.spread(range(60), 3)}
     assert contents == {"run", "walk", "wave-left-hand"}, "a spread must not be one content's clips"
+
+
+def test_pretrain_recipe_options():
+    """--precision / --batch-size set both phases' matmul dtype and batch, with the learning rate (the
+    fine-tuning phase's own 5e-4 too) scaled by the sqrt rule; without them the configs are unchanged."""
+    import argparse
+
+    from imupose.core import configs
+
+    pre = _script("pretrain")
+    phase = ["train.max_minutes=1", "train.learning_rate=0.0005"]
+    a = argparse.Namespace(config="paper6", precision="bfloat16", batch_size=64, lr_rule="sqrt", set=[])
+    cfg = pre._with_recipe(a, phase)
+    assert cfg.model.matmul_dtype == "bfloat16" and cfg.train.batch_size == 64
+    assert abs(cfg.train.learning_rate - 0.001) < 1e-9 and cfg.train.decay_steps == 1250  # 5e-4 x sqrt(4)
+    plain = argparse.Namespace(config="paper6", precision=None, batch_size=None, lr_rule="sqrt", set=[])
+    assert pre._with_recipe(plain, phase) == configs.get_config("paper6", phase)
