@@ -9,7 +9,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from imupose.geometry import features, rotations, skeleton
+from imupose.geometry import features, root_motion, rotations, skeleton
 from imupose.geometry import rate
 from imupose.inference import mc_dropout as infer, rates
 from imupose.core import fileio
@@ -32,6 +32,9 @@ class PosePrediction(NamedTuple):
     input_distance: (T,) how unlike the model's calibration inputs each frame is (`imupose.inference.novelty`: 1 = a
       typical frame, > 2 rare in-domain, the sigma grows with it); NaN when the model has no novelty calibration.
     fps: frame rate of all of the above (Hz).
+    trans: (T, 3) SMPL root translation in metres (Y up), estimated from the pose by
+      `imupose.geometry.root_motion` (support foot held still, lowest foot on the floor y = 0; neutral SMPL legs).
+      The files store it in the AMASS layout (Z up, `amass_arrays`).
     """
 
     pose: np.ndarray
@@ -42,6 +45,7 @@ class PosePrediction(NamedTuple):
     root: np.ndarray
     input_distance: np.ndarray
     fps: float
+    trans: np.ndarray | None = None
 
 
 def confidence(sigma) -> np.ndarray:
@@ -147,7 +151,41 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     root = np.asarray(rotations.so3_log(np.asarray(ori, np.float32)[:, skeleton.SENSOR_JOINTS.index(0)]),
                       np.float32)
     dist = np.full(T, np.nan, np.float32) if p.input_distance is None else np.asarray(p.input_distance, np.float32)
-    return PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps))
+    pred = PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps))
+    return pred._replace(trans=root_motion.root_translation(global_pose(pred), fps))
+
+
+def global_pose(pred: PosePrediction) -> np.ndarray:
+    """(T, 24, 3, 3) float32 local rotations of a prediction with joint 0 = the measured pelvis orientation."""
+    rot = np.array(rotations.so3_exp(np.asarray(pred.pose, np.float32)), np.float32)
+    rot[:, 0] = np.asarray(rotations.so3_exp(np.asarray(pred.root, np.float32)), np.float32)
+    return rot
+
+
+def prediction_trans(pred: PosePrediction) -> np.ndarray:
+    """(T, 3) root translation of a prediction (computed from the pose when the prediction has none)."""
+    if pred.trans is not None:
+        return np.asarray(pred.trans, np.float32)
+    return root_motion.root_translation(global_pose(pred), pred.fps)
+
+
+def amass_arrays(pred: PosePrediction) -> dict:
+    """The AMASS/SMPL layout of a prediction (Z-up world, as AMASS stores it; `imupose.io.amass` reads it back).
+
+    poses: (T, 72) axis-angle radians, root orientation first, then the 23 body joints in SMPL order.
+    trans: (T, 3) metres, Z up; the lowest foot is at height 0 (see `PosePrediction.trans`).
+    betas: (10,) zeros (neutral shape); gender: "neutral"; mocap_framerate: Hz.
+    """
+    from imupose.io import amass
+
+    rot = global_pose(pred).astype(np.float64)
+    C = amass.R_YUP_ZUP
+    rot[:, 0] = C.T @ rot[:, 0]
+    poses = np.asarray(rotations.so3_log(rot), np.float64).reshape(len(rot), 72)
+    j0 = np.asarray(skeleton.OFFSETS[0], np.float64)
+    trans = (j0 + prediction_trans(pred).astype(np.float64)) @ C - j0  # inverse of amass.read_amass's mapping
+    return {"poses": poses.astype(np.float32), "trans": trans.astype(np.float32), "betas": np.zeros(10, np.float32),
+            "gender": np.array("neutral"), "mocap_framerate": np.float64(pred.fps)}
 
 
 def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> pathlib.Path:
@@ -156,8 +194,9 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
     suffix = out.suffix.lower()
     info = dict(info or {})
     if suffix == ".npz":
-        arrays = {k: getattr(pred, k) for k in PosePrediction._fields if k != "fps"}
+        arrays = {k: getattr(pred, k) for k in PosePrediction._fields if k not in ("fps", "trans")}
         arrays["fps"] = np.float64(pred.fps)
+        arrays.update(amass_arrays(pred))  # poses, trans, betas, gender, mocap_framerate
         arrays["joint_names"] = np.array(skeleton.JOINT_NAMES)
         arrays["predicted_joints"] = np.array(skeleton.PREDICTED_JOINTS, np.int32)
 
@@ -165,10 +204,15 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
     elif suffix == ".json":
-        obj = {k: np.asarray(getattr(pred, k)).round(6).tolist() for k in PosePrediction._fields if k != "fps"}
+        obj = {k: np.asarray(getattr(pred, k)).round(6).tolist() for k in PosePrediction._fields
+               if k not in ("fps", "trans")}
+        obj.update({k: (np.asarray(v).round(6).tolist() if k != "gender" else str(v)) for k, v in
+                    amass_arrays(pred).items()})
         obj.update(fps=pred.fps, joint_names=list(skeleton.JOINT_NAMES),
                    predicted_joints=list(skeleton.PREDICTED_JOINTS), info=info,
-                   units={"pose": "axis-angle radians (SMPL local)", "sigma": "radians (exp-map components)"})
+                   units={"pose": "axis-angle radians (SMPL local)", "sigma": "radians (exp-map components)",
+                          "poses": "axis-angle radians, AMASS layout (root first, Z-up world)",
+                          "trans": "metres, AMASS layout (Z up), lowest foot at z = 0"})
 
         def write(tmp):
             with open(tmp, "w") as f:
@@ -177,9 +221,8 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
         from imupose.io import bvh
         from imupose.io.motion import Motion
 
-        rot = np.array(rotations.so3_exp(pred.pose), np.float32)
-        rot[:, 0] = np.asarray(rotations.so3_exp(pred.root), np.float32)  # show the measured heading
-        motion = Motion(rot=rot, fps=pred.fps, name="imupose predict")
+        # the measured heading, and the pelvis walked over the floor by the support foot
+        motion = Motion(rot=global_pose(pred), fps=pred.fps, name="imupose predict", trans=prediction_trans(pred))
 
         def write(tmp):
             bvh.write_smpl_bvh(motion, tmp)
