@@ -94,6 +94,8 @@ def main(argv=None):
     p.add_argument("--bank", required=True)
     p.add_argument("--workdir", required=True)
     p.add_argument("--checkpoint", default="paper6", help="model for the predicted-pose rows ('' to skip)")
+    p.add_argument("--max-predicted", type=int, default=40,
+                   help="predicted-pose rows on at most this many clips, evenly spread (CPU time; 0 = all)")
     a = p.parse_args(argv)
     t0 = time.time()
     bank = data.open_bank(a.bank)
@@ -107,13 +109,16 @@ def main(argv=None):
 
         loaded = checkpoint.load_model(a.checkpoint)
     rows = []
-    for i in idx:
+    every = idx if not a.max_predicted or len(idx) <= a.max_predicted else \
+        [idx[k] for k in np.linspace(0, len(idx) - 1, a.max_predicted).round().astype(int)]
+    for n, i in enumerate(idx):
         m = bank.motion(i)
         ratio = legs.get(m.name, float("nan")) / tmpl
         row = {"name": m.name, "content": content_of(m.name), "frames": m.num_frames, "leg_ratio": ratio}
         sources = {"truth_pose": m.rot}
-        if loaded is not None:
+        if loaded is not None and i in every:
             sources["predicted_pose"] = predicted_rotations(loaded, m)
+            print(f"[{n + 1}/{len(idx)}] {m.name.rsplit('/', 1)[-1]}", flush=True)
         for key, rot in sources.items():
             est = root_motion.root_translation(rot, m.fps).astype(np.float64)
             row[key] = {"raw": errors(est, m.trans), "scaled": errors(est * ratio, m.trans)}
@@ -123,8 +128,10 @@ def main(argv=None):
            "seconds": time.time() - t0, "rows": rows}
     lines = ["| pose | content | clips | error raw (m) | error scaled (m) | drift raw (m / 10 m) | "
              "drift scaled (m / 10 m) | path est / truth (scaled) |", "|---|---|---|---|---|---|---|---|"]
-    for key in [k for k in ("truth_pose", "predicted_pose") if k in rows[0]]:
-        res[key] = summarise(rows, key)
+    for key in ("truth_pose", "predicted_pose"):
+        if not any(key in r for r in rows):
+            continue
+        res[key] = summarise([r for r in rows if key in r], key)
         for c, s in res[key].items():
             lines.append(f"| {key.replace('_', ' ')} | {c} | {s['clips']} | {s['raw_mean_error_m']:.2f} | "
                          f"{s['scaled_mean_error_m']:.2f} | {s['raw_drift_per_10m']:.2f} | "

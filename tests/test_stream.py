@@ -177,6 +177,20 @@ def test_run_stream_json_and_csv_lines(tiny, frames):
         assert 0 < r["confidence"] <= 1 and np.all(np.asarray(r["sigma"]) > 0)
 
 
+def test_run_stream_calls_on_result_with_the_pelvis_orientation_and_latency(tiny, frames):
+    n = 9
+    got = []
+    text = "\n".join(json.dumps({"ori": R.tolist()}) for R in frames[:n])
+    out = io.StringIO()
+    stream.run_stream(tiny, infile=io.StringIO(text), outfile=out, past=3, future=2, stride=2, mc_samples=1,
+                      on_result=lambda r, root, lat: got.append((r, root, lat)))
+    assert [r.frame_index for r, _, _ in got] == list(range(n)) == [json.loads(x)["frame"] for x in
+                                                                     out.getvalue().splitlines()]
+    for r, root, lat in got:
+        np.testing.assert_allclose(root, frames[r.frame_index, skeleton.ROOT_SENSOR], atol=1e-6)
+        assert 0 <= lat < 60
+
+
 def test_run_stream_applies_calibration(tiny, frames):
     rng = np.random.default_rng(0)
     R_T_I = np.asarray(rotations.so3_exp(rng.normal(size=(6, 3)).astype(np.float32)), np.float64)

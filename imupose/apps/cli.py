@@ -119,7 +119,14 @@ def _cmd_predict(a):
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
         sensor_map=a.sensor_map, seed=a.seed, stride=a.stride, window_seconds=a.window_seconds, fps=a.fps,
+        view=a.view, port=a.port,
     )
+
+
+def _cmd_view(a):
+    from imupose.apps import view
+
+    view.run_view(a.prediction, truth=a.truth, truth_clip=a.truth_clip, port=a.port)
 
 
 def _cmd_calibrate(a):
@@ -223,7 +230,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate`")
     s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--view", action="store_true",
+                   help="--stream: also show the poses live in the browser viewer (needs the [view] extra)")
+    s.add_argument("--port", type=int, default=0, help="--view: viewer port on 127.0.0.1 (0 = a free port)")
     s.set_defaults(func=_cmd_predict)
+
+    s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH")
+    s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz or a .bvh")
+    s.add_argument("--truth", default=None, help="overlay: a .bvh or AMASS .npz file, or a motion bank directory")
+    s.add_argument("--truth-clip", default=None, help="--truth BANK: clip index or part of its name (default 0)")
+    s.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default 0: a free port)")
+    s.set_defaults(func=_cmd_view)
 
     s = sub.add_parser("calibrate", parents=[common], help="sensor-to-segment calibration from a static pose (eq. 2)")
     s.add_argument("--input", required=True)

@@ -234,7 +234,7 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
 
 def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=None,
                 mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
-                stride=None, *, window_seconds=None, fps=None) -> PosePrediction | dict:
+                stride=None, *, window_seconds=None, fps=None, view=False, port=0) -> PosePrediction | dict:
     """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
 
     The output has one pose per input frame, at the recording's rate: a model trained at another rate gets the
@@ -243,12 +243,16 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     instead (default `rate.ONLINE_WINDOW_S`, 2.17 s and 0.5 s). With `stream`, frames are read line by line from
     `input` (default stdin) at `fps` (default: the model's rate) and one JSON line per input frame is written to
     stdout as soon as it is available (`stream.run_stream`); `mc_samples` defaults to 4 there and to 20 otherwise.
+    With `view` (stream only), the poses are also drawn live in the browser viewer (`imupose.apps.view`, on
+    127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM.
     """
     from imupose.training import checkpoint as ckpt_lib
 
+    if view and not stream:
+        raise InputError("--view: only with --stream (for a file, run `imupose view OUT.npz` on the output)")
     if stream:
         return _run_stream(checkpoint, input, window, 4 if mc_samples is None else mc_samples, seed,
-                           calibration, stride, window_seconds, fps)
+                           calibration, stride, window_seconds, fps, view=view, port=port)
     mc_samples = 20 if mc_samples is None else mc_samples
     if input is None or input == "-":
         raise InputError("--input: a recording file is required")
@@ -299,7 +303,7 @@ def novelty_summary(input_distance) -> str:
 
 
 def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride, window_seconds=None,
-                fps=None) -> dict:
+                fps=None, view=False, port=0) -> dict:
     import sys
 
     from imupose.training import checkpoint as ckpt_lib
@@ -309,18 +313,35 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
         raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
     if fps is not None and not fps > 0:
         raise InputError(f"--fps: must be a positive number, got {fps}")
-    loaded = ckpt_lib.load_model(checkpoint)
-    if window is None:
-        window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds,
-                                    rates.model_fps(loaded))
-    pred = stream_rates.make_stream(loaded, fps=fps, past=window[0], future=window[1], stride=stride,
-                                    mc_samples=mc_samples, key=jax.random.key(seed))
-    settings = dict(outfile=sys.stdout, mc_samples=mc_samples, seed=seed, calibration=calibration, predictor=pred)
-    if input in (None, "-"):
-        summary = stream_lib.run_stream(loaded, infile=sys.stdin, **settings)
-    else:
-        with open(input, encoding="utf-8") as src:
-            summary = stream_lib.run_stream(loaded, infile=src, **settings)
-    print(f"imupose predict --stream: {summary.get('poses')} poses from {summary.get('frames')} frames",
-          file=sys.stderr)
+    viewer = None
+    if view:
+        from imupose.apps import view as view_lib
+
+        viewer = view_lib.Viewer(port, title="imupose live")
+    try:
+        loaded = ckpt_lib.load_model(checkpoint)
+        if window is None:
+            window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds,
+                                        rates.model_fps(loaded))
+        pred = stream_rates.make_stream(loaded, fps=fps, past=window[0], future=window[1], stride=stride,
+                                        mc_samples=mc_samples, key=jax.random.key(seed))
+        settings = dict(outfile=sys.stdout, mc_samples=mc_samples, seed=seed, calibration=calibration,
+                        predictor=pred, on_result=None if viewer is None else viewer.live_pose)
+        if viewer is not None:
+            viewer.live_start(float(fps or rates.model_fps(loaded)))
+            print(f"imupose predict --stream: live view at {viewer.url}", file=sys.stderr, flush=True)
+        if input in (None, "-"):
+            summary = stream_lib.run_stream(loaded, infile=sys.stdin, **settings)
+        else:
+            with open(input, encoding="utf-8") as src:
+                summary = stream_lib.run_stream(loaded, infile=src, **settings)
+        print(f"imupose predict --stream: {summary.get('poses')} poses from {summary.get('frames')} frames",
+              file=sys.stderr, flush=True)
+        if viewer is not None:
+            print("imupose predict --stream: stream ended; the viewer stays up (Ctrl-C to stop)", file=sys.stderr,
+                  flush=True)
+            view_lib.wait_for_signal()
+    finally:
+        if viewer is not None:
+            viewer.stop()
     return summary

@@ -19,10 +19,11 @@ from imupose.geometry import skeleton
 # Contact points per leg: (ankle, toe) joints of the left and the right leg (SMPL indices).
 FOOT_POINTS = ((7, 10), (8, 11))
 # Support score = height (m) + SPEED_WEIGHT * horizontal speed (m/s) relative to the pelvis: a foot
-# that moves at 1 m/s counts as 10 cm higher.
-SPEED_WEIGHT = 0.1
-# The other foot takes over the support only when its score is this much lower (m).
-HANDOVER_MARGIN = 0.01
+# that moves at 1 m/s counts as 3 cm higher. The other foot takes over the support only when its score
+# is HANDOVER_MARGIN (m) lower. Both picked on the val split of the ds2 bank's walks and runs
+# (`experiments/root_motion.py`; a larger speed weight hands over too early in walks, a smaller margin flickers).
+SPEED_WEIGHT = 0.03
+HANDOVER_MARGIN = 0.03
 
 
 def joint_positions(rot, offsets=skeleton.OFFSETS, parents=skeleton.PARENTS) -> np.ndarray:

@@ -329,7 +329,7 @@ def _result_json(r: StreamResult) -> str:
 
 def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = None, future: int | None = None,
                stride: int | None = None, mc_samples: int = 4, seed: int = 0, fmt: str = "json",
-               calibration=None, predictor=None) -> dict:
+               calibration=None, predictor=None, on_result=None) -> dict:
     """Streams poses for frames read line by line (the back-end of `imupose predict --stream`).
 
     Input lines (blank lines and lines starting with '#' are skipped), at the model's rate (or at any rate with a
@@ -354,6 +354,9 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
         a `StreamingPredictor` of `model` with the settings above.
       fmt: output format; only "json" (JSON lines).
       calibration: None, an `imupose.io.sensor_calibration.SensorCalibration`, or the path of its JSON file.
+      on_result: None, or a callable on_result(result, root, latency_s) called for every pose after it is
+        written: the `StreamResult`, the (3, 3) pelvis-sensor orientation R_world_pelvis of its frame, and
+        the wall-clock seconds from reading that frame's line to writing its pose (the live viewer uses it).
 
     Returns:
       {"frames": frames read, "poses": poses written, "windows": windows run, "compute_s_mean": ...}
@@ -367,6 +370,7 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
         model, past=past, future=future, stride=stride, mc_samples=mc_samples, key=jax.random.key(seed))
     cal = _load_calibration(calibration)
     written = 0
+    pending: dict[int, tuple[np.ndarray, float]] = {}  # frame -> (pelvis orientation, time read), for on_result
 
     def emit(results):
         nonlocal written
@@ -374,6 +378,9 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
             outfile.write(_result_json(r) + "\n")
             outfile.flush()
             written += 1
+            if on_result is not None:
+                root, t_read = pending.pop(r.frame_index, (np.eye(3, dtype=np.float32), time.perf_counter()))
+                on_result(r, root, time.perf_counter() - t_read)
 
     for lineno, line in enumerate(infile, 1):
         text = line.strip()
@@ -382,6 +389,8 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
         ori, acc = _parse_line(text, lineno, pred.use_acc and cal is None)
         if cal is not None:
             ori, acc = _apply_calibration(cal, ori, acc, lineno, pred.use_acc)
+        if on_result is not None:
+            pending[pred.frames_received] = (np.array(ori[skeleton.ROOT_SENSOR], np.float32), time.perf_counter())
         emit(pred.push(ori, acc))
     emit(pred.flush())
     return {"frames": pred.frames_received, "poses": written, "windows": pred.windows_run,

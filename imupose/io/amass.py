@@ -49,6 +49,19 @@ def read_amass(source, name: str | None = None) -> Motion:
         raise errors.InputError(f"{name}: cannot read npz (bad array: {type(e).__name__}: {e})") from None
     if fps is None:
         raise errors.InputError(f"{name}: no 'mocap_framerate' or 'mocap_frame_rate' key")
+    return motion_from_arrays(poses, trans, fps, name)
+
+
+def motion_from_arrays(poses, trans, fps: float, name: str = "<amass>") -> Motion:
+    """AMASS-layout arrays -> a Y-up SMPL-24 `Motion` (the body of `read_amass`).
+
+    Args:
+      poses: (T, 72 | 156 | ...) axis-angle radians, root orientation first, in AMASS's Z-up world.
+      trans: (T, 3) metres, Z up, or None (an error: AMASS motion has a translation).
+      fps: frame rate (Hz).
+    """
+    poses = np.asarray(poses, np.float64)
+    trans = None if trans is None else np.asarray(trans, np.float64)
     if not fps > 0 or not np.isfinite(fps):
         raise errors.InputError(f"{name}: bad frame rate {fps}")
     if poses.ndim != 2 or poses.shape[1] < 66 or poses.shape[1] % 3:
