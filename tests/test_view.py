@@ -22,7 +22,6 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO, SHARED_DATA
 from imupose.apps import predict
 from imupose.apps import view
 from imupose.core.errors import InputError
@@ -30,6 +29,7 @@ from imupose.geometry import rotations, skeleton
 from imupose.io import bvh
 from imupose.simulation import sensors, synth
 
+REPO = pathlib.Path(__file__).resolve().parents[1]
 CHROMIUM = os.environ.get("IMUPOSE_CHROMIUM", "/usr/bin/chromium")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -320,10 +320,8 @@ def _moving_skeleton(browser, pred_file, shot_name, args=()):
         assert srv.stop() == 0
 
 
-def test_real_transpose_recording_in_the_viewer(browser, tmp_path):
-    rec = SHARED_DATA / "real-imu" / "transpose_example" / "ori.pt"
-    if not rec.exists():
-        pytest.skip(f"shared data not found at {rec} (set IMUPOSE_SHARED_DATA)")
+def test_real_transpose_recording_in_the_viewer(browser, shared_data, tmp_path):
+    rec = shared_data / "real-imu" / "transpose_example" / "ori.pt"
     out = tmp_path / "transpose.npz"
     r = subprocess.run([sys.executable, "-m", "imupose", "predict", "--checkpoint", "paper6", "--input", str(rec),
                         "--format", "transpose", "--out", str(out)], env=ENV, cwd=REPO, capture_output=True,
