@@ -106,6 +106,8 @@ def main(argv=None):
     p.add_argument("--recalibrate", action="store_true",
                    help="with --export: keep the exported weights, only re-fit the calibration and re-measure")
     a = p.parse_args(argv)
+    # the command recorded with the weights: this one, also when main() is called with its arguments
+    a.command = " ".join(["python", *sys.argv] if argv is None else ["python", "experiments/pretrain.py", *argv])
     if a.recalibrate and not a.export:
         p.error("--recalibrate needs --export DIR (the shipped-weights directory to recalibrate)")
 
@@ -171,7 +173,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     report = {"test_offline_mc": res, "fp16_minus_fp32_dropout_off_deg": delta,
               "fp32_dropout_off": det32["mpjae_deg"], "fp16_dropout_off": det16["mpjae_deg"],
               "training": {"phases": phases, "wall_minutes": train_min, "machine": bench.machine_info()},
-              "command": " ".join(["python", *sys.argv]), "bank": str(a.bank), "bank_summary": bank.summary()}
+              "command": a.command, "bank": str(a.bank), "bank_summary": bank.summary()}
     if a.recalibrate and (out / "test_metrics.json").is_file():  # keep the command that trained the weights
         report["recalibrate_command"] = report["command"]
         report["command"] = json.loads((out / "test_metrics.json").read_text())["command"]

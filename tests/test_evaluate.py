@@ -46,8 +46,11 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     assert set(res["mpjae_deg"]) == {"distal", "tracking", "other", "all"}
     assert res["sequences"] == len(small_bank.split("test")) and res["mc_samples"] == 3
     assert res["sigma_scale"] > 0 and np.isfinite(res["nll"])
-    # After sigma-scaling on val the stored file exists and coverage moved towards 0.683.
-    assert (model_dir / "calibration.json").is_file()
+    # Sigma-scaling, fitted on val, moves the test split's 1-sigma coverage towards 0.683 and lowers its NLL
+    # (an untrained model's sigma is far off, so the effect is large).
+    unscaled = res["unscaled"]
+    assert abs(res["coverage_1sigma"] - 0.683) < abs(unscaled["coverage_1sigma"] - 0.683) - 0.05, (res, unscaled)
+    assert res["nll"] < unscaled["nll"]
     # What is stored is the input-novelty calibration (its jointly fitted scale and exponent), which
     # inference then applies; the plain scale is reported next to it.
     stored = json.loads((model_dir / "calibration.json").read_text())

@@ -1,8 +1,11 @@
 """The experiment scripts end to end on a tiny on-disk bank, with tiny models and a few training steps.
 
 The bank: procedural motions written as Bandai-style BVH names (contents walk / run / wave-left-hand),
-prepared at 30 fps. All tests share one models directory, so a config trained by one script (same
-overrides, budget and bank) is reused by the next, as the scripts do with --models-dir.
+prepared at 30 fps (`content_bank` in conftest.py). One test per script; all share one session-scoped models
+directory, so a config trained by one script (same overrides, budget and bank) is reused by the next, as the
+scripts do with --models-dir. The script tests form one xdist group (pyproject: --dist loadgroup), so under
+`-n 2` they run in this order on one worker and each config trains once; run alone, a script trains what it
+needs, and the assertions about sharing check what the earlier scripts of this session left.
 """
 
 import importlib.util
@@ -12,14 +15,17 @@ import pathlib
 import pytest
 
 from imupose.data import bank as bank_lib
-from imupose.simulation import perturb, synth
 from imupose.data import subsets
-from imupose.io import bvh
+from imupose.simulation import perturb
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parents[1] / "experiments"
-PLAN = (("walk", "walk", 5), ("run", "turn", 4), ("wave-left-hand", "wave", 3))
 TINY = ["--budget", "3", "--mc", "2", "--set", "model.dense=16", "--set", "model.hidden=8",
         "--set", "data.window=40", "--set", "train.batch_size=4", "--set", "train.eval_every=3"]
+
+
+def SCRIPTS(test):
+    """The script tests: slow (each trains or evaluates tiny models), and one xdist group, run in file order."""
+    return pytest.mark.slow(pytest.mark.xdist_group("experiment-scripts")(test))
 
 
 def _script(name: str):
@@ -29,28 +35,36 @@ def _script(name: str):
     return mod
 
 
-@pytest.fixture(scope="module")
-def env(tmp_path_factory):
+@pytest.fixture(scope="session")
+def env(content_bank, tmp_path_factory):
+    """The bank, the shared models directory, and `ran`: each script's results, in the order they ran."""
     root = tmp_path_factory.mktemp("experiments")
-    src = root / "bvh"
-    src.mkdir()
-    for content, kind, n in PLAN:
-        for i in range(n):
-            m = synth.generate(100 * len(content) + i, kind, 2.5, 30.0)
-            bvh.write_smpl_bvh(m, src / f"dataset-2_{content}_x_{i:03d}.bvh")
-    bank_dir = root / "bank"
-    bank_lib.prepare([str(src)], str(bank_dir), fps=30.0, split=(50, 25, 25), workers=1, progress=False)
-    return {"bank": bank_dir, "models": root / "models", "root": root}
+    return {"bank": content_bank, "models": root / "models", "root": root, "ran": {}}
 
 
 def _run(env, name, *extra):
     work = env["root"] / name
+    before = set(env["models"].iterdir()) if env["models"].is_dir() else set()
     _script(name).main(["--bank", str(env["bank"]), "--workdir", str(work), "--models-dir", str(env["models"]),
                         *TINY, *extra])
     res = json.loads((work / "results.json").read_text())
     assert res["experiment"] == name and res["budget"] == "3"
     assert (work / "table.md").read_text().count("|") > 10
+    env["ran"][name] = res
+    env["before"] = before
     return res, work
+
+
+def _shared(env, info: dict, earlier: str, path) -> None:
+    """`info` (a model a script used) is reused from the models directory iff it was there before the script ran;
+    when the script `earlier` ran before in this session, it is that script's model (`path` into its results)."""
+    wd = pathlib.Path(info["workdir"])
+    assert info["reused"] == (wd in env["before"]), info
+    if earlier in env["ran"]:
+        ref = env["ran"][earlier]
+        for key in path:
+            ref = ref[key]
+        assert info["reused"] and wd == pathlib.Path(ref), (info, earlier)
 
 
 def test_content_parsing_and_hold_out(env):
@@ -81,6 +95,7 @@ def test_content_families_and_clips(env):
     assert len(subsets.content_clips(b, ["walk"], max_clips=2).split("test")) == 2
 
 
+@pytest.mark.slow
 def test_geometry_perturbation_changes_accelerations_only(env):
     import numpy as np
 
@@ -98,39 +113,55 @@ def test_geometry_perturbation_changes_accelerations_only(env):
     assert np.abs(np.concatenate(moved)[..., 45:] - np.concatenate(clean)[..., 45:]).max() > 1e-3
 
 
-def test_all_scripts_share_models(env):
-    """Every script once, in one process so that they share the trained models and compiled functions
-    (paper6 and dip9acc train once; experiment 6's seen-contents model is experiment 8's MC model)."""
+@SCRIPTS
+def test_table1(env):
     res, _ = _run(env, "table1", "--configs", "paper6,dip9acc")
     assert set(res["models"]) == {"paper6", "dip9acc"}
-    res_t1_paper6 = res["models"]["paper6"]["train"]["workdir"]
     m = res["models"]["paper6"]["test"]
     assert set(m["mpjae_deg"]) >= {"distal", "tracking", "other"} and "coverage_1sigma" in m["unscaled"]
     assert res["status"] == "not a real budget"
 
+
+@SCRIPTS
+def test_table3_fps(env):
     res, _ = _run(env, "table3_fps", "--rates", "60,30")
     assert set(res["rates"]) == {"60", "30"}
     assert res["rates"]["60"]["note"] == "interpolated" and res["capture_fps"] == 30.0
-    assert res["model"]["reused"]  # table 1's paper6
+    _shared(env, res["model"], "table1", ("models", "paper6", "train", "workdir"))  # table 1's paper6
 
+
+@SCRIPTS
+def test_table4_magnetic(env):
     res, _ = _run(env, "table4_magnetic", "--configs", "paper6")
     assert set(res["models"]["paper6"]) >= {"none", "magnetic"}
 
+
+@SCRIPTS
+def test_window_grid(env):
     res, work = _run(env, "window_grid", "--past", "5", "--future", "0,5")
     assert len(res["mpjae_all_deg"]) == 1 and len(res["jerk"][0]) == 2
     assert (work / "window_grid.png").stat().st_size > 1000
 
+
+@SCRIPTS
+def test_uncertainty(env):
     res, work = _run(env, "uncertainty")
     assert (work / "reliability_before_after.png").stat().st_size > 1000
-    assert (work / "plots" / "sigma_bands.png").is_file()
+    assert (work / "plots" / "sigma_bands.png").stat().st_size > 1000
     assert len(res["results"]) == 2
 
+
+@SCRIPTS
+def test_accel_robustness(env):
     res, _ = _run(env, "accel_robustness")
     p6 = res["models"]["paper6"]
     # Orientation-only inputs do not see bone lengths or sensor placement.
     assert p6["both"]["mpjae_deg"]["all"] == pytest.approx(p6["nominal"]["mpjae_deg"]["all"], abs=1e-3)
     assert set(res["models"]["dip9acc"]) >= {"nominal", "bone lengths", "sensor placement", "both"}
 
+
+@SCRIPTS
+def test_domain_shift(env):
     res, work = _run(env, "domain_shift", "--finetune-budget", "3", "--calibration-holdouts", "walk")
     assert res["content"] == "run" and len(res["results"]) == 4
     assert res["finetune_model"]["init_from"]
@@ -142,17 +173,28 @@ def test_all_scripts_share_models(env):
     held_x = res["results"]["before fine-tuning / held-out run"]["novelty_cross"]
     assert held_x["alpha"] == pytest.approx(cross["alpha"], abs=1e-6)
     assert "cross-content α" in (work / "table.md").read_text()
+
+
+@SCRIPTS
+def test_cross_content(env):
     cc, _ = _run(env, "cross_content", "--families", "wave")
     fam = cc["cross_content"]["families"]["wave"]
     assert fam["contents"] == ["wave-left-hand"] and fam["unseen_clips"] == 3
     assert cc["cross_content"]["alpha"] == pytest.approx(fam["alpha"]) and 0 <= fam["alpha"] <= 3
     assert 0 <= fam["coverage_1sigma_unseen"] <= 1
+
+
+@SCRIPTS
+def test_ensemble(env):
     ens, _ = _run(env, "ensemble", "--k", "2", "--member-set", "model.hidden=8")
-    assert ens["mc_model"]["workdir"] == res["base_model"]["workdir"]  # experiment 6's model, shared
+    _shared(env, ens["mc_model"], "domain_shift", ("base_model", "workdir"))  # experiment 6's seen-contents model
     assert len(ens["methods"]) == 3
 
+
+@SCRIPTS
+def test_bf16_accuracy(env):
     bf, _ = _run(env, "bf16_accuracy")
-    assert bf["models"]["float32"]["train"]["workdir"] == res_t1_paper6  # table 1's float32 paper6, shared
+    _shared(env, bf["models"]["float32"]["train"], "table1", ("models", "paper6", "train", "workdir"))
     assert set(bf["bf16_minus_fp32_deg"]["dropout off"]) == {"distal", "tracking", "other", "all"}
 
 

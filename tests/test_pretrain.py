@@ -1,0 +1,76 @@
+"""experiments/pretrain.py, which made the shipped weights, end to end at a tiny budget: two 3-step phases on
+the small content bank, export to a temporary folder, evaluation and model card; nothing goes into
+imupose/weights."""
+
+import importlib.util
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from imupose.core.version import __version__
+from imupose.data import bank as bank_lib
+from imupose.training import checkpoint
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+TINY = ["--set", "model.dense=16", "--set", "model.hidden=8", "--set", "data.window=40", "--set", "data.fps=30",
+        "--set", "train.batch_size=4", "--set", "train.max_steps=3", "--clean-minutes", "0",
+        "--finetune-minutes", "0", "--eval-every", "3", "--mc", "2", "--val-clips", "2"]
+
+
+def _pretrain():
+    spec = importlib.util.spec_from_file_location("experiments_pretrain", REPO / "experiments" / "pretrain.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _weights_listing():
+    root = REPO / "imupose" / "weights"
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob("*")}
+
+
+@pytest.mark.slow
+def test_pretrain_tiny_budget_exports_a_loadable_model(content_bank, tmp_path, capsys):
+    shipped_before = _weights_listing()
+    work, out = tmp_path / "work", tmp_path / "weights" / "tinyp"
+    argv = ["--bank", str(content_bank), "--config", "paper6", "--workdir", str(work), "--export", str(out), *TINY]
+    pretrain = _pretrain()
+    pretrain.main(argv)
+
+    clean = json.loads((work / "clean" / "result.json").read_text())
+    fine = json.loads((work / "finetune" / "result.json").read_text())
+    assert clean["steps"] == fine["steps"] == 3 and clean["runs"] == fine["runs"] == 1
+    assert clean["config"]["data"]["augment"]["noise_deg"] == 0.0  # sensor noise only while fine-tuning
+    assert fine["config"]["data"]["augment"]["noise_deg"] == 1.0
+    assert fine["config"]["train"]["learning_rate"] == pytest.approx(5e-4)
+
+    params = np.load(out / "params.npz")
+    assert {params[k].dtype for k in params.files} == {np.dtype(np.float16)}
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["imupose_version"] == __version__ and meta["dtype"] == "float16"
+    loaded = checkpoint.load_model(out)
+    assert loaded.config.model.hidden == 8 and loaded.config.data.input_kind == "paper6"
+    report = json.loads((out / "test_metrics.json").read_text())
+    res = report["test_offline_mc"]
+    assert res["mc_samples"] == 2 and res["sequences"] == len(bank_lib.Bank(content_bank).split("test"))
+    assert loaded.meta["sigma_scale"] == pytest.approx(res["novelty"]["scale"])  # the stored calibration
+    assert loaded.meta["novelty"] is not None
+    # float16 weights change a 3-step model's predictions by far less than a degree
+    assert max(abs(v) for v in report["fp16_minus_fp32_dropout_off_deg"].values()) < 0.5
+    card = (out / "README.md").read_text()
+    assert "`tinyp`" in card and "hidden **8**" in card and "CC BY-NC 4.0" in card
+    assert f"{res['mpjae_deg']['distal']:.2f}" in card
+
+    # Re-running the command skips the finished phases; --recalibrate keeps the weights and the original command.
+    weights = (out / "params.npz").read_bytes()
+    capsys.readouterr()
+    pretrain.main([*argv, "--recalibrate"])
+    printed = capsys.readouterr().out
+    assert "[clean] already done" in printed and "[finetune] already done" in printed
+    assert (out / "params.npz").read_bytes() == weights
+    again = json.loads((out / "test_metrics.json").read_text())
+    assert again["command"] == report["command"] and "--recalibrate" in again["recalibrate_command"]
+    assert f"--export {out}" in report["command"] and "--recalibrate" not in report["command"]
+    assert _weights_listing() == shipped_before  # the shipped weights are untouched
