@@ -17,8 +17,8 @@ TINY_FALLBACK = ("model.dense=16", "model.hidden=8", "data.window=60", "train.ma
 
 @pytest.fixture(scope="module")
 def kernel_env(tmp_path_factory):
-    nbclient = pytest.importorskip("nbclient", reason="notebook runner not installed (pip install nbmake ipykernel)")
-    pytest.importorskip("nbformat", reason="notebook runner not installed (pip install nbmake ipykernel)")
+    nbclient = pytest.importorskip("nbclient", reason="notebook runner not installed (pip install nbclient nbformat ipykernel)")
+    pytest.importorskip("nbformat", reason="notebook runner not installed (pip install nbclient nbformat ipykernel)")
     pytest.importorskip("ipykernel", reason="notebook kernel not installed (pip install ipykernel)")
     from imupose.apps import demo
 
