@@ -11,7 +11,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from _hardening import assert_refused, listing, run_cli
+from helpers.cli_child import assert_refused, listing, run_cli
 from imupose.core import configs, limits
 from imupose.core.errors import InputError
 from imupose.io import safe_pickle

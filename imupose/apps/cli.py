@@ -55,6 +55,38 @@ def _split(text: str) -> tuple[float, float, float]:
     return parts
 
 
+# Ranges of numeric options, checked before a command runs (one line, exit 2; docs/errors_and_recovery.md):
+# dest -> (low, high, low inclusive). Values outside give an InputError naming the option.
+NUMBER_RANGES = {
+    "fps": (0.0, 10000.0, False), "seconds": (0.0, 600.0, False), "mc_samples": (1, 1000, True),
+    "seed": (0, 2**31 - 1, True), "workers": (0, 256, True), "stride": (1, 100_000, True),
+    "novelty_alpha": (0.0, 10.0, True),
+}
+WINDOW_MAX = 100_000  # frames on either side of an online window
+
+
+def check_numbers(a: argparse.Namespace) -> None:
+    """Refuses NaN, inf and out-of-range numeric options (before anything is read or written).
+
+    Raises:
+      InputError: naming the option, its value and the allowed range.
+    """
+    import math
+
+    for dest, (lo, hi, incl) in NUMBER_RANGES.items():
+        v = getattr(a, dest, None)
+        if not isinstance(v, (int, float)) or isinstance(v, bool):  # None, or a word such as --fps source
+            continue
+        opt = "--" + dest.replace("_", "-")
+        if isinstance(v, float) and not math.isfinite(v):
+            raise InputError(f"{opt}: must be a finite number, got {v}")
+        if (v < lo if incl else v <= lo) or v > hi:
+            raise InputError(f"{opt}: must be {'>=' if incl else '>'} {lo:g} and <= {hi:g}, got {v:g}")
+    window = getattr(a, "window", None)
+    if window is not None and max(window) > WINDOW_MAX:
+        raise InputError(f"--window: each side must be <= {WINDOW_MAX} frames, got {window[0]},{window[1]}")
+
+
 def _print_json(obj) -> None:
     print(json.dumps(obj, indent=2, sort_keys=True))
 
@@ -75,6 +107,8 @@ def _cmd_prepare(a):
         a.sources, a.out, fps=a.fps, skeleton=a.skeleton, split=a.split, seed=a.seed,
         workers=a.workers, progress=not a.json,
     )
+    for s in summary.get("skipped", []):  # every ignored input is named on stderr, not only in the summary
+        print(f"imupose prepare: warning: skipped {s['file']}: {s['reason']}", file=sys.stderr)
     if a.json:
         _print_json(summary)
     else:
@@ -265,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.debug:  # library warnings (input fixed up, resampling, a damaged checkpoint skipped): one line each
         warnings.formatwarning = lambda message, *_a, **_k: f"imupose {args.command}: warning: {message}\n"
     try:
+        check_numbers(args)
         args.func(args)
     except KeyboardInterrupt as e:
         # Ctrl-C (or SIGTERM during training, see train.Interrupted): exit 128 + signal number, as a shell does.

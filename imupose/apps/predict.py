@@ -131,6 +131,12 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     ori_m, acc_m = rates.sensors_to_model_rate(ori, acc if cfg.data.use_acc else None, fps, m_fps)
     x = features.model_inputs(ori_m[None], cfg.data, m_fps, acc=None if acc_m is None else np.asarray(acc_m)[None])
     x = np.asarray(x)[0]
+    from imupose.core import configs
+
+    # frames x samples x model, refused before XLA allocates it (online: 64 windows at a time)
+    frames = x.shape[0] if mode == "offline" else 64 * min(x.shape[0], window[0] + window[1] + 1)
+    configs.check_memory(cfg, f"--mc-samples {mc_samples} on {x.shape[0]} frames ({mode}; fewer samples, a "
+                              f"shorter recording or --mode online need less)", frames=frames, sequences=mc_samples)
     key = jax.random.key(seed)
     if mode == "offline":
         p = infer.predict_offline(loaded, x[None], key=key, num_samples=mc_samples)

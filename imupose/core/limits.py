@@ -6,7 +6,7 @@ has one environment variable (read at call time, so a test or a shell can raise 
 
   IMUPOSE_MEMORY_BUDGET        bytes one input may make imupose allocate (default 4G; suffixes K, M, G, T)
   IMUPOSE_JSON_MAX_DEPTH       nesting depth of any JSON input (default 64)
-  IMUPOSE_ARCHIVE_MEMBER_MAX   decompressed bytes of one archive member (default 1G)
+  IMUPOSE_ARCHIVE_MEMBER_MAX   decompressed bytes of one archive member or motion file (default 256M)
   IMUPOSE_ARCHIVE_TOTAL_MAX    decompressed bytes of all members of one archive (default 64G)
   IMUPOSE_MAX_UPSAMPLE         largest resampling factor (target fps / source fps, default 100)
 
@@ -26,7 +26,7 @@ _SUFFIX = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
 _DEFAULTS = {
     "IMUPOSE_MEMORY_BUDGET": "4G",
     "IMUPOSE_JSON_MAX_DEPTH": "64",
-    "IMUPOSE_ARCHIVE_MEMBER_MAX": "1G",
+    "IMUPOSE_ARCHIVE_MEMBER_MAX": "256M",
     "IMUPOSE_ARCHIVE_TOTAL_MAX": "64G",
     "IMUPOSE_MAX_UPSAMPLE": "100",
 }
@@ -81,6 +81,24 @@ def check_elements(shape, itemsize: int, where: str, what: str) -> None:
     for s in shape:
         n *= float(s)
     check_bytes(n * itemsize, where, what)
+
+
+def check_resample(num_frames: int, src_fps: float, dst_fps: float, frame_bytes: int, where: str) -> None:
+    """Refuses resampling `num_frames` frames from `src_fps` to `dst_fps` that upsamples by more than
+    IMUPOSE_MAX_UPSAMPLE or whose result (`frame_bytes` per frame, about 8x that with the interpolation's
+    temporaries) would not fit the memory budget.
+
+    Raises:
+      InputError: naming the rates and the limit.
+    """
+    if not (np.isfinite(src_fps) and np.isfinite(dst_fps) and src_fps > 0 and dst_fps > 0):
+        raise InputError(f"{where}: cannot resample from {src_fps} Hz to {dst_fps} Hz (rates must be positive)")
+    ratio, cap = dst_fps / src_fps, limit("IMUPOSE_MAX_UPSAMPLE")
+    if ratio > cap:
+        raise InputError(f"{where}: resampling from {src_fps:g} Hz to {dst_fps:g} Hz multiplies the frames by "
+                         f"{ratio:.3g}, over the limit of {cap:g} (raise it with IMUPOSE_MAX_UPSAMPLE)")
+    check_bytes(8.0 * num_frames * max(ratio, 1.0) * frame_bytes, where,
+                f"resampling {num_frames} frames from {src_fps:g} Hz to {dst_fps:g} Hz")
 
 
 def json_max_depth() -> int:

@@ -22,11 +22,14 @@ from __future__ import annotations
 import collections
 import hashlib
 import json
+import math
 import multiprocessing
 import os
 import shutil
 import sys
 import tempfile
+import time
+import warnings
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -69,6 +72,7 @@ def _convert(name: str, data: bytes, skeleton, fps: float | None):
     q = rotations_np.matrix_to_quat(rot)
     trans = np.asarray(trans, np.float64)
     if fps is not None and abs(fps - src_fps) > 1e-6 * fps:
+        limits.check_resample(q.shape[0], src_fps, fps, q[0].nbytes + 24, name)
         q = rotations_np.resample_quats(q, src_fps, fps)
         trans = rotations_np.resample_linear(trans, src_fps, fps)
     return q, trans, float(src_fps), skel
@@ -248,8 +252,8 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     """
     if isinstance(fps, str) and fps.strip().lower() == "source":
         fps = None
-    elif isinstance(fps, str) or not fps or fps <= 0:
-        raise errors.InputError(f"--fps must be positive or 'source', got {fps}")
+    elif not (isinstance(fps, (int, float)) and math.isfinite(fps) and 0 < fps <= 10000):
+        raise errors.InputError(f"--fps: must be > 0 and <= 10000 or 'source', got {fps}")
     _split_weights(split)
     out = os.fspath(out)
     paths = archives.list_sources(sources)
@@ -269,7 +273,8 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         raise errors.InputError(f"{out}: exists and is not a motion bank; refusing to replace it")
     parent = os.path.dirname(os.path.abspath(out)) or "."
     os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".bank-tmp-", dir=parent)
+    _remove_stale_temporaries(parent)
+    tmp = tempfile.mkdtemp(prefix=f".bank-tmp-{os.getpid()}-", dir=parent)
     try:
         meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress)
         meta["cache_key"] = key
@@ -278,13 +283,13 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         with open(os.path.join(tmp, "meta.json"), "w") as f:
             json.dump(meta, f, indent=1)
         if os.path.isdir(out):
-            old = tempfile.mkdtemp(prefix=".bank-old-", dir=parent)
+            old = tempfile.mkdtemp(prefix=f".bank-old-{os.getpid()}-", dir=parent)
             os.rename(out, os.path.join(old, "bank"))
             os.rename(tmp, out)
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, out)
-        os.chmod(out, 0o755)  # mkdtemp made it 0700
+        os.chmod(out, 0o777 & ~_umask())  # mkdtemp made it 0700; the files inside follow the umask already
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -293,6 +298,49 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         print(f"imupose prepare: {len(meta['flagged'])} sequence(s) have a joint rotated beyond "
               f"{FLAG_ANGLE_DEG:.0f} deg (listed in {meta_path})", file=sys.stderr)
     return summary
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+STALE_AGE_S = 24 * 3600  # temporaries without a process id in their name (older imupose) count as stale after this
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
+def _remove_stale_temporaries(parent: str) -> None:
+    """Removes `.bank-tmp-PID-*` / `.bank-old-PID-*` folders in `parent` whose process is no longer running (a
+    killed `prepare`), with a warning naming each. Only real directories of that name pattern are touched; ones
+    without a PID (older imupose versions) only when older than `STALE_AGE_S`."""
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return
+    for e in entries:
+        if not e.name.startswith((".bank-tmp-", ".bank-old-")) or not e.is_dir(follow_symlinks=False):
+            continue
+        part = e.name.split("-")[2]
+        if part.isdigit() and len(part) < 10:
+            stale = int(part) != os.getpid() and not _pid_alive(int(part))
+        else:
+            try:
+                stale = time.time() - e.stat(follow_symlinks=False).st_mtime > STALE_AGE_S
+            except OSError:
+                stale = False
+        if stale:
+            shutil.rmtree(e.path, ignore_errors=True)
+            warnings.warn(f"{e.path}: removed the temporary folder of an interrupted `imupose prepare`", stacklevel=3)
 
 
 def _replaceable(out: str) -> bool:

@@ -2,6 +2,11 @@
 
 Nothing is unpacked to disk: members are read into memory one at a time, in archive order (a
 compressed tar is one stream, so sequential order is the only cheap one).
+
+Every member's declared size is checked before it is read: at most IMUPOSE_ARCHIVE_MEMBER_MAX bytes per member
+(and per plain file), IMUPOSE_ARCHIVE_TOTAL_MAX per archive, and parsing a member (about 5x its size) must fit
+the memory budget (`imupose.core.limits`). Members that are not regular files (symlinks, hard links, devices,
+FIFOs) are skipped and listed, like members with unsafe names.
 """
 
 from __future__ import annotations
@@ -13,7 +18,9 @@ import tarfile
 import zipfile
 from collections.abc import Iterator
 
-from imupose.core import errors
+from imupose.core import errors, limits
+
+PARSE_FACTOR = 5  # peak memory of parsing a member, in multiples of its size (text, tokens, arrays)
 
 MOTION_SUFFIXES = (".bvh", ".npz")
 _TAR_SUFFIXES = (".tar", ".tar.gz", ".tgz", ".tar.xz", ".txz", ".tar.bz2")
@@ -61,17 +68,46 @@ def safe_member_name(name: str) -> str | None:
     return posixpath.join(*parts) if parts else None
 
 
+def _size_problem(size: int, total: int) -> str | None:
+    """Why a member of `size` bytes (after `total` bytes of this archive) must not be read, or None."""
+    cap, total_cap, budget = (limits.limit("IMUPOSE_ARCHIVE_MEMBER_MAX"), limits.limit("IMUPOSE_ARCHIVE_TOTAL_MAX"),
+                              limits.memory_budget())
+    if size > cap:
+        return f"{size} bytes uncompressed, over IMUPOSE_ARCHIVE_MEMBER_MAX={cap:.0f}"
+    if total + size > total_cap:
+        return f"the archive's members pass IMUPOSE_ARCHIVE_TOTAL_MAX={total_cap:.0f} bytes uncompressed"
+    if PARSE_FACTOR * size > budget:
+        return f"parsing {size} bytes would pass the memory budget (IMUPOSE_MEMORY_BUDGET={budget})"
+    return None
+
+
+def _tar_kind(ti: tarfile.TarInfo) -> str:
+    return ("symlink" if ti.issym() else "hard link" if ti.islnk() else "device" if ti.isdev()
+            else "FIFO" if ti.isfifo() else "special member")
+
+
 def _iter_tar(path: str) -> Iterator[Member | Skipped]:
+    total = 0
     try:
         # "r|*": streaming mode, one pass over the (possibly compressed) stream, no seeking.
         with tarfile.open(path, mode="r|*") as tf:
             for ti in tf:
-                if not ti.isfile() or not is_motion(ti.name):
+                if ti.isdir():
+                    continue
+                if not ti.isfile():
+                    yield Skipped(f"{path}:{ti.name}", f"not a regular file (a {_tar_kind(ti)})")
+                    continue
+                if not is_motion(ti.name):
                     continue
                 safe = safe_member_name(ti.name)
                 if safe is None:
                     yield Skipped(f"{path}:{ti.name}", "unsafe member name (absolute or '..')")
                     continue
+                problem = _size_problem(ti.size, total)
+                if problem:
+                    yield Skipped(f"{path}:{safe}", f"too large ({problem})")
+                    continue
+                total += ti.size
                 f = tf.extractfile(ti)
                 yield Member(f"{path}:{safe}", f.read() if f is not None else b"")
     except (tarfile.TarError, OSError, EOFError) as e:
@@ -81,15 +117,29 @@ def _iter_tar(path: str) -> Iterator[Member | Skipped]:
 
 
 def _iter_zip(path: str) -> Iterator[Member | Skipped]:
+    total = 0
     try:
         with zipfile.ZipFile(path) as zf:
             for zi in zf.infolist():
-                if zi.is_dir() or not is_motion(zi.filename):
+                if zi.is_dir():
+                    continue
+                mode = (zi.external_attr >> 16) & 0o170000
+                if mode and mode != 0o100000:  # Unix file type bits: anything but a regular file
+                    kind = {0o120000: "symlink", 0o020000: "device", 0o060000: "device", 0o010000: "FIFO",
+                            0o140000: "socket"}.get(mode, "special member")
+                    yield Skipped(f"{path}:{zi.filename}", f"not a regular file (a {kind})")
+                    continue
+                if not is_motion(zi.filename):
                     continue
                 safe = safe_member_name(zi.filename)
                 if safe is None:
                     yield Skipped(f"{path}:{zi.filename}", "unsafe member name (absolute or '..')")
                     continue
+                problem = _size_problem(zi.file_size, total)
+                if problem:
+                    yield Skipped(f"{path}:{safe}", f"too large ({problem})")
+                    continue
+                total += zi.file_size
                 try:
                     yield Member(f"{path}:{safe}", zf.read(zi))
                 except Exception as e:
@@ -100,6 +150,9 @@ def _iter_zip(path: str) -> Iterator[Member | Skipped]:
 
 def _read_file(path: str) -> Member | Skipped:
     try:
+        problem = _size_problem(os.path.getsize(path), 0)
+        if problem:
+            return Skipped(path, f"too large ({problem})")
         with open(path, "rb") as f:
             return Member(path, f.read())
     except OSError as e:

@@ -14,6 +14,8 @@ from imupose.geometry import rotations_np
 _AXES = rotations_np.AXES
 _ROT_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
 _POS_CHANNELS = ("Xposition", "Yposition", "Zposition")
+MAX_CHANNELS_PER_JOINT = 6
+MAX_FRAME_TIME = 1.0  # seconds: a BVH slower than 1 frame per second is not motion capture
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,6 +185,8 @@ def _parse_hierarchy(tokens: list[str], name: str) -> BVHSkeleton:
                 k = int(tokens[pos + 1])
             except ValueError:
                 raise _err(name, f"malformed BVH: bad channel count {tokens[pos + 1]!r}") from None
+            if not 0 <= k <= MAX_CHANNELS_PER_JOINT:
+                raise _err(name, f"malformed BVH: channel count {k} (a joint has 0 to {MAX_CHANNELS_PER_JOINT})")
             need(2 + k)
             chans = tuple(tokens[pos + 2 : pos + 2 + k])
             for c in chans:
@@ -241,8 +245,16 @@ def parse_bvh(data: bytes | str, name: str = "<bvh>") -> BVHData:
         raise _err(name, "zero-length motion (Frames: 0)")
     if frame_time <= 0:
         raise _err(name, f"malformed BVH: Frame Time must be positive, got {frame_time}")
+    if frame_time > MAX_FRAME_TIME:
+        raise _err(name, f"malformed BVH: Frame Time {frame_time:g} s is over {MAX_FRAME_TIME:g} s (under 1 fps)")
     body = motion[m.end():]
     C = sk.num_channels
+    if C == 0:
+        raise _err(name, "malformed BVH: no CHANNELS in HIERARCHY (no motion to read)")
+    # Each value takes at least two characters ("0 "): a frame count the file cannot hold is refused before
+    # anything is allocated for it.
+    if num_frames * C > (len(body) + 1) // 2:
+        raise _err(name, f"truncated BVH: Frames: {num_frames} x {C} channels cannot fit in {len(body)} characters")
     # np.fromstring(sep=" ") is a C whitespace tokenizer, ~10x faster than split()+float().
     try:
         with np.errstate(all="ignore"):

@@ -24,6 +24,9 @@ import os
 import warnings
 import xml.etree.ElementTree as ET
 
+import defusedxml
+import defusedxml.ElementTree as DET
+
 import numpy as np
 
 from imupose.core.errors import InputError
@@ -85,8 +88,6 @@ def parse_mvnx(source) -> dict:
             data = f.read()
     if not data.strip():
         raise InputError(f"{where}: empty file")
-    if b"<!ENTITY" in data:  # entity expansion ("billion laughs") has no place in MVNX
-        raise InputError(f"{where}: XML entity declarations are not allowed in MVNX files")
     subject = None
     segments: list[str] = []
     sensors: list[str] = []
@@ -97,7 +98,9 @@ def parse_mvnx(source) -> dict:
     n_seg = n_sens = None
     path: list[str] = []
     try:
-        for event, el in ET.iterparse(io.BytesIO(data), events=("start", "end")):
+        # defusedxml refuses DTDs, entity declarations and external references in any encoding (a byte search
+        # for "<!ENTITY" misses UTF-16); MVNX needs none of them.
+        for event, el in DET.iterparse(io.BytesIO(data), events=("start", "end"), forbid_dtd=True):
             tag = _local(el.tag)
             if event == "start":
                 path.append(tag)
@@ -144,6 +147,8 @@ def parse_mvnx(source) -> dict:
                 el.clear()
     except ET.ParseError as e:
         raise InputError(f"{where}: not valid XML ({e})") from None
+    except defusedxml.DefusedXmlException as e:
+        raise InputError(f"{where}: XML DTDs and entity declarations are not allowed in MVNX files ({e})") from None
     except LookupError as e:  # an unknown encoding in the XML declaration
         raise InputError(f"{where}: not readable XML ({e})") from None
     except RecursionError:

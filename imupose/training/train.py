@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
 import logging
 import math
 import pathlib
+import shutil
 import signal
 import sys
 import threading
@@ -21,7 +23,7 @@ import numpy as np
 import optax
 from flax.training import train_state
 
-from imupose.training import checkpoint
+from imupose.training import checkpoint, workdir_lock
 from imupose.core import configs, limits
 from imupose.network import model
 from imupose.data.batch import Batch
@@ -395,7 +397,6 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
     """
     tc = cfg.train
     workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     key = jax.random.key(tc.seed)
     init_key, data_key, dropout_key = jax.random.split(key, 3)
     del key
@@ -413,6 +414,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
     if num_batches <= 0:
         raise InputError("no training batches: the source's train split is empty")
     val_batches = source.val_batches()
+    _check_resumable(workdir, cfg)  # a different model in WORKDIR fails before anything is written there
+    workdir.mkdir(parents=True, exist_ok=True)
     mlog = _MetricsLog(workdir / "metrics.jsonl")
     p = _Progress()
     last = {}
@@ -553,4 +556,14 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None) -> dic
     if init_from is not None and not checkpoint.ckpt_dir(workdir).is_dir():
         checkpoint.load_model(init_from)  # a bad --init-from fails before anything is written to WORKDIR
     source = data_lib.make_source(cfg, data)
-    return train_and_evaluate(cfg, workdir, source, init_from=init_from)
+    workdir = pathlib.Path(workdir)
+    created = not workdir.exists()
+    workdir.mkdir(parents=True, exist_ok=True)
+    try:
+        # One training per workdir (a second one refuses, naming the first one's process id).
+        with workdir_lock.hold(workdir) if jax.process_index() == 0 else contextlib.nullcontext():
+            return train_and_evaluate(cfg, workdir, source, init_from=init_from)
+    except BaseException:
+        if created and [p.name for p in workdir.iterdir()] in ([], [workdir_lock.LOCK_NAME]):
+            shutil.rmtree(workdir, ignore_errors=True)  # a run that failed before writing leaves nothing
+        raise

@@ -1,4 +1,4 @@
-"""Helpers of the tests/test_hardening_*.py files: run `imupose` in a child process and measure it.
+"""Helpers of the hardening tests (tests/test_hardening_*.py): run `imupose` in a child process and measure it.
 
 `run_cli` runs the command through a small wrapper process, so the wrapper's
 `resource.getrusage(RUSAGE_CHILDREN).ru_maxrss` is the peak resident memory of that one command.
@@ -25,7 +25,7 @@ rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024  # kilobytes
 print(json.dumps({"rc": p.returncode, "stdout": p.stdout, "stderr": p.stderr, "maxrss": rss}))
 """
 
-REPO = str(pathlib.Path(__file__).resolve().parents[1])
+REPO = str(pathlib.Path(__file__).resolve().parents[2])
 
 
 def child_env(**extra) -> dict:
