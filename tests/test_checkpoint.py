@@ -123,6 +123,7 @@ def test_corrupt_best_falls_back_with_warning(trained, tmp_path):
     # a second, worse checkpoint (a copy with a higher val_loss) to fall back to
     shutil.copytree(ck / str(best), ck / str(best + 1000))
     (ck / str(best + 1000) / "metrics" / "metrics").write_text(json.dumps({"val_loss": 1e9}))
+    checkpoint.write_manifest(ck / str(best + 1000))  # the metrics are recorded: an edit without this is refused
     assert checkpoint.load_model(tmp_path / "run").meta["step"] == best
     _corrupt(ck / str(best))
     with pytest.warns(UserWarning, match="unreadable"):

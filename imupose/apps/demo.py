@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import sys
@@ -12,7 +11,7 @@ import numpy as np
 
 from imupose.data import bank as bank_lib
 from imupose.training import checkpoint
-from imupose.core import configs
+from imupose.core import configs, fileio
 from imupose.data import pipeline as data, subsets
 from imupose.evaluation import evaluate
 from imupose.simulation import synth
@@ -151,7 +150,7 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     if data == "bandai":
         report["bandai"] = _bandai(loaded, seed, out)
     report["seconds"] = time.time() - t0
-    (out / "metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=float))
+    fileio.write_text_atomic(out / "metrics.json", fileio.dumps_json(report, indent=2, sort_keys=True, default=float))
     m = offline["mpjae_deg"]
     print(f"imupose demo ({report['seconds']:.0f} s): {note}")
     print(f"  offline MPJAE distal/tracking/other: {m['distal']:.1f} / {m['tracking']:.1f} / {m['other']:.1f} deg, "

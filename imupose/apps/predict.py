@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import pathlib
 from typing import NamedTuple
 
@@ -222,7 +221,7 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
 
         def write(tmp):
             with open(tmp, "w") as f:
-                json.dump(obj, f)
+                f.write(fileio.dumps_json(obj))
     elif suffix == ".bvh":
         from imupose.io import bvh
         from imupose.io.motion import Motion

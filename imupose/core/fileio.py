@@ -43,12 +43,47 @@ def read_json(path, what: str = "a JSON file", *, expect: type | None = None):
     return data
 
 
+def finite_json(obj):
+    """`obj` with every NaN or infinite float (Python or numpy) replaced by None (JSON null), numpy scalars and
+    arrays as plain Python values: JSON has no NaN, and a result file must be readable by any JSON parser."""
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return finite_json(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def dumps_json(obj, **kwargs) -> str:
+    """`json.dumps` of `finite_json(obj)` (never NaN or Infinity in the text)."""
+    import json
+
+    return json.dumps(finite_json(obj), allow_nan=False, **kwargs)
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting and restoring it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path, write: Callable[[str], None]) -> pathlib.Path:
     """Calls write(tmp) for a fresh temporary path in `path`'s folder, then renames it over `path`.
 
     The folder is created when missing. Readers see the old file or the whole new one, never a part; on any error
     the temporary file is removed and the error propagates. The temporary name keeps the suffix (.npz, .json, ...)
-    for writers that dispatch on it. Returns `path` as a `pathlib.Path`.
+    for writers that dispatch on it. The file gets the mode a plain `open` would give it (0666 less the umask:
+    0644 under umask 022, 0600 under 077), not the temporary file's 0600. Returns `path` as a `pathlib.Path`.
     """
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -56,6 +91,7 @@ def atomic_write(path, write: Callable[[str], None]) -> pathlib.Path:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -281,7 +281,7 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         meta["settings"]["skeleton"] = (os.fspath(skeleton) if isinstance(skeleton, (str, os.PathLike))
                                         else getattr(skeleton, "name", str(skeleton)))
         with open(os.path.join(tmp, "meta.json"), "w") as f:
-            json.dump(meta, f, indent=1)
+            f.write(fileio.dumps_json(meta, indent=1))
         if os.path.isdir(out):
             old = tempfile.mkdtemp(prefix=f".bank-old-{os.getpid()}-", dir=parent)
             os.rename(out, os.path.join(old, "bank"))
@@ -289,7 +289,7 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, out)
-        os.chmod(out, 0o777 & ~_umask())  # mkdtemp made it 0700; the files inside follow the umask already
+        os.chmod(out, 0o777 & ~fileio.current_umask())  # mkdtemp made it 0700; the files inside follow the umask already
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -298,12 +298,6 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         print(f"imupose prepare: {len(meta['flagged'])} sequence(s) have a joint rotated beyond "
               f"{FLAG_ANGLE_DEG:.0f} deg (listed in {meta_path})", file=sys.stderr)
     return summary
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 STALE_AGE_S = 24 * 3600  # temporaries without a process id in their name (older imupose) count as stale after this

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import pathlib
 import sys
@@ -342,7 +341,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=sensor_fps,
                                                     sigma_scale=scale)]
     if json_out:
-        fileio.write_text_atomic(json_out, json.dumps(res, indent=2, sort_keys=True, allow_nan=True))
+        fileio.write_text_atomic(json_out, fileio.dumps_json(res, indent=2, sort_keys=True))
     if not quiet:
         print(format_table(res))
         if saved:

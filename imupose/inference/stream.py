@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose.core import configs, limits
+from imupose.core import configs, fileio, limits
 from imupose.geometry import features, rate, rotations, skeleton
 from imupose.inference import mc_dropout as infer, novelty
 from imupose.core.errors import InputError
@@ -322,7 +322,7 @@ def _numbers(value, shape: tuple[int, ...], where: str, name: str) -> np.ndarray
 
 
 def _result_json(r: StreamResult) -> str:
-    return json.dumps({"frame": r.frame_index, "pose": np.round(r.pose.astype(np.float64), 6).tolist(),
+    return fileio.dumps_json({"frame": r.frame_index, "pose": np.round(r.pose.astype(np.float64), 6).tolist(),
                        "sigma": np.round(r.sigma.astype(np.float64), 6).tolist(),
                        "confidence": round(r.confidence, 6)})
 

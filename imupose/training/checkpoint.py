@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from imupose.core import configs, fileio, limits, npz
+from imupose.core import configs, fileio, limits, manifest, npz
 from imupose.core.errors import InputError
 
 # Layout of a training workdir:
@@ -145,6 +145,7 @@ def write_run_files(workdir, cfg: configs.Config) -> None:
     for path in (pathlib.Path(workdir) / "config.json", d / "config.json"):
         fileio.write_text_atomic(path, text)
     fileio.write_text_atomic(d / "model.json", json.dumps(encoding_info(cfg), indent=2, sort_keys=True))
+    manifest.write_model_manifest(workdir)
 
 
 def finite_or_big(v: float) -> float:
@@ -180,7 +181,8 @@ def _sha256(path: pathlib.Path) -> str:
     return h.hexdigest()
 
 
-_MANIFEST_ITEMS = ("state", "meta")  # what `restore` reads; metrics/ only rank steps (a damaged one is reported)
+# What `restore` reads, and metrics/ (the validation loss that picks the best step): an edited one is reported.
+_MANIFEST_ITEMS = ("state", "meta", "metrics")
 
 
 def write_manifest(d: pathlib.Path) -> None:
@@ -319,7 +321,11 @@ def _calibration(*dirs: pathlib.Path) -> dict:
                 nov = novelty.InputNovelty.from_dict(data["novelty"]) if data.get("novelty") else None
             except (KeyError, TypeError, ValueError) as e:
                 raise InputError(f"{f}: unreadable novelty calibration ({type(e).__name__}: {e})") from None
-            return {"sigma_scale": float(data.get("sigma_scale", 1.0)), "novelty": nov}
+            try:
+                scale = float(data.get("sigma_scale", 1.0))
+            except (TypeError, ValueError):
+                raise InputError(f"{f}: sigma_scale is not a number ({data.get('sigma_scale')!r:.40})") from None
+            return {"sigma_scale": scale, "novelty": nov}
     return {"sigma_scale": 1.0, "novelty": None}
 
 
@@ -340,14 +346,53 @@ def load_model(path_or_name) -> LoadedModel:
     """
     p = resolve(path_or_name)
     if (p / "params.npz").is_file():
-        return _load_npz(p)
+        manifest.verify_model_files(p)
+        return _checked_values(_load_npz(p))
     if (p / CKPT_SUBDIR).is_dir():
-        return _load_orbax(p / CKPT_SUBDIR, root=p)
+        manifest.verify_model_files(p)
+        return _checked_values(_load_orbax(p / CKPT_SUBDIR, root=p))
     if p.name.isdigit() and (p.parent / "config.json").is_file():
-        return _load_orbax(p.parent, root=p.parent.parent, step=int(p.name))
+        manifest.verify_model_files(p.parent.parent)
+        return _checked_values(_load_orbax(p.parent, root=p.parent.parent, step=int(p.name)))
     if (p / "config.json").is_file() and any(c.name.isdigit() for c in p.iterdir()):
-        return _load_orbax(p, root=p.parent)
+        manifest.verify_model_files(p.parent)
+        return _checked_values(_load_orbax(p, root=p.parent))
     raise InputError(f"{p}: not an imupose checkpoint (no {CKPT_SUBDIR}/, params.npz or step directories)")
+
+
+def _checked_values(loaded: LoadedModel) -> LoadedModel:
+    """Refuses NaN/inf weights and a calibration that would give NaN or negative sigmas."""
+    where = loaded.meta.get("path")
+    for path, leaf in jax.tree_util.tree_leaves_with_path(loaded.params):
+        if not bool(jnp.all(jnp.isfinite(leaf))):
+            name = "/".join(str(getattr(k, "key", k)) for k in path)
+            raise InputError(f"{where}: the weights hold NaN or inf values ({name}); the model is corrupt")
+    s = loaded.meta.get("sigma_scale")
+    if not (isinstance(s, float) and math.isfinite(s) and s > 0):
+        raise InputError(f"{where}: calibration sigma_scale must be a positive finite number, got {s}")
+    nov = loaded.meta.get("novelty")
+    if nov is not None:
+        arrays = (nov.mean, nov.precision, nov.median, nov.alpha)
+        if not all(np.all(np.isfinite(np.asarray(a, np.float64))) for a in arrays) or not (
+                float(nov.median) > 0 and 0 <= float(nov.alpha) <= 10):
+            raise InputError(f"{where}: calibration novelty term is invalid (NaN/inf values, median <= 0 or "
+                             f"alpha outside [0, 10])")
+    return loaded
+
+
+def _verify_metrics(d: pathlib.Path) -> None:
+    """Every step's metrics (which rank the steps) against its record: an edited one is an `InputError`."""
+    for s in (c for c in d.iterdir() if c.name.isdigit() and (c / MANIFEST).is_file()):
+        try:
+            files = limits.loads_json((s / MANIFEST).read_text(), str(s / MANIFEST))["files"]
+            entries = {rel: info for rel, info in files.items() if rel.startswith("metrics/")}
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            continue  # verify_step reports an unreadable record for the step it loads
+        for rel, info in entries.items():
+            f = s / rel
+            if not f.is_file() or f.stat().st_size != info.get("size") or _sha256(f) != info.get("sha256"):
+                raise InputError(f"{f}: checkpoint metrics do not match their record in {s / MANIFEST} (edited "
+                                 f"or corrupt; they choose the best step); restore the file or move {s} away")
 
 
 def _abstract_state(cfg: configs.Config):
@@ -360,6 +405,7 @@ def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None)
     cfg = _read_config(d / "config.json", root / "config.json")
     abstract = _abstract_state(cfg)
     _check_metrics(d, move_aside=False)
+    _verify_metrics(d)
     with _quiet_absl(), ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=True)) as mngr:
         steps = sorted(mngr.all_steps(), reverse=True)
         if not steps:
@@ -478,8 +524,11 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
         data["novelty"] = novelty.to_dict()
     # One line per key: the novelty statistics (a D x D matrix) stay on one line instead of D*D.
     keys = sorted(data, key=lambda k: (k != "sigma_scale", k))  # the scale first, for a reader
-    body = ",\n".join(f"  {json.dumps(k)}: {json.dumps(data[k])}" for k in keys)
+    body = ",\n".join(f"  {json.dumps(k)}: {fileio.dumps_json(data[k])}" for k in keys)
     fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
+    root = d.parent if d.name == CKPT_SUBDIR and not (d / "params.npz").is_file() else d
+    if (root / manifest.MODEL_MANIFEST).is_file() or (root / "params.npz").is_file() or (root / CKPT_SUBDIR).is_dir():
+        manifest.write_model_manifest(root)
     return f
 
 
@@ -538,4 +587,5 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
     src_cal = pathlib.Path(loaded.meta["path"]) / "calibration.json"
     if src_cal.is_file() and src_cal.resolve() != (out / "calibration.json").resolve():
         shutil.copyfile(src_cal, out / "calibration.json")
+    manifest.write_model_manifest(out)
     return out
