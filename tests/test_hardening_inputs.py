@@ -21,7 +21,7 @@ from imupose.io import bvh, mvnx
 from imupose.simulation import synth
 from imupose.training import checkpoint
 
-pytestmark = pytest.mark.slow if hasattr(pytest.mark, "slow") else []
+pytestmark = pytest.mark.slow
 
 _HIER = """HIERARCHY
 ROOT Hips

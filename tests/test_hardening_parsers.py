@@ -17,7 +17,7 @@ from imupose.core.errors import InputError
 from imupose.io import safe_pickle
 from imupose.training import checkpoint
 
-pytestmark = pytest.mark.slow if hasattr(pytest.mark, "slow") else []
+pytestmark = pytest.mark.slow
 
 
 def _swap_dtype(obj, old: bytes, new: bytes, protocol=2) -> bytes:
