@@ -86,8 +86,8 @@ def inputs(tmp_path_factory):
     T = 90
     ori = np.tile(np.eye(3, dtype=np.float32), (T, 6, 1, 1))
     np.savez(d / "rec.npz", ori=ori, fps=60.0)
-    acc = np.tile(np.array([0.0, 9.81, 0.0], np.float32), (T, 6, 1))
-    np.savez(d / "raw.npz", ori=ori, fps=60.0, calibrated=False, acc=acc, acc_frame="inertial")
+    rx = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float32)  # sensor +z horizontal in the Z-up inertial frame
+    np.savez(d / "raw.npz", ori=np.tile(rx, (T, 6, 1, 1)), fps=60.0, calibrated=False)
     return d
 
 
