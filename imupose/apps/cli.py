@@ -131,7 +131,8 @@ def _cmd_train(a):
     cfg = configs.get_config(a.config, a.set)  # validate overrides before the heavy imports
     from imupose.training import train
 
-    result = train.run_training(cfg, workdir=a.workdir, data=a.data, init_from=a.init_from)
+    result = train.run_training(cfg, workdir=a.workdir, data=a.data, init_from=a.init_from,
+                                continue_from=a.continue_from)
     print(f"training finished: best step {result['best_step']}, val loss {result['best_val_loss']:.4f}; "
           f"checkpoints in {result['workdir']}")
 
@@ -222,7 +223,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workdir", default="runs/train", help="checkpoints, config and metrics (default: %(default)s)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set model.hidden=256 (repeatable)")
-    s.add_argument("--init-from", default=None, metavar="CKPT", help="start from these weights (fine-tuning)")
+    s.add_argument("--init-from", default=None, metavar="CKPT",
+                   help="start from these weights (fine-tuning: fresh optimiser, learning rate from its start)")
+    s.add_argument("--continue-from", default=None, metavar="DIR",
+                   help="continue that run in a new WORKDIR: its float32 state (parameters, Adam, step, schedule) "
+                        "from a training workdir; from exported weights, the schedule resumes at their step")
     s.set_defaults(func=_cmd_train)
 
     s = sub.add_parser("evaluate", parents=[common], help="accuracy and uncertainty metrics on a bank split")

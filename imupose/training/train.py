@@ -376,7 +376,7 @@ def _progress_bar(total: int | None, initial: int):
     return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, leave=True)
 
 
-def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) -> dict:
+def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, continue_from=None) -> dict:
     """Trains with early stopping, evaluating and checkpointing; resumes from WORKDIR's latest checkpoint.
 
     Keys: init_key, data_key, dropout_key split once from jax.random.key(cfg.train.seed); batch i uses
@@ -389,7 +389,13 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
       source: data source with train_epoch(epoch, start), num_train_batches(), make_batch(key, raw, augment),
         val_batches().
       init_from: a checkpoint (anything `checkpoint.load_model` accepts) whose params start a fresh run
-        (fine-tuning); ignored with a warning when WORKDIR already has checkpoints to resume from.
+        (fine-tuning: fresh Adam state, step 0, the learning rate from its start); ignored with a warning when
+        WORKDIR already has checkpoints to resume from.
+      continue_from: a training workdir or exported weights this run continues (`continuation.continue_state`:
+        the whole float32 state of a workdir, else the weights with the step and schedule resumed at the
+        recorded step); the step counter, `train.max_steps` (an absolute step) and the schedule continue from
+        there, and the data position with a workdir's state (on the same bank the run then equals the
+        uninterrupted one); early stopping starts anew. Ignored with a warning when WORKDIR has checkpoints to resume from.
 
     Returns:
       dict: best_step, best_val_loss, workdir, steps (final step), epochs (completed), stop_reason, last
@@ -426,9 +432,18 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None) 
             # The newest readable step; damaged newer ones are moved aside with a warning, never used.
             state, meta, latest = checkpoint.restore_latest(mngr, state)
             p = _progress_from_meta(meta)
-            if init_from is not None:
-                warnings.warn(f"{workdir}: resuming from step {latest}; --init-from {init_from} ignored", stacklevel=2)
+            if init_from is not None or continue_from is not None:
+                warnings.warn(f"{workdir}: resuming from step {latest}; --init-from/--continue-from "
+                              f"{init_from or continue_from} ignored", stacklevel=2)
             log.info("resuming from %s at step %d (epoch %d, batch %d)", workdir, latest, p.epoch, p.batch_in_epoch)
+        elif continue_from is not None:
+            from imupose.training import continuation
+
+            c = continuation.continue_state(state, continue_from)
+            state = c.state
+            p.epoch, p.batch_in_epoch = c.epoch, c.batch_in_epoch
+            log.info("continuing %s from step %d (%s)", c.path, c.step, c.kind)
+            mlog.write({"type": "continued", "from": c.path, "kind": c.kind, "step": c.step})
         elif init_from is not None:
             state = _init_params_from(state, init_from)
         checkpoint.write_run_files(workdir, cfg)
@@ -546,15 +561,18 @@ def _mean_metrics(ms: list[dict]) -> dict:
     return {k: float(np.mean([m[k] for m in host])) for k in host[0]}
 
 
-def run_training(cfg: configs.Config, workdir, data=None, init_from=None) -> dict:
+def run_training(cfg: configs.Config, workdir, data=None, init_from=None, continue_from=None) -> dict:
     """`imupose train`: builds the data source (a bank path, or None = procedural motion) and trains."""
     # Lazy: the data pipeline pulls in the synthesis modules.
     from imupose.data import pipeline as data_lib
     from imupose.training import parallel
 
     parallel.maybe_initialize_distributed()  # multi-host runs (IMUPOSE_DISTRIBUTED=1), before any computation
-    if init_from is not None and not checkpoint.ckpt_dir(workdir).is_dir():
-        checkpoint.load_model(init_from)  # a bad --init-from fails before anything is written to WORKDIR
+    if init_from is not None and continue_from is not None:
+        raise InputError("--init-from and --continue-from: give one (fine-tune from weights, or continue a run)")
+    for given in (init_from, continue_from):
+        if given is not None and not checkpoint.ckpt_dir(workdir).is_dir():
+            checkpoint.resolve(given)  # a bad source fails before anything is written to WORKDIR
     source = data_lib.make_source(cfg, data)
     workdir = pathlib.Path(workdir)
     created = not workdir.exists()
@@ -562,7 +580,7 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None) -> dic
     try:
         # One training per workdir (a second one refuses, naming the first one's process id).
         with workdir_lock.hold(workdir) if jax.process_index() == 0 else contextlib.nullcontext():
-            return train_and_evaluate(cfg, workdir, source, init_from=init_from)
+            return train_and_evaluate(cfg, workdir, source, init_from=init_from, continue_from=continue_from)
     except BaseException:
         if created and [p.name for p in workdir.iterdir()] in ([], [workdir_lock.LOCK_NAME]):
             shutil.rmtree(workdir, ignore_errors=True)  # a run that failed before writing leaves nothing
