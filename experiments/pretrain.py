@@ -55,7 +55,7 @@ FINETUNE_AUGMENT = [
 CLEAN_AUGMENT = ["data.augment.mirror_prob=0.5", "data.augment.heading=true", "data.augment.time_warp=0.2"]
 
 
-def _phase(name, cfg, workdir, bank, init_from=None) -> dict:
+def _phase(name, cfg, workdir, bank, init_from=None, continue_from=None) -> dict:
     out = pathlib.Path(workdir) / name
     done = out / "result.json"
     if done.exists():
@@ -64,8 +64,9 @@ def _phase(name, cfg, workdir, bank, init_from=None) -> dict:
     t0 = time.time()
     source = data.DataSource(cfg, bank)
     print(f"[{name}] {source.num_train_batches()} batches/epoch; workdir {out}", flush=True)
-    res = train.train_and_evaluate(cfg, out, source, init_from=init_from)
+    res = train.train_and_evaluate(cfg, out, source, init_from=init_from, continue_from=continue_from)
     summary = {k: v for k, v in res.items() if k in ("best_step", "best_val_loss", "steps", "epochs", "stop_reason")}
+    summary["start"] = _start(out, init_from)
     summary["last"] = {k: float(v) for k, v in res.get("last", {}).items() if isinstance(v, (int, float))}
     summary["wall_minutes_this_run"] = (time.time() - t0) / 60
     # A phase continued later (result.json removed, same command) adds to the earlier runs' minutes.
@@ -76,8 +77,50 @@ def _phase(name, cfg, workdir, bank, init_from=None) -> dict:
     summary["wall_minutes_total"] = sum(r["wall_minutes"] for r in lines)
     summary["runs"] = len(lines)
     summary["config"] = configs.to_dict(cfg)
+    summary["workdir"] = str(out)
+    summary["data"] = {"bank": str(getattr(bank, "path", "")), **{k: bank.summary()[k] for k in ("fps", "sequences", "frames")}}
     done.write_text(json.dumps(summary, indent=2, sort_keys=True))
     return summary
+
+
+def _start(out: pathlib.Path, init_from) -> dict:
+    """How a phase started: {"kind": "fresh" | "init-from" | "state" | "weights", "from", "step"} (the first
+    `continued` record of its metrics.jsonl, `continuation.Continued`)."""
+    for line in (out / "metrics.jsonl").read_text().splitlines() if (out / "metrics.jsonl").is_file() else []:
+        r = json.loads(line)
+        if r.get("type") == "continued":
+            return {"kind": r["kind"], "from": r["from"], "step": r["step"]}
+    return {"kind": "init-from", "from": str(init_from), "step": 0} if init_from else {"kind": "fresh", "step": 0}
+
+
+def history_of(source) -> list[dict]:
+    """The phases that trained the model in `source` (earlier runs of this script): a pretrain phase workdir's
+    WORKDIR/phases.json, or the exported weights' test_metrics.json ("training" -> "history"); [] if neither."""
+    p = pathlib.Path(source)
+    for f in (p.parent / "phases.json", p / "phases.json"):
+        if f.is_file():
+            return json.loads(f.read_text())
+    f = p / "test_metrics.json"
+    if f.is_file():
+        return json.loads(f.read_text()).get("training", {}).get("history", [])
+    return []
+
+
+def phase_rows(history: list[dict]) -> list[dict]:
+    """One row per phase (earlier runs first): name, workdir, start, steps from -> to, minutes, data, and the
+    cumulative minutes."""
+    rows, total = [], 0.0
+    for h in history:
+        total += float(h["minutes"])
+        rows.append({**h, "cumulative_minutes": total})
+    return rows
+
+
+def _entry(name: str, r: dict) -> dict:
+    minutes = r.get("wall_minutes_total", r.get("wall_minutes_this_run", 0.0))
+    start = r.get("start", {"kind": "fresh", "step": 0})
+    return {"phase": name, "workdir": r.get("workdir"), "minutes": float(minutes), "start": start,
+            "steps": [int(start.get("step") or 0), int(r.get("steps") or 0)], "data": r.get("data")}
 
 
 def main(argv=None):
@@ -97,6 +140,10 @@ def main(argv=None):
     p.add_argument("--lr-rule", default="sqrt", choices=batch_scaling.RULES,
                    help="learning rate for --batch-size: lr x sqrt(B / 16) (sqrt, the default), x B / 16 "
                         "(linear) or unchanged (none)")
+    p.add_argument("--continue-from", default=None, metavar="DIR",
+                   help="the clean phase continues this run instead of starting fresh: an earlier clean (or "
+                        "finetune) phase workdir (its float32 state: Adam moments, step, schedule) or, when that "
+                        "is gone, exported weights (schedule resumed at their step); their phases head the card")
     p.add_argument("--export", default=None, help="write fp16 weights + model card here")
     p.add_argument("--mc", type=int, default=20, help="MC-dropout samples of the test evaluation")
     p.add_argument("--val-clips", type=int, default=200, help="val clips for fitting the sigma scale")
@@ -112,22 +159,26 @@ def main(argv=None):
         p.error("--recalibrate needs --export DIR (the shipped-weights directory to recalibrate)")
 
     bank = data.open_bank(a.bank)
-    common = [f"train.eval_every={a.eval_every}", *a.set]
+    # The model records the bank's rate as its own (a `--fps source` bank trains a capture-rate model).
+    common = [f"data.fps={float(bank.fps)}", f"train.eval_every={a.eval_every}", *a.set]
     clean = _with_recipe(a, [*common, *CLEAN_AUGMENT, f"train.max_minutes={a.clean_minutes}"])
-    r1 = _phase("clean", clean, a.workdir, bank)
+    r1 = _phase("clean", clean, a.workdir, bank, continue_from=a.continue_from)
     fine = _with_recipe(
         a, [*common, *FINETUNE_AUGMENT, f"train.max_minutes={a.finetune_minutes}", "train.learning_rate=0.0005"]
     )
     r2 = _phase("finetune", fine, a.workdir, bank, init_from=str(pathlib.Path(a.workdir) / "clean"))
     print(json.dumps({"clean": {k: r1[k] for k in ("best_step", "best_val_loss")},
                       "finetune": {k: r2[k] for k in ("best_step", "best_val_loss")}}, indent=2))
+    earlier = history_of(a.continue_from) if a.continue_from else []
+    history = phase_rows([*earlier, _entry("clean", r1), _entry("finetune", r2)])
+    (pathlib.Path(a.workdir) / "phases.json").write_text(json.dumps(history, indent=2))
     if a.export:
         if a.recalibrate:  # weight files are replaced rarely: same weights, new calibration and metrics
             out = pathlib.Path(a.export)
         else:
             out = checkpoint.export_weights(pathlib.Path(a.workdir) / "finetune", a.export, dtype="float16")
             print(f"exported weights to {out}", flush=True)
-        evaluate_and_card(out, pathlib.Path(a.workdir), bank, a, {"clean": r1, "finetune": r2})
+        evaluate_and_card(out, pathlib.Path(a.workdir), bank, a, {"clean": r1, "finetune": r2}, history)
 
 
 def _recipe(a, base: configs.TrainConfig) -> list[str]:
@@ -144,6 +195,18 @@ def _with_recipe(a, overrides: list[str]) -> configs.Config:
     return configs.get_config(a.config, [*overrides, *_recipe(a, base.train)])
 
 
+def phases_table(history: list[dict]) -> str:
+    """The model card's table of training phases (minutes, steps, data, how each started, cumulative minutes)."""
+    lines = ["| # | phase | workdir | started | steps | minutes | cumulative | data |", "|---|---|---|---|---|---|---|---|"]
+    for i, h in enumerate(history, 1):
+        st, d = h.get("start") or {}, h.get("data") or {}
+        started = st.get("kind", "fresh") + (f" from `{st['from']}`" if st.get("from") else "")
+        data_txt = f"`{d.get('bank', '')}` ({d.get('fps', 0):g} Hz, {d.get('sequences', '?')} clips)" if d else "?"
+        lines.append(f"| {i} | {h['phase']} | `{h.get('workdir')}` | {started} | {h['steps'][0]} -> {h['steps'][1]} | "
+                     f"{h['minutes']:.0f} | {h['cumulative_minutes']:.0f} | {data_txt} |")
+    return "\n".join(lines)
+
+
 def _row(res: dict) -> str:
     g, c = res["mpjae_deg"], res["mpjae_component_deg"]
     return (f"| {g['distal']:.2f} | {g['tracking']:.2f} | {g['other']:.2f} | {c['distal']:.2f} | "
@@ -151,8 +214,12 @@ def _row(res: dict) -> str:
             f"{res['unscaled']['coverage_1sigma']:.3f} | {res['ece']:.3f} |")
 
 
-def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases: dict) -> dict:
-    """Measures the shipped weights on the test split and writes test_metrics.json and the model card."""
+def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases: dict,
+                      history: list[dict] | None = None) -> dict:
+    """Measures the shipped weights on the test split and writes test_metrics.json and the model card.
+
+    history: `phase_rows` of every phase that trained the weights, earlier runs included (default: `phases`).
+    """
     shipped = checkpoint.load_model(out)
     val_bank = subsets.limit(bank, a.val_clips, splits=("val",))
     print(f"[eval] test split, offline, MC M={a.mc}; sigma scale from {a.val_clips} val clips", flush=True)
@@ -166,13 +233,15 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
                                       fit_scale=False)
     delta = {g: det16["mpjae_deg"][g] - det32["mpjae_deg"][g] for g in det16["mpjae_deg"]}
     phase_min = {k: p.get("wall_minutes_total", p.get("wall_minutes_this_run", 0.0)) for k, p in phases.items()}
-    train_min = sum(phase_min.values())
+    history = history or phase_rows([_entry(k, p) for k, p in phases.items()])
+    train_min = history[-1]["cumulative_minutes"] if history else sum(phase_min.values())
     steps = {k: p.get("steps") for k, p in phases.items()}
     minutes = ", ".join(f"{k} {phase_min[k]:.0f}" + (f" (in {p['runs']} runs)" if p.get("runs", 1) > 1 else "")
                         for k, p in phases.items())
     report = {"test_offline_mc": res, "fp16_minus_fp32_dropout_off_deg": delta,
               "fp32_dropout_off": det32["mpjae_deg"], "fp16_dropout_off": det16["mpjae_deg"],
-              "training": {"phases": phases, "wall_minutes": train_min, "machine": bench.machine_info()},
+              "training": {"phases": phases, "history": history, "wall_minutes": train_min,
+                           "machine": bench.machine_info()},
               "command": a.command, "bank": str(a.bank), "bank_summary": bank.summary()}
     if a.recalibrate and (out / "test_metrics.json").is_file():  # keep the command that trained the weights
         report["recalibrate_command"] = report["command"]
@@ -182,7 +251,9 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     m = report["training"]["machine"]
     card = MODEL_CARD.format(
         name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
-        layers=cfg.model.num_layers, fps=bank.fps, window=cfg.data.window, input_kind=cfg.data.input_kind,
+        layers=cfg.model.num_layers, fps=bank.fps, window=configs.window_frames(cfg.data),
+        fps_note="the 30 fps capture rate, `--fps source`" if abs(bank.fps - 30.0) < 1e-6 else
+        "interpolated from the 30 fps capture", phases_table=phases_table(history), input_kind=cfg.data.input_kind,
         output_kind=cfg.data.output_kind, num_params=f"{model.num_params(shipped.params):,}",
         overrides=", ".join(f"`{s}`" for s in [*a.set, *_recipe(a, configs.get_config(a.config, a.set).train)])
         or "none", minutes=minutes, steps=steps, train_min=train_min,
@@ -229,13 +300,19 @@ much on a held-out motion type).
 - Dense {dense}, {layers}-layer bidirectional LSTM, hidden **{hidden}** per direction{width_note},
   {num_params} parameters, stored as float16 (loaded as float32).
 - Data: `imupose prepare ../shared/data/bandai-namco-ds2/ds2_bvh.tar.xz --out runs/bank-ds2` (default
-  settings: {fps:g} Hz, interpolated from the 30 fps capture; the fixed train/val/test split of that
+  settings: {fps:g} Hz, {fps_note}; the fixed train/val/test split of that
   command), virtual IMUs synthesised on the fly, training windows of {window} frames.
 - Clean phase (mirroring, random heading, time warping +-20%), then fine-tuning with sensor noise
   (learning rate 5e-4: {augment}). Wall-clock minutes per phase: {minutes}; steps per phase: {steps};
   {train_min:.0f} minutes of training in all on {cpu} ({cores} cores, JAX {backend}, other jobs running).
 - Extra overrides: {overrides}.
 - Command: `{command}`{recal}
+
+Every phase that trained these weights, earlier runs first (`--continue-from`: "state" = the float32 state of
+the run before, Adam moments and schedule included; "weights" = its exported weights, schedule resumed at
+their step; "init-from" = its parameters with a fresh optimiser):
+
+{phases_table}
 
 ## Measured on the ds2 test split ({seqs} clips, {frames} frames), offline, MC dropout M={mc}
 
