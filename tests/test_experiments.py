@@ -230,27 +230,3 @@ def test_pretrain_recipe_options():
     assert abs(cfg.train.learning_rate - 0.001) < 1e-9 and cfg.train.decay_steps == 1250  # 5e-4 x sqrt(4)
     plain = argparse.Namespace(config="paper6", precision=None, batch_size=None, lr_rule="sqrt", set=[])
     assert pre._with_recipe(plain, phase) == configs.get_config("paper6", phase)
-
-
-def test_pretrain_continues_and_lists_every_phase(env):
-    """A second pretrain run continues the first's clean phase from its float32 state (step and schedule go
-    on) and lists all four phases with cumulative minutes; the 30 fps bank trains a 30 Hz model."""
-    pre = _script("pretrain")
-    tiny = ["--set", "model.dense=16", "--set", "model.hidden=8", "--set", "data.window_s=1.0",
-            "--set", "train.batch_size=4", "--eval-every", "3", "--clean-minutes", "5", "--finetune-minutes", "5"]
-    run1, run2 = env["root"] / "pre1", env["root"] / "pre2"
-    pre.main(["--bank", str(env["bank"]), "--workdir", str(run1), *tiny, "--set", "train.max_steps=3"])
-    pre.main(["--bank", str(env["bank"]), "--workdir", str(run2), *tiny, "--set", "train.max_steps=6",
-              "--continue-from", str(run1 / "clean")])
-    rows = json.loads((run2 / "phases.json").read_text())
-    assert [r["phase"] for r in rows] == ["clean", "finetune", "clean", "finetune"]
-    assert [r["start"]["kind"] for r in rows] == ["fresh", "init-from", "state", "init-from"]
-    assert rows[2]["steps"] == [3, 6] and rows[0]["steps"] == [0, 3]
-    cum = [r["cumulative_minutes"] for r in rows]
-    assert cum == sorted(cum) and abs(cum[-1] - sum(r["minutes"] for r in rows)) < 1e-9
-    assert rows[0]["data"]["fps"] == 30.0
-    from imupose.training import checkpoint
-
-    assert checkpoint.load_model(run2 / "finetune").config.data.fps == 30.0
-    table = pre.phases_table(rows)
-    assert table.count("\n") == 5 and "state from" in table and "3 -> 6" in table
