@@ -106,7 +106,7 @@ def run_setting(args, batch: int, precision: str, bank) -> dict:
         "setting": out.name, "batch_size": batch, "precision": precision, "config": cfg.name,
         "learning_rate": cfg.train.learning_rate, "decay_steps": cfg.train.decay_steps, "lr_rule": args.lr_rule,
         "budget_minutes": args.minutes, "steps": res["steps"], "stop_reason": res["stop_reason"],
-        "wall_s": wall, "cpu_s": cpu, "fps": fps, "window": cfg.data.window,
+        "wall_s": wall, "cpu_s": cpu, "fps": fps, "window": configs.window_frames(cfg.data),
         "motion_s_trained": sum(frames) / fps,
         "motion_s_per_s": steady, "motion_s_per_s_overall": sum(frames) / fps / wall,
         "steps_per_s": (trained - k) / (end - source.fetch_times[k]) if steady is not None else None,

@@ -3,8 +3,6 @@
 import json
 import math
 
-import pytest
-
 from imupose.apps import bench, bench_torch
 
 KEYS = [

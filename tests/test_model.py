@@ -172,7 +172,7 @@ def test_custom_backward_matches_autodiff(params):
 
 
 def test_bfloat16_matmul_gradients_close_to_float32():
-    """The bf16 matmul's hand-written backward (cotangent cast to bf16 for dx, dw in float32) stays within
+    """The bf16 matmul's hand-written backward (cotangent cast to bf16 for both dx and dw) stays within
     bf16 rounding of the float32 gradients, and the float32 path is plain autodiff."""
     x = jax.random.normal(jax.random.key(3), (4, 6, 64))
     w = jax.random.normal(jax.random.key(4), (64, 32)) / 8.0
@@ -188,3 +188,17 @@ def test_bfloat16_matmul_gradients_close_to_float32():
     for g16, g32 in ((dx16, dx32), (dw16, dw32)):
         rel = float(jnp.linalg.norm(g16 - g32) / jnp.linalg.norm(g32))
         assert 1e-5 < rel < 2e-2  # bf16 rounding: not exact, not far
+
+
+def test_bfloat16_matmul_backward_runs_bf16_dots():
+    """Every dot of the bf16 matmul's forward and backward takes bf16 operands (float32 results): no
+    float32 dot is left for XLA to run at float32 speed."""
+    x = jnp.zeros((4, 6, 64))
+    w = jnp.zeros((64, 32))
+    f = jax.value_and_grad(lambda x, w: jnp.sum(model._matmul(x, w, jnp.bfloat16)), argnums=(0, 1))
+    text = jax.jit(f).lower(x, w).as_text()
+    dots = [line for line in text.splitlines() if "dot_general" in line]
+    assert len(dots) == 3, dots  # forward, dx, dw
+    for line in dots:
+        operands = line.rsplit(":", 1)[1]
+        assert operands.count("bf16>") == 2 and operands.strip().endswith("f32>"), line

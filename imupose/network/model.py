@@ -62,12 +62,15 @@ def _matmul_low_fwd(x, w, dtype):
 
 
 def _matmul_low_bwd(dtype, res, g):
-    """dx with the cotangent cast to `dtype` too (autodiff would multiply the float32 cotangent by the
-    float32 weight, and XLA's CPU backend runs that (N, G) x (G, F) product at float32 speed); dw stays
-    float32 (XLA converts a bfloat16 weight-gradient product of these shapes back to float32 anyway)."""
+    """Both gradient matmuls with the cotangent cast to `dtype` (float32 accumulation). Autodiff would
+    multiply the float32 cotangent by the weight (dx) and by the input (dw), which XLA's CPU backend runs
+    as float32 dots; with bf16 operands both are bf16 dots (YNNPACK, AMX/avx512_bf16 where present). The
+    (F x N) x (N x G) dw products of the paper step ran 2.7x faster in bf16 than in float32 on an AMX Xeon
+    (benchmarks/README.md, "bf16 weight gradients")."""
     x, w = res
-    dx = jnp.einsum("...g,fg->...f", g.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
-    dw = jnp.einsum("...f,...g->fg", x.astype(dtype).astype(jnp.float32), g, preferred_element_type=jnp.float32)
+    g_low = g.astype(dtype)
+    dx = jnp.einsum("...g,fg->...f", g_low, w.astype(dtype), preferred_element_type=jnp.float32)
+    dw = jnp.einsum("...f,...g->fg", x.astype(dtype), g_low, preferred_element_type=jnp.float32)
     return dx.astype(x.dtype), dw.astype(w.dtype)
 
 
@@ -189,10 +192,15 @@ def _recurrence_bwd(dtype, unroll, res, dhs):
     gradient is then one (2H x T*B) x (T*B x 4H) matmul over all frames instead of T small ones
     accumulated in the scan carry (autodiff's default), as cuDNN does."""
     w_hh, hs, cs, ts = res
-    # W_hh^T (2, 4H, H) materialised once: the per-step dh matmul then reads its contracted axis
-    # contiguously (~1.7x faster per step on XLA's CPU backend than contracting W_hh's last axis in place;
-    # the barrier stops XLA from folding the transpose back into the dot).
-    w_t = jax.lax.optimization_barrier(jnp.swapaxes(w_hh.astype(dtype), 1, 2))
+    if dtype == jnp.float32:
+        # W_hh^T (2, 4H, H) materialised once: the per-step float32 dh matmul then reads its contracted
+        # axis contiguously (~1.7x faster per step on XLA's CPU backend, AMD EPYC, than contracting W_hh's
+        # last axis in place; the barrier stops XLA from folding the transpose back into the dot).
+        w_dh, dh_eq = jax.lax.optimization_barrier(jnp.swapaxes(w_hh, 1, 2)), "dbg,dgh->dbh"
+    else:
+        # bf16: contracting W_hh's last axis in place is the faster layout (~2-3x per step on an AMX Xeon,
+        # benchmarks/README.md, "bf16 dh layout").
+        w_dh, dh_eq = w_hh.astype(dtype), "dbg,dhg->dbh"
     _, dfac = _gate_coefs(hs.shape[-1])
     zeros = jnp.zeros_like(hs[0])
     h_prev = jnp.concatenate([zeros[None], hs[:-1]], axis=0)
@@ -208,7 +216,7 @@ def _recurrence_bwd(dtype, unroll, res, dhs):
         dc = dc_next + dh * o * (1.0 - tc * tc)
         dact = jnp.concatenate([dc * g, dc * cp, dc * i, dh * tc], axis=-1)  # d loss / d (i, f, g, o)
         dgates = dact * dfac * (1.0 - t * t)
-        dh_prev = jnp.einsum("dbg,dgh->dbh", dgates.astype(dtype), w_t, preferred_element_type=jnp.float32)
+        dh_prev = jnp.einsum(dh_eq, dgates.astype(dtype), w_dh, preferred_element_type=jnp.float32)
         return (dh_prev, dc * f), dgates
 
     _, dxs = jax.lax.scan(step, (zeros, zeros), (dhs, cs, c_prev, ts), reverse=True, unroll=unroll)
