@@ -36,6 +36,7 @@ def test_sqrt_rule():
         batch_scaling.scaled_train_overrides(base, 32, "cube")
 
 
+@pytest.mark.slow
 def test_throughput_smoke_and_resume(tmp_path):
     mod = _script()
     argv = ["--config", "tiny", "--minutes", "1", "--max-steps", "6", "--batch", "4", "--precision", "float32",
