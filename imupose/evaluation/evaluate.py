@@ -113,6 +113,52 @@ def novelty_metrics(scale: float, nov: novelty.InputNovelty, seqs: Sequences) ->
             **metrics.uncertainty_metrics(err, sig), "model": nov.to_dict()}
 
 
+def stored_metrics(seqs: Sequences, model) -> dict:
+    """Uncertainty metrics of sigma exactly as `imupose predict` outputs it: the model's stored calibration
+    (`mc_dropout.calibration_of`: calibration.json's scale and, when present, its input-novelty term).
+
+    Returns:
+      {"scale", "alpha" (None without a novelty term), "novelty" (bool), "distance_median", "distance_p90"
+      (None without one), "sigma_mean_deg"} plus `metrics.uncertainty_metrics`.
+    """
+    cal = infer.calibration_of(model)
+    err, sigma = sequence_errors(seqs)
+    out = {"scale": float(cal.scale), "novelty": cal.novelty is not None, "alpha": None,
+           "distance_median": None, "distance_p90": None}
+    f = np.float64(cal.scale)
+    if cal.novelty is not None:
+        d = np.asarray(novelty.distance(cal.novelty, _cat(seqs.x)), np.float64)
+        f = cal.scale * np.asarray(novelty.factor_from_distance(d, cal.novelty.alpha), np.float64)[:, None]
+        out.update(alpha=float(cal.novelty.alpha), distance_median=float(np.median(d)),
+                   distance_p90=float(np.percentile(d, 90)))
+    sig = (f * sigma).astype(np.float32)
+    return {**out, "sigma_mean_deg": float(np.degrees(sig.mean())), **metrics.uncertainty_metrics(err, sig)}
+
+
+# Why a value of an evaluation result can be null (JSON has no NaN): by the key's name, else the generic reason.
+_NULL_REASONS = {
+    "spearman_sigma_error": "undefined: sigma or the error is constant over these frames",
+    "distance_median": "the model has no input-novelty calibration",
+    "distance_p90": "the model has no input-novelty calibration",
+    "alpha": "the model has no input-novelty calibration",
+}
+
+
+def null_reasons(res, path: str = "") -> dict:
+    """{"a.b.c": reason} for every NaN, infinite or None value of a result (each becomes JSON null)."""
+    out = {}
+    items = res.items() if isinstance(res, dict) else enumerate(res) if isinstance(res, (list, tuple)) else ()
+    for k, v in items:
+        p = f"{path}.{k}" if path else str(k)
+        if isinstance(v, (dict, list, tuple)):
+            out.update(null_reasons(v, p))
+        elif v is None or (isinstance(v, (float, np.floating)) and not math.isfinite(float(v))):
+            if v is None and str(k) not in _NULL_REASONS:
+                continue  # an intended None (e.g. "sigma_scale_saved_to"), not a missing number
+            out[p] = _NULL_REASONS.get(str(k), "not a finite number for these frames (NaN or infinite)")
+    return out
+
+
 def _angles(targets: np.ndarray, output_kind: str) -> np.ndarray:
     """(T, 45) exp-map joint angles (radians) of (T, O) targets."""
     if output_kind == "expmap":
@@ -160,6 +206,10 @@ def compute_metrics(seqs: Sequences, *, output_kind: str, fps: float, sigma_scal
 _UNC_KEYS = ("coverage_1sigma", "coverage_2sigma", "nll", "ece", "spearman_sigma_error", "ause")
 
 
+def _num(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
 def format_table(res: dict) -> str:
     """A plain-text summary of an evaluation result."""
     m, c = res["mpjae_deg"], res["mpjae_component_deg"]
@@ -176,12 +226,17 @@ def format_table(res: dict) -> str:
         f"{'global angle (deg)':<28}{res['global_angle_deg']:>9.2f}   SIP {res['sip_deg']:.2f}",
         f"{'jerk (deg/s^3)':<28}{res['jerk']:>9.4g}   truth {res['jerk_truth']:.4g}",
         "",
-        f"{'uncertainty':<28}{'unscaled':>10}{'scaled':>10}{'novelty':>10}   (sigma scale {res['sigma_scale']:.3f}"
-        + (f"; novelty: scale {nov['scale']:.3f}, alpha {nov['alpha']:.2f})" if (nov := res.get("novelty")) else ")"),
+        f"{'uncertainty':<28}{'unscaled':>10}{'scaled':>10}{'novelty':>10}{'stored':>10}   (sigma scale "
+        f"{res['sigma_scale']:.3f}"
+        + (f"; novelty: scale {nov['scale']:.3f}, alpha {nov['alpha']:.2f}" if (nov := res.get("novelty")) else "")
+        + "; stored: what `imupose predict` outputs)",
     ]
+    st = res.get("stored") or {}
     for k in _UNC_KEYS:
-        b, n = before.get(k, float("nan")), (nov or {}).get(k, float("nan"))
-        lines.append(f"{'  ' + k:<28}{b:>10.4f}{res[k]:>10.4f}{n:>10.4f}")
+        b, n, v = (_num(d.get(k)) for d in (before, nov or {}, st))
+        lines.append(f"{'  ' + k:<28}{b:>10.4f}{_num(res[k]):>10.4f}{n:>10.4f}{v:>10.4f}")
+    if res.get("uncertainty_headline", "").startswith("stored"):
+        lines.append(f"  (no val split: 'scaled' is the stored calibration, {res['uncertainty_headline']})")
     if nov:
         lines.append(f"{'  input distance':<28}median {nov['distance_median']:.2f}, p90 {nov['distance_p90']:.2f} "
                      "(1 = a typical val frame)")
@@ -311,7 +366,8 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         scale_source = "fitted on val"
         nov_scale, nov = fit_novelty(val, novelty_alpha)
     else:
-        warnings.warn(f"{data}: no val split; using the stored sigma scale {stored:g}")
+        warnings.warn(f"{data}: no val split; the uncertainty metrics are those of the stored calibration "
+                      "(sigma as `imupose predict` outputs it)")
         scale, scale_source = stored, "stored"
     saved = None
     clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)
@@ -326,8 +382,12 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         res["novelty"] = novelty_metrics(nov_scale, nov, seqs)
     err, sigma = sequence_errors(seqs)
     res["unscaled"] = metrics.uncertainty_metrics(err, sigma)
-    if stored != 1.0 or scale_source == "stored":
-        res["stored_scale"] = metrics.uncertainty_metrics(err, stored * sigma)
+    res["stored"] = stored_metrics(seqs, loaded)  # as loaded, before this run stored anything
+    headline = "fitted on val"
+    if val is None:  # the headline is the sigma users get
+        res.update({k: res["stored"][k] for k in (*_UNC_KEYS, "sigma_mean_deg")})
+        headline = "stored calibration (no val split): sigma as `imupose predict` outputs it"
+    res["uncertainty_headline"] = headline
     res.update(
         checkpoint=str(ckpt_name), data=str(data), split=split, mode=mode, window=list(window),
         mc_samples=int(mc_samples), fps=sensor_fps, bank_fps=float(bank.fps), model_fps=m_fps,
@@ -340,6 +400,9 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     if plots:
         res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=sensor_fps,
                                                     sigma_scale=scale)]
+    nulls = null_reasons(res)
+    if nulls:
+        res["nulls"] = nulls
     if json_out:
         fileio.write_text_atomic(json_out, fileio.dumps_json(res, indent=2, sort_keys=True))
     if not quiet:

@@ -132,6 +132,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                ensemble_size=len(model) if _is_ensemble(model) else None,
                fps=sensor_fps, perturb=perturb, seed=int(seed), config=cfg.name, sigma_scale=float(sigma_scale),
                sigma_scale_source=source, predict_seconds=seconds)
+    # The sigma `imupose predict` outputs (the model's stored calibration); ensembles have none.
+    res["stored"] = None if _is_ensemble(model) else evaluate.stored_metrics(seqs, model)
     if novelty and val is not None:
         res["novelty"] = evaluate.novelty_metrics(*evaluate.fit_novelty(val, novelty_alpha), seqs)
         if cross_alpha is not None:

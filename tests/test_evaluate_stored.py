@@ -1,0 +1,106 @@
+"""The `stored` block of `imupose evaluate --json`: sigma exactly as `imupose predict` outputs it, on every path."""
+
+import dataclasses
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from imupose.apps import cli
+from imupose.core import configs
+from imupose.data import bank as bank_lib, pipeline as data
+from imupose.evaluation import evaluate, metrics, studies
+from imupose.inference import mc_dropout as infer
+from imupose.training import checkpoint
+
+from helpers.models import write_untrained_model
+
+TINY = configs.get_config("tiny")
+TINY = dataclasses.replace(TINY, model=dataclasses.replace(TINY.model, dense=8, hidden=4))
+STORED_KEYS = {"scale", "novelty", "alpha", "distance_median", "distance_p90", "sigma_mean_deg",
+               "coverage_1sigma", "coverage_2sigma", "nll", "ece", "spearman_sigma_error", "ause"}
+
+
+def _no_nan(text: str) -> dict:
+    def bad(c):
+        raise AssertionError(f"{c} in the JSON")
+    return json.loads(text, parse_constant=bad)
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    """An untrained tiny model with a stored calibration: scale 1.7 and an input-novelty term (alpha 0.5)."""
+    d = write_untrained_model(tmp_path_factory.mktemp("model"), TINY)
+    bank = data.synthetic_bank(TINY, seed=3, n=10)
+    seqs = evaluate.predict_split(checkpoint.load_model(d), data.make_eval_batches(TINY, bank, "val"),
+                                  mode="offline", mc_samples=1, key=jax.random.key(0))
+    _, nov = evaluate.fit_novelty(seqs, 0.5)
+    checkpoint.save_sigma_scale(d, 1.7, novelty=nov)
+    return d
+
+
+@pytest.fixture
+def bank(monkeypatch):
+    b = data.synthetic_bank(TINY, seed=3, n=10)
+    monkeypatch.setattr(data, "open_bank", lambda path: b)
+    return b
+
+
+def test_stored_block_is_the_sigma_predict_outputs(calibrated, bank):
+    """stored_metrics == the metrics of `predict_offline` with the model's stored calibration (what
+    `imupose predict` calls), on the same inputs."""
+    loaded = checkpoint.load_model(calibrated)
+    pairs = list(data.make_eval_batches(TINY, bank, "test"))
+    seqs = evaluate.predict_split(loaded, pairs, mode="offline", mc_samples=1, key=jax.random.key(0))
+    errs, sigs = [], []
+    for b, ev in pairs:
+        p = infer.predict_offline(loaded, np.asarray(b.x), np.asarray(b.mask), num_samples=1)  # stored calibration
+        for r, n in enumerate(np.asarray(b.mask).sum(1).astype(int)[: len(ev.names)]):
+            errs.append(np.asarray(p.mean)[r, :n] - np.asarray(b.y)[r, :n])
+            sigs.append(np.asarray(p.sigma)[r, :n])
+    want = metrics.uncertainty_metrics(np.concatenate(errs), np.concatenate(sigs))
+    got = evaluate.stored_metrics(seqs, loaded)
+    assert got["scale"] == pytest.approx(1.7) and got["novelty"] and got["alpha"] == pytest.approx(0.5)
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
+
+
+@pytest.mark.parametrize("mode,extra", [("offline", []), ("online", ["--window", "5,2"]),
+                                        ("offline", ["--perturb", "noise", "--fps", "30"])])
+def test_stored_block_in_every_evaluate_json(calibrated, bank, tmp_path, mode, extra):
+    out, model_dir = tmp_path / "res.json", shutil.copytree(calibrated, tmp_path / "m")  # evaluate stores a new one
+    assert cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mode", mode,
+                     "--mc-samples", "2", "--json", str(out), *extra]) == 0
+    res = _no_nan(out.read_text())
+    assert "stored_scale" not in res and STORED_KEYS <= set(res["stored"])
+    assert res["stored"]["scale"] == pytest.approx(1.7) and 0 <= res["stored"]["coverage_1sigma"] <= 1
+    assert res["uncertainty_headline"] == "fitted on val"
+    for path in res.get("nulls", {}):  # every null says why
+        node = res
+        for part in path.split("."):
+            node = node[int(part)] if isinstance(node, list) else node[part]
+        assert node is None
+
+
+def test_without_a_val_split_the_headline_is_the_stored_one(calibrated, monkeypatch, tmp_path):
+    motions = [data.synthetic_bank(TINY, seed=4, n=4).motion(i) for i in range(4)]
+    b = bank_lib.MemoryBank(motions, split=(0, 0, 100))
+    assert not b.split("val") and b.split("test")
+    monkeypatch.setattr(data, "open_bank", lambda path: b)
+    out = tmp_path / "res.json"
+    assert cli.main(["evaluate", "--checkpoint", str(calibrated), "--data", "BANK", "--mc-samples", "2",
+                     "--json", str(out)]) == 0
+    res = _no_nan(out.read_text())
+    assert res["uncertainty_headline"].startswith("stored calibration (no val split)")
+    for k in ("coverage_1sigma", "nll", "ece"):
+        assert res[k] == pytest.approx(res["stored"][k])
+    assert "novelty" not in res and res["sigma_scale_source"] == "stored"
+
+
+def test_studies_evaluate_model_reports_stored(calibrated, bank):
+    res, _ = studies.evaluate_model(checkpoint.load_model(calibrated), bank, "test", mc_samples=1, fit_scale=False)
+    assert STORED_KEYS <= set(res["stored"]) and res["stored"]["scale"] == pytest.approx(1.7)
+    null = evaluate.null_reasons({"a": {"spearman_sigma_error": float("nan"), "x": float("inf"), "ok": 1.0}})
+    assert set(null) == {"a.spearman_sigma_error", "a.x"} and "constant" in null["a.spearman_sigma_error"]
