@@ -1,0 +1,80 @@
+"""A real `imupose predict` output (npz and json) against the one written-down schema (`io.prediction_schema`)."""
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from imupose.apps import cli
+from imupose.core import configs
+from imupose.io import prediction_schema as schema
+from imupose.simulation import sensors, synth
+
+from helpers.models import write_untrained_model
+
+DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "prediction_schema.md"
+
+
+@pytest.fixture(scope="module")
+def predicted(tmp_path_factory):
+    """{format: path} of one `imupose predict` run per format, on a 1.5 s 60 Hz recording (T frames)."""
+    root = tmp_path_factory.mktemp("schema")
+    cfg = configs.get_config("tiny")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dense=8, hidden=4))
+    model_dir = write_untrained_model(root, cfg)
+    m = synth.generate(1, "walk", 1.5, 60.0)
+    ori = np.asarray(sensors.synthesize(m.rot, m.fps).ori, np.float32)
+    np.savez(root / "rec.npz", ori=ori, fps=np.float64(60.0))
+    out = {}
+    for fmt in ("npz", "json"):
+        out[fmt] = root / f"pred.{fmt}"
+        assert cli.main(["predict", "--checkpoint", str(model_dir), "--input", str(root / "rec.npz"),
+                         "--out", str(out[fmt]), "--mc-samples", "2"]) == 0
+    return out, ori.shape[0]
+
+
+def _json_shape(v):
+    """(shape, leaf values) of nested JSON lists."""
+    if isinstance(v, list):
+        inner = [_json_shape(x) for x in v]
+        shapes = {s for s, _ in inner}
+        assert len(shapes) <= 1, "ragged list"
+        return (len(v),) + (shapes.pop() if shapes else ()), [x for _, xs in inner for x in xs]
+    return (), [v]
+
+
+def test_npz_matches_the_schema(predicted):
+    paths, T = predicted
+    with np.load(paths["npz"]) as z:
+        assert set(z.files) == schema.keys("npz"), "a key was added or removed: update io/prediction_schema.py"
+        for k in z.files:
+            f, a = schema.FIELDS[k], z[k]
+            assert a.shape == schema.shape_of(f, T), k
+            assert (a.dtype.kind == "U") if f.dtype == "str" else (a.dtype == np.dtype(f.dtype)), (k, a.dtype)
+            if a.dtype.kind == "f" and not f.nullable:
+                assert np.all(np.isfinite(a)), k
+        assert float(z["fps"]) == 60.0 and np.all(z["pose"][:, 0] == 0)
+        assert np.all(np.abs(z["pose"]) <= np.pi + 1e-5)  # axis-angle radians
+        assert np.all((z["confidence"] > 0) & (z["confidence"] <= 1)) and np.all(z["sigma"] > 0)
+
+
+def test_json_matches_the_schema(predicted):
+    paths, T = predicted
+    obj = json.loads(paths["json"].read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    assert set(obj) == schema.keys("json"), "a key was added or removed: update io/prediction_schema.py"
+    for k, v in obj.items():
+        f = schema.FIELDS[k]
+        if f.dtype == "object":
+            assert isinstance(v, dict), k
+            continue
+        shape, leaves = _json_shape(v)
+        assert shape == schema.shape_of(f, T), k
+        ok = (str,) if f.dtype == "str" else (int,) if f.dtype.startswith("int") else (int, float)
+        assert all(isinstance(x, ok) or (f.nullable and x is None) for x in leaves), k
+    assert obj["info"]["input_fps"] == obj["fps"] == 60.0 and obj["info"]["model_fps"] == 60.0
+
+
+def test_docs_hold_the_schema_table():
+    assert schema.markdown_table() in DOC.read_text(), "regenerate: python -m imupose.io.prediction_schema"
