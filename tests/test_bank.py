@@ -198,6 +198,28 @@ def test_cli_prepare_and_info(tmp_path, capsys):
     assert "no such motion bank" in err and err.count("\n") == 1
 
 
+def test_worker_imports_no_jax(tmp_path):
+    """A spawned worker imports `bank` and parses BVH and AMASS members with NumPy only (no JAX start-up per worker)."""
+    import subprocess
+    import sys
+
+    _write_set(tmp_path, lengths=(6,))
+    poses = np.random.default_rng(0).normal(0, 0.2, (5, 156))
+    np.savez(tmp_path / "z.npz", poses=poses, trans=np.zeros((5, 3)), mocap_framerate=120.0)
+    code = (
+        "import sys\n"
+        "from imupose.data import bank\n"
+        "for f in sys.argv[1:]:\n"
+        "    name, reason, payload = bank._work((f, open(f, 'rb').read(), 'auto', 60.0))\n"
+        "    assert reason is None and payload[0].shape[1:] == (24, 4), reason\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax')))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "m0.bvh"), str(tmp_path / "z.npz")],
+                         capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
 def test_prepare_from_tar_xz(tmp_path):
     import tarfile
 

@@ -9,6 +9,8 @@ from typing import Any
 
 import jax
 
+from imupose.core import smpl
+
 
 def _static_dataclass(cls):
     """Frozen dataclass registered as a pytree whose fields are all static metadata."""
@@ -25,7 +27,7 @@ class ModelConfig:
     """
 
     input_dim: int = 30  # 5 sensors x paper6
-    output_dim: int = 45  # 15 joints x exp map (radians)
+    output_dim: int = smpl.NUM_PREDICTED * 3  # 45: 15 joints x exp map (radians)
     aux_dim: int = 0  # > 0 adds an auxiliary head (pitchroll3+rate: 15 rate components)
     dense: int = 512
     hidden: int = 512  # LSTM units per direction
@@ -88,8 +90,7 @@ class Config:
 
 ENCODING_DIMS = {"paper6": 6, "zhou6": 6, "pitchroll3": 3, "rotmat9": 9}
 OUTPUT_DIMS = {"expmap": 3, "zhou6": 6, "rotmat9": 9}
-NUM_INPUT_SENSORS = 5  # six sensors, root-relative (eq. 1) leaves five
-NUM_OUTPUT_JOINTS = 15
+NUM_INPUT_SENSORS = smpl.NUM_SENSORS - 1  # six sensors, root-relative (eq. 1) leaves five
 
 
 def window_frames(data: DataConfig) -> int:
@@ -103,7 +104,7 @@ def input_dim(data: DataConfig) -> int:
     if data.use_rate:
         d += NUM_INPUT_SENSORS * 3
     if data.use_acc:
-        d += 6 * 3  # five root-relative sensor accelerations plus the root's own, as in DIP
+        d += smpl.NUM_SENSORS * 3  # five root-relative sensor accelerations plus the root's own, as in DIP
     return d
 
 
@@ -112,7 +113,7 @@ def _with_dims(cfg: Config) -> Config:
     model = dataclasses.replace(
         cfg.model,
         input_dim=input_dim(cfg.data),
-        output_dim=NUM_OUTPUT_JOINTS * OUTPUT_DIMS[cfg.data.output_kind],
+        output_dim=smpl.NUM_PREDICTED * OUTPUT_DIMS[cfg.data.output_kind],
         aux_dim=NUM_INPUT_SENSORS * 3 if cfg.data.use_rate else 0,
     )
     return dataclasses.replace(cfg, model=model)

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import jax
+if TYPE_CHECKING:  # annotations only: the bank's worker processes import this module and stay free of JAX
+    import jax
 
 
 class RawBatch(NamedTuple):

@@ -94,7 +94,7 @@ def mpjae_component_deg(pred, true, mask=None) -> dict:
     Returns:
       the same dict as `mpjae`.
     """
-    if np.shape(pred)[-2:] == (3, 3) and np.ndim(pred) >= 3 and np.shape(pred)[-3] == 15:
+    if np.shape(pred)[-2:] == (3, 3) and np.ndim(pred) >= 3 and np.shape(pred)[-3] == skeleton.NUM_PREDICTED:
         pred, true = rotations.so3_log(np.asarray(pred)), rotations.so3_log(np.asarray(true))
     if np.shape(pred)[-2:] != (15, 3) or np.shape(pred) != np.shape(true):
         raise ValueError(f"expected (..., 15, 3) pairs, got {np.shape(pred)} and {np.shape(true)}")

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imupose.core.configs import ENCODING_DIMS
+from imupose.core.smpl import ROOT_SENSOR  # sensor order: forearms, lower legs, head, pelvis (root, last)
 from imupose.geometry import rotations
 from imupose.geometry.rotations import (
     _as_float,
@@ -36,10 +38,6 @@ __all__ = [
 # degenerate case) assume z vertical; see docs/interpretation.md.
 Z_UP_FROM_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
-ENCODING_DIMS = {"paper6": 6, "zhou6": 6, "pitchroll3": 3, "rotmat9": 9}
-
-# Sensor order: left forearm, right forearm, left lower leg, right lower leg, head, pelvis (root).
-ROOT_SENSOR = 5
 
 
 def _check_kind(kind: str) -> None:

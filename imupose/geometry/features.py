@@ -6,12 +6,12 @@ import jax
 import jax.numpy as jnp
 
 from imupose.core import configs
+from imupose.core.configs import NUM_INPUT_SENSORS  # 5: eq. 1 removes the root
 from imupose.geometry import encodings, rotations, skeleton
 
 Array = jax.Array
 
 OUTPUT_KINDS = tuple(configs.OUTPUT_DIMS)  # expmap | zhou6 | rotmat9
-NUM_INPUT_SENSORS = configs.NUM_INPUT_SENSORS  # 5: eq. 1 removes the root
 NUM_JOINTS_OUT = len(skeleton.PREDICTED_JOINTS)  # 15
 
 # Angular rates (rad/s, root frame) are multiplied by RATE_SCALE so that typical limb rates

@@ -32,7 +32,6 @@ from imupose.core.errors import InputError
 DEFAULT_STRIDE = 20
 # The same in seconds (1/3 s), converted at the model's rate (`rate.seconds_to_frames`): 20 frames at 60 Hz.
 DEFAULT_STRIDE_S = DEFAULT_STRIDE / 60.0
-NUM_PREDICTED = len(skeleton.PREDICTED_JOINTS)
 CSV_VALUES = 6 * 9  # six row-major 3x3 matrices per line
 CSV_VALUES_ACC = CSV_VALUES + 6 * 3  # ... optionally followed by six 3-vectors of acceleration
 
@@ -234,7 +233,7 @@ class StreamingPredictor:
         self.compute_s_max = max(self.compute_s_max, dt)
         self._windows += 1
         count = min(self.stride, end - first)
-        sigma = sigma[:count].reshape(count, NUM_PREDICTED, -1)
+        sigma = sigma[:count].reshape(count, skeleton.NUM_PREDICTED, -1)
         conf = _confidence(sigma)
         out = [StreamResult(first + j, pose[j], sigma[j], float(conf[j]), self._received - 1 - (first + j),
                             (start, end)) for j in range(count)]

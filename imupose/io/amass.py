@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from imupose.core import errors, npz
+from imupose.core import errors, npz, smpl
 from imupose.geometry import rotations_np
 from imupose.io.motion import Motion
 
@@ -83,9 +83,7 @@ def motion_from_arrays(poses, trans, fps: float, name: str = "<amass>") -> Motio
     R[:, 0] = R_YUP_ZUP @ R[:, 0]
     # SMPL puts the pelvis at J0 + trans (J0: rest pelvis position). Rotating the whole Z-up
     # world gives pelvis_yup = C (J0 + trans), so trans_yup = C (J0 + trans) - J0 (neutral J0).
-    from imupose.geometry import skeleton
-
-    j0 = np.asarray(skeleton.OFFSETS[0], np.float64)
+    j0 = np.asarray(smpl.OFFSETS[0], np.float64)
     tr = (j0 + trans) @ R_YUP_ZUP.T - j0
     return Motion(rot=R.astype(np.float32), fps=fps, name=name, trans=tr.astype(np.float32),
                   source_fps=fps)

@@ -5,7 +5,7 @@ dispatches on the format name or the file extension.
 
 Plain layouts (for anyone writing their own exporter)
 -----------------------------------------------------
-Both layouts hold the six sensors in the order of `skeleton.SENSOR_NAMES`:
+Both layouts hold the six sensors in the order of `core.smpl.SENSOR_NAMES`:
 left_forearm, right_forearm, left_lower_leg, right_lower_leg, head, pelvis.
 
 npz (`numpy.savez`; read with `allow_pickle=False`, so only plain numeric/string arrays):
@@ -47,11 +47,10 @@ import warnings
 import numpy as np
 
 from imupose.core import npz
-from imupose.geometry import rotations_np, skeleton
+from imupose.core.smpl import NUM_SENSORS, SENSOR_NAMES
+from imupose.geometry import rotations_np
 from imupose.core.errors import InputError
 
-SENSOR_NAMES: tuple[str, ...] = tuple(skeleton.SENSOR_NAMES)
-NUM_SENSORS = 6
 ACC_FRAMES = ("world", "inertial", "sensor")
 
 ORTHO_WARN = 1e-4  # float32 round-off of stored matrices stays well below this

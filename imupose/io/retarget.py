@@ -34,11 +34,10 @@ import os
 
 import numpy as np
 
-from imupose.core import errors, fileio
-from imupose.geometry import skeleton
+from imupose.core import errors, fileio, smpl
 from imupose.io import bvh as bvh_io
 
-SMPL = skeleton.JOINT_NAMES
+SMPL = smpl.JOINT_NAMES
 _SIDE = {"left": 1.0, "right": -1.0}
 
 # Canonical T-pose direction of each SMPL segment (from the joint to the next one down the
@@ -320,7 +319,7 @@ def tpose_reference(sk: bvh_io.BVHSkeleton, jm: JointMap) -> dict[str, np.ndarra
                 bone = _unit(G0[j] @ sk.end_sites[j])
         if bone is None and sk.parents[j] >= 0:
             bone = _unit(P0[j] - P0[sk.parents[j]])
-            par = SMPL[skeleton.PARENTS[SMPL.index(k)]] if k != "pelvis" else "pelvis"
+            par = SMPL[smpl.PARENTS[SMPL.index(k)]] if k != "pelvis" else "pelvis"
             target = np.asarray(CANONICAL_DIRECTIONS[par], float)
         if bone is None:
             raise errors.InputError(f"joint map {jm.name}: cannot find a bone direction for "
@@ -397,10 +396,10 @@ def retarget(data: bvh_io.BVHData, joint_map: JointMap | str = "auto"):
         elif k == 0:
             raise errors.InputError(f"joint map {jm.name}: pelvis is not mapped")
         else:
-            D[:, k] = D[:, skeleton.PARENTS[k]]
+            D[:, k] = D[:, smpl.PARENTS[k]]
     L = np.empty_like(D)
     L[:, 0] = D[:, 0]
-    par = np.asarray(skeleton.PARENTS[1:])
+    par = np.asarray(smpl.PARENTS[1:])
     L[:, 1:] = np.swapaxes(D[:, par], -1, -2) @ D[:, 1:]
     unit = jm.unit
     if unit is None:
@@ -408,5 +407,5 @@ def retarget(data: bvh_io.BVHData, joint_map: JointMap | str = "auto"):
         _, P0 = _fk(ident, sk.offsets[None].copy(), sk.parents)
         unit = _guess_unit(P0[0])
     pelvis = P[:, sk.index(jm.joints["pelvis"])] @ W.T * unit
-    trans = pelvis - np.asarray(skeleton.OFFSETS[0], np.float64)
+    trans = pelvis - np.asarray(smpl.OFFSETS[0], np.float64)
     return L.astype(np.float32), trans.astype(np.float32)

@@ -41,14 +41,13 @@ import warnings
 
 import numpy as np
 
-from imupose.geometry import rotations, skeleton
+from imupose.geometry import rotations
 from imupose.core import fileio
+from imupose.core.smpl import GRAVITY, SENSOR_NAMES
 from imupose.core.errors import InputError
 from imupose.io import recording as _recording
 
-SENSOR_NAMES = tuple(skeleton.SENSOR_NAMES)
 ROOT = SENSOR_NAMES.index("pelvis")
-GRAVITY = 9.81
 POSES = ("ipose", "tpose")
 RESIDUAL_WARN_DEG = 3.0
 GRAVITY_WARN_DEG = 5.0

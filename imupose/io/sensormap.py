@@ -1,6 +1,6 @@
 """Sensor names/IDs -> the six body positions, from `a=b,...` command-line text or a JSON file.
 
-A map is `{device_label: position}` with positions from `skeleton.SENSOR_NAMES` (left_forearm, right_forearm,
+A map is `{device_label: position}` with positions from `core.smpl.SENSOR_NAMES` (left_forearm, right_forearm,
 left_lower_leg, right_lower_leg, head, pelvis) or an alias in `ALIASES` (e.g. LeftForeArm, l_lowarm, root).
 Either side may be the position: `00B41234=left_forearm` and `left_forearm=00B41234` mean the same.
 A JSON file holds one object, e.g. `{"00B41234": "left_forearm", "00B41235": "pelvis"}`.
@@ -12,11 +12,10 @@ from __future__ import annotations
 import os
 import re
 
-from imupose.geometry import skeleton
+from imupose.core.smpl import SENSOR_NAMES
 from imupose.core.errors import InputError
 from imupose.core.fileio import read_json
 
-SENSOR_NAMES: tuple[str, ...] = tuple(skeleton.SENSOR_NAMES)
 
 ALIASES: dict[str, str] = {
     "left_forearm": "left_forearm", "leftforearm": "left_forearm", "l_forearm": "left_forearm",

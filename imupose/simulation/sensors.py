@@ -8,9 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imupose.core.smpl import GRAVITY, NUM_SENSORS  # noqa: F401 (sensors.GRAVITY, sensors.NUM_SENSORS)
 from imupose.geometry import skeleton
 
-GRAVITY = 9.81  # m/s^2; world gravity is (0, -GRAVITY, 0) in the Y-up SMPL frame
 
 # Where each virtual sensor sits, in its segment's frame (metres): p_w = pos_j + R_w_j @ o_j, so
 # the sensor moves rigidly with its segment j = SENSOR_JOINTS[s].
@@ -29,7 +29,6 @@ SENSOR_OFFSETS = np.stack(
     ]
 ).astype(np.float32)
 SENSOR_OFFSETS.setflags(write=False)
-NUM_SENSORS = len(skeleton.SENSOR_JOINTS)
 
 
 class SensorData(NamedTuple):
