@@ -32,7 +32,7 @@ def test_run_bench_quick(tmp_path, capsys):
     assert saved["quick"] is True and saved["machine"]["cores"] >= 1
     assert all(saved[k] > 0 for k in ("train_step_s", "forward_s", "mc_vmapped_s", "mc_loop_s"))
     # Optional parts either report numbers or say why they were skipped.
-    assert ("stream_poses_per_s" in saved) or ("stream_note" in saved)
+    assert saved["stream_poses_per_s"] > 0
     assert ("prepare_s" in saved) or ("prepare_note" in saved)
     assert ("ratio_train" in saved) or ("torch_note" in saved)
     # Without PyTorch the PyTorch-relative targets are "not measured" (null), never "not met".

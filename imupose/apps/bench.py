@@ -23,7 +23,7 @@ import numpy as np
 
 from imupose.core import configs
 from imupose.apps import hugepages
-from imupose.inference import mc_dropout as infer
+from imupose.inference import mc_dropout as infer, stream
 from imupose.network import model
 from imupose.training import train
 from imupose.data.batch import Batch
@@ -196,13 +196,7 @@ def time_mc(cfg: configs.Config, frames: int, num_samples: int, repeats: int, wa
 
 
 def time_stream(cfg: configs.Config, seconds: float) -> dict:
-    """`imupose.inference.stream.measure` with the paper window [130, 30] and M=4, or a note when it is unavailable."""
-    try:
-        from imupose.inference import stream
-    except ImportError as e:
-        return {"stream_note": f"skipped: imupose.inference.stream not importable ({e})"}
-    if not hasattr(stream, "measure"):
-        return {"stream_note": "skipped: imupose.inference.stream has no measure()"}
+    """`imupose.inference.stream.measure` with the paper window [130, 30] and M=4."""
     params = _params(cfg)
     r = stream.measure((cfg, params), seconds=seconds, fps=cfg.data.fps, past=130, future=30, mc_samples=4)
     return {
@@ -427,7 +421,7 @@ def format_table(r: dict) -> str:
                  f"({100 * r['train_step_bf16_gflops'] / r['matmul_peak_bf16_gflops']:.0f}% of the bf16 peak)")
     if "stream_stride" in r:
         lines.append(f"stream: window [130, 30], M=4, stride {r['stream_stride']}")
-    for k in ("stream_note", "torch_note", "prepare_note"):
+    for k in ("torch_note", "prepare_note"):
         if k in r:
             lines.append(f"{k}: {r[k]}")
     state = {True: "met", False: "NOT met", None: "not measured"}

@@ -220,10 +220,8 @@ def _check_skeleton(skeleton):
 def _progress(total_hint: int | None, enabled: bool):
     if not enabled or not sys.stderr.isatty():
         return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return None
+    from tqdm import tqdm  # on use: the worker processes import this module
+
     return tqdm(total=total_hint, unit="file", desc="prepare", file=sys.stderr, leave=False)
 
 

@@ -72,7 +72,7 @@ def sensor_readings(
             jax.random.split(k_perturb, ori.shape[0]), ori
         )
     elif perturb != "none":
-        raise ValueError(f"--perturb: expected none|noise|magnetic, got {perturb!r}")
+        raise ValueError(f"perturb: expected none|noise|magnetic, got {perturb!r}")
     return rot, mask, ori, acc
 
 

@@ -167,7 +167,7 @@ def _prediction(means, sigmas, cal: SigmaCalibration, sigma_scale: float | None,
 
 def _check_key(key, num_samples: int) -> None:
     if num_samples < 1:
-        raise ValueError(f"--mc-samples must be >= 1, got {num_samples}")
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
     if num_samples > 1 and key is None:
         raise ValueError("MC dropout with num_samples > 1 needs a `key`")
 

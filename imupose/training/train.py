@@ -22,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax.training import train_state
+from tqdm import tqdm
 
 from imupose.training import checkpoint, workdir_lock
 from imupose.core import configs, limits
+from imupose.geometry import features, rotations
 from imupose.network import model
 from imupose.data.batch import Batch
 from imupose.core.errors import InputError
@@ -164,35 +166,6 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array) -> tuple[TrainSt
     return state, metrics
 
 
-def _rotations_fn(output_kind: str):
-    """Decoder (..., 15*k) -> (..., 15, 3, 3) for MPJAE, or None when the helpers are not available."""
-    try:
-        from imupose.geometry import features
-
-        decode = features.targets_to_rotations
-        return lambda y: decode(y, output_kind)
-    except (ImportError, AttributeError):
-        pass
-    if output_kind != "expmap":
-        return None
-    try:
-        from imupose.geometry import rotations
-    except ImportError:
-        return None
-    return lambda y: rotations.so3_exp(y.reshape(y.shape[:-1] + (-1, 3)))
-
-
-def _geodesic(R_a, R_b):
-    try:
-        from imupose.geometry import rotations
-
-        return rotations.geodesic_angle(R_a, R_b)
-    except (ImportError, AttributeError):
-        rel = jnp.einsum("...ji,...jk->...ik", R_a, R_b)
-        cos = 0.5 * (jnp.trace(rel, axis1=-2, axis2=-1) - 1.0)
-        return jnp.arccos(jnp.clip(cos, -1.0, 1.0))
-
-
 def eval_step(params, batch: Batch, config: configs.Config) -> dict:
     """Sums over one validation batch, so that batches aggregate exactly (see `summarize_eval`).
 
@@ -203,8 +176,8 @@ def eval_step(params, batch: Batch, config: configs.Config) -> dict:
 
     Returns:
       dict of () float32 sums: nll_sum (eq. 6 per sequence, summed), aux_sum, se_sum (squared error),
-      angle_sum_deg (geodesic angle between decoded predicted and true joint rotations, degrees; absent
-      when no decoder is available), sequences, frames, components (frames x O), joint_frames.
+      angle_sum_deg (geodesic angle between decoded predicted and true joint rotations, degrees), sequences,
+      frames, components (frames x O), joint_frames.
     """
     out = model.apply(params, batch.x, config=config.model, deterministic=True, mask=batch.mask)
     mask = batch.mask
@@ -219,11 +192,11 @@ def eval_step(params, batch: Batch, config: configs.Config) -> dict:
     }
     if out.aux is not None:
         sums["aux_sum"] = jnp.sum(_masked_sum((out.aux - batch.aux) ** 2, mask) * rows)
-    decode = _rotations_fn(config.data.output_kind)
-    if decode is not None:
-        ang = _geodesic(decode(out.mean), decode(batch.y))  # (B, T, J)
-        sums["angle_sum_deg"] = jnp.sum(_masked_sum(jnp.degrees(ang), mask))
-        sums["joint_frames"] = frames * ang.shape[-1]
+    kind = config.data.output_kind
+    ang = rotations.geodesic_angle(features.targets_to_rotations(out.mean, kind),
+                                   features.targets_to_rotations(batch.y, kind))  # (B, T, J)
+    sums["angle_sum_deg"] = jnp.sum(_masked_sum(jnp.degrees(ang), mask))
+    sums["joint_frames"] = frames * ang.shape[-1]
     return sums
 
 
@@ -237,8 +210,7 @@ def summarize_eval(sums: dict, config: configs.Config) -> dict:
         out["aux_loss"] = float(sums["aux_sum"]) / n
         loss += config.train.aux_weight * out["aux_loss"]
     out["val_loss"] = loss
-    if "angle_sum_deg" in sums:
-        out["mpjae_deg"] = float(sums["angle_sum_deg"]) / max(float(sums["joint_frames"]), 1.0)
+    out["mpjae_deg"] = float(sums["angle_sum_deg"]) / max(float(sums["joint_frames"]), 1.0)
     return out
 
 
@@ -368,10 +340,6 @@ class _MetricsLog:
 
 def _progress_bar(total: int | None, initial: int):
     if not sys.stderr.isatty():
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
         return None
     return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, leave=True)
 
