@@ -7,7 +7,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from imupose.geometry import rotations
+from imupose.geometry import rotations, rotations_np
 
 # The online window of the paper, [130, 30] frames at 60 Hz, in seconds: every model rate gets the same
 # context and the same latency (`window_frames`).
@@ -36,10 +36,10 @@ def window_frames(window_s: tuple[float, float], fps: float) -> tuple[int, int]:
 
 def num_frames_at(num_frames: int, src_fps: float, dst_fps: float) -> int:
     """Frames of a `num_frames` sequence at `src_fps` resampled to `dst_fps` without extrapolating:
-    floor((T - 1) * dst / src) + 1 (as `rotations.resample_rotations`)."""
+    floor((T - 1) * dst / src + RESAMPLE_TOL) + 1, the one rule of `rotations_np.resample_times`."""
     if num_frames <= 1:
         return int(num_frames)
-    return math.floor((num_frames - 1) * dst_fps / src_fps + 1e-9) + 1
+    return math.floor((num_frames - 1) * dst_fps / src_fps + rotations_np.RESAMPLE_TOL) + 1
 
 
 def frame_times(num_frames: int, fps: float) -> np.ndarray:
