@@ -6,7 +6,6 @@ import io
 import json
 import os
 import shutil
-import tarfile
 import time
 import zipfile
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pathlib
+import sys
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -34,6 +36,11 @@ class PosePrediction(NamedTuple):
     trans: (T, 3) SMPL root translation in metres (Y up), estimated from the pose by
       `imupose.geometry.root_motion` (support foot held still, lowest foot on the floor y = 0; neutral SMPL legs).
       The files store it in the AMASS layout (Z up, `amass_arrays`).
+    sensor_present: (6,) bool in `skeleton.SENSOR_NAMES` order: False where the recording had no sensor (its
+      input was a stand-in, see `recording.fill_missing`).
+    joint_observed: (15,) bool over the predicted joints (`skeleton.observed_joints`): False where no present
+      sensor constrains the joint. There `sigma` is at least the joint's angle standard deviation over the
+      training data (`MISSING_SENSOR_SIGMA`), so sigma^2 >= sigma_epistemic^2 + sigma_aleatoric^2 for them.
     """
 
     pose: np.ndarray
@@ -45,6 +52,23 @@ class PosePrediction(NamedTuple):
     input_distance: np.ndarray
     fps: float
     trans: np.ndarray | None = None
+    sensor_present: np.ndarray | None = None
+    joint_observed: np.ndarray | None = None
+
+
+# Sigma floor (radians, per exp-map component) of joints without a sensor when the model stores no
+# "joint_angle_std" in its calibration.json: about the largest per-component angle std of any joint over the
+# Bandai ds2 training split (39 deg, the shoulders), so a missing sensor never looks confident.
+MISSING_SENSOR_SIGMA = float(np.radians(40.0))
+
+
+def missing_sensor_floor(loaded) -> np.ndarray:
+    """(15, 3) sigma floor (radians) for unobserved joints: the model's stored joint-angle std, else
+    `MISSING_SENSOR_SIGMA` everywhere."""
+    std = (getattr(loaded, "meta", None) or {}).get("joint_angle_std")
+    if std is None:
+        return np.full((skeleton.NUM_PREDICTED, 3), MISSING_SENSOR_SIGMA, np.float32)
+    return np.asarray(std, np.float32).reshape(skeleton.NUM_PREDICTED, -1)
 
 
 def confidence(sigma) -> np.ndarray:
@@ -103,7 +127,7 @@ def _calibrate(rec, calibration, where: str):
 
 
 def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline", window=None,
-                      mc_samples: int = 20, seed: int = 0) -> PosePrediction:
+                      mc_samples: int = 20, seed: int = 0, present=None) -> PosePrediction:
     """Runs the model on calibrated sensor orientations at any rate; one pose per input frame.
 
     Inputs at another rate than the model's (`config.data.fps`, the rate it was trained at) are converted to
@@ -116,6 +140,8 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
       fps: rate of `ori` (Hz).
       acc: (T, 6, 3) accelerations (m/s^2) for models with acceleration inputs, else None.
       mode, mc_samples, seed: as for `imupose predict`.
+      present: (6,) bool, False for positions without a sensor (default: all present); the joints they leave
+        unobserved get the `missing_sensor_floor` sigma.
       window: online (past, future) in frames at the model's rate; None = `rate.ONLINE_WINDOW_S` (2.17 s, 0.5 s).
 
     Returns:
@@ -156,7 +182,16 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     root = np.asarray(rotations.so3_log(np.asarray(ori, np.float32)[:, skeleton.SENSOR_JOINTS.index(0)]),
                       np.float32)
     dist = np.full(T, np.nan, np.float32) if p.input_distance is None else np.asarray(p.input_distance, np.float32)
-    pred = PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps))
+    present = np.ones(len(skeleton.SENSOR_NAMES), bool) if present is None else np.asarray(present, bool)
+    observed = skeleton.observed_joints(present)
+    if not observed.all():
+        floor = missing_sensor_floor(loaded)
+        if floor.shape[-1] != sig.shape[-1]:  # other output encodings: the largest component std per joint
+            floor = np.broadcast_to(floor.max(axis=-1, keepdims=True), sig.shape[1:])
+        sig = sig.copy()
+        sig[:, ~observed] = np.maximum(sig[:, ~observed], floor[~observed])
+    pred = PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps),
+                          sensor_present=present, joint_observed=observed)
     return pred._replace(trans=root_motion.root_translation(global_pose(pred), fps))
 
 
@@ -199,7 +234,8 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
     suffix = out.suffix.lower()
     info = dict(info or {})
     if suffix == ".npz":
-        arrays = {k: getattr(pred, k) for k in PosePrediction._fields if k not in ("fps", "trans")}
+        arrays = {k: getattr(pred, k) for k in PosePrediction._fields
+                  if k not in ("fps", "trans") and getattr(pred, k) is not None}
         arrays["fps"] = np.float64(pred.fps)
         arrays.update(amass_arrays(pred))  # poses, trans, betas, gender, mocap_framerate
         arrays["joint_names"] = np.array(skeleton.JOINT_NAMES)
@@ -210,7 +246,7 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
                 np.savez(f, **arrays)
     elif suffix == ".json":
         obj = {k: np.asarray(getattr(pred, k)).round(6).tolist() for k in PosePrediction._fields
-               if k not in ("fps", "trans")}
+               if k not in ("fps", "trans") and getattr(pred, k) is not None}
         obj.update({k: (np.asarray(v).round(6).tolist() if k != "gender" else str(v)) for k, v in
                     amass_arrays(pred).items()})
         obj.update(fps=pred.fps, joint_names=list(skeleton.JOINT_NAMES),
@@ -267,20 +303,31 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         raise InputError(f"--out {out}: unknown output type; use .npz, .json or .bvh")
     if mc_samples < 1:
         raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    if mode == "offline" and (window is not None or window_seconds is not None):
+        warnings.warn("--window ignored: offline mode runs the whole recording as one window (use --mode online)")
+    if stride is not None:
+        warnings.warn("--stride ignored: it applies to --stream (and evaluate --mode online)")
+    if fps is not None:
+        warnings.warn(f"--fps {fps:g} ignored: a recording file carries its own rate (--fps is for --stream)")
     # The recording first: its errors need no model, and they are the likelier ones.
     rec = _calibrate(_read_input(input, format, sensor_map), calibration, str(input))
     loaded = ckpt_lib.load_model(checkpoint)
     model_fps = rates.model_fps(loaded)
     window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds, model_fps) \
         if window is None else tuple(window)
+    present = np.asarray(getattr(rec, "present", None) if getattr(rec, "present", None) is not None
+                         else np.ones(len(skeleton.SENSOR_NAMES), bool), bool)
     pred = predict_recording(loaded, np.asarray(rec.ori, np.float32), float(rec.fps), acc=rec.acc, mode=mode,
-                             window=window, mc_samples=mc_samples, seed=seed)
+                             window=window, mc_samples=mc_samples, seed=seed, present=present)
     info = {"checkpoint": str(checkpoint), "input": str(input), "mode": mode, "window": list(window),
             "window_seconds": [w / model_fps for w in window], "model_fps": model_fps,
             "mc_samples": int(mc_samples), "seed": int(seed), "input_fps": float(rec.fps),
             "sigma_scale": float(loaded.meta.get("sigma_scale", 1.0)),
             "novelty_alpha": None if loaded.meta.get("novelty") is None else float(loaded.meta["novelty"].alpha),
-            "confidence": "exp(-rms(sigma) / 10 deg) per frame"}
+            "confidence": "exp(-rms(sigma) / 10 deg) per frame",
+            "missing_sensors": [n for n, p in zip(skeleton.SENSOR_NAMES, present) if not p],
+            "unobserved_joints": [skeleton.JOINT_NAMES[j] for j, o in zip(skeleton.PREDICTED_JOINTS,
+                                                                          pred.joint_observed) if not o]}
     path = write_prediction(pred, out, info=info)
     via = "" if rate.same_rate(rec.fps, model_fps) else f" (model at {model_fps:g} Hz; converted both ways)"
     print(f"imupose predict: {pred.pose.shape[0]} frames @ {pred.fps:g} Hz{via}, mean confidence "
@@ -288,6 +335,10 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     novel = novelty_summary(pred.input_distance)
     if novel:
         print(f"imupose predict: {novel}")
+    if info["missing_sensors"]:
+        print(f"imupose predict: no sensor for {', '.join(info['missing_sensors'])}: sigma of "
+              f"{', '.join(info['unobserved_joints'])} is at least their angle spread over the training data "
+              f"(sensor_present / joint_observed in the output)", file=sys.stderr)
     return pred
 
 

@@ -127,3 +127,26 @@ def mirror_translation(trans: jax.Array) -> jax.Array:
     """
     trans = jnp.asarray(trans)
     return trans * jnp.broadcast_to(jnp.asarray(_MIRROR_DIAG, dtype=trans.dtype), trans.shape)
+
+
+def observed_joints(present) -> np.ndarray:
+    """(15,) bool over `PREDICTED_JOINTS`: True where a present sensor constrains the joint.
+
+    A joint is observed when the pelvis (root) sensor is present and some present sensor sits on the joint's
+    own segment or below it in the tree (`SENSOR_JOINTS`); e.g. without the left lower-leg sensor the left hip
+    and knee are unobserved, without both forearm sensors and the head sensor the spine too. Without the pelvis
+    sensor nothing is observed (every input is relative to it).
+
+    Args:
+      present: (6,) bool in `SENSOR_NAMES` order.
+    """
+    present = np.asarray(present, bool).reshape(len(SENSOR_NAMES))
+    if not present[ROOT_SENSOR]:
+        return np.zeros(NUM_PREDICTED, bool)
+    below = {j: set() for j in range(len(PARENTS))}
+    for s, j in enumerate(SENSOR_JOINTS):
+        if present[s]:
+            while j >= 0:
+                below[j].add(s)
+                j = PARENTS[j]
+    return np.array([bool(below[j]) for j in PREDICTED_JOINTS])

@@ -82,8 +82,8 @@ def _size_problem(size: int, total: int) -> str | None:
 
 
 def _tar_kind(ti: tarfile.TarInfo) -> str:
-    return ("symlink" if ti.issym() else "hard link" if ti.islnk() else "device" if ti.isdev()
-            else "FIFO" if ti.isfifo() else "special member")
+    return ("symlink" if ti.issym() else "hard link" if ti.islnk() else "FIFO" if ti.isfifo()
+            else "device" if ti.isdev() else "special member")
 
 
 def _iter_tar(path: str) -> Iterator[Member | Skipped]:

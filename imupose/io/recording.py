@@ -23,6 +23,9 @@ npz (`numpy.savez`; read with `allow_pickle=False`, so only plain numeric/string
                `acc` is then the accelerometer's specific force in sensor axes (gravity included).
   acc_frame    () optional str overriding the acc convention above: "world" | "inertial" | "sensor"
   sensor_names (6,) optional str: must be the six names above (reorder your arrays instead)
+  present      (6,) optional bool, default all True: False where there was no sensor (its `ori` rows are a
+               stand-in); `imupose predict` then widens the sigma of the joints that sensor drives.
+  Any other array is ignored, with a warning naming it.
 
 csv (comma separated, one row per frame, '#' lines are comments):
   # fps=60            optional comment lines `# key=value` with keys fps, calibrated (true/false), acc_frame
@@ -330,9 +333,22 @@ def read_npz(path, fps: float | None = None) -> Recording:
         if isinstance(e, InputError):
             raise
         raise InputError(f"{where}: 'fps', 'calibrated' and 'acc_frame' must be single values ({e})") from None
+    unknown = sorted(set(data) - set(NPZ_KEYS))
+    if unknown:
+        warnings.warn(f"{where}: ignored array(s) {', '.join(unknown)} (the npz layout reads "
+                      f"{', '.join(NPZ_KEYS)})", stacklevel=2)
+    present = None
+    if "present" in data:
+        present = np.asarray(data["present"]).astype(bool).reshape(-1)
+        if present.shape != (NUM_SENSORS,):
+            raise InputError(f"{where}: 'present' must be (6,) bool, got {np.shape(data['present'])}")
     return Recording(ori=ori, fps=_fps_from(ts, fps, where), acc=data.get("acc"), gyro=data.get("gyro"),
                      mag=data.get("mag"), timestamps=ts, calibrated=calibrated, name=os.path.basename(where),
-                     acc_frame=acc_frame)
+                     acc_frame=acc_frame, present=present)
+
+
+NPZ_KEYS = ("ori", "quat", "acc", "gyro", "mag", "timestamps", "fps", "calibrated", "acc_frame", "sensor_names",
+            "present")
 
 
 def write_npz(path, rec: Recording) -> None:
@@ -342,6 +358,8 @@ def write_npz(path, rec: Recording) -> None:
     for k in ("acc", "gyro", "mag", "timestamps"):
         if getattr(rec, k) is not None:
             arrays[k] = getattr(rec, k)
+    if rec.present is not None and not np.all(rec.present):
+        arrays["present"] = np.asarray(rec.present, bool)
     np.savez(path, **arrays)
 
 
@@ -492,6 +510,9 @@ def read_recording(path, format: str = "auto", *, sensor_map=None, fps: float | 
     if fmt == "auto":
         fmt = detect_format(paths[0])
     mapping = _sensormap.parse_sensor_map(sensor_map) if sensor_map is not None else None
+    if mapping is not None and fmt not in ("mvnx", "xsens"):
+        warnings.warn(f"--sensor-map ignored: {fmt} recordings place their sensors by position (the order of "
+                      f"{', '.join(SENSOR_NAMES)}); only mvnx and xsens files name devices", stacklevel=2)
     try:
         if fmt == "transpose":
             from imupose.io import transpose

@@ -325,8 +325,16 @@ def _calibration(*dirs: pathlib.Path) -> dict:
                 scale = float(data.get("sigma_scale", 1.0))
             except (TypeError, ValueError):
                 raise InputError(f"{f}: sigma_scale is not a number ({data.get('sigma_scale')!r:.40})") from None
-            return {"sigma_scale": scale, "novelty": nov}
-    return {"sigma_scale": 1.0, "novelty": None}
+            std = data.get("joint_angle_std")
+            if std is not None:
+                try:
+                    std = np.asarray(std, np.float64)
+                except (TypeError, ValueError):
+                    std = np.full(1, np.nan)
+                if std.ndim != 2 or std.shape[0] != 15 or not np.all(np.isfinite(std)) or np.any(std < 0):
+                    raise InputError(f"{f}: joint_angle_std must be (15, k) finite non-negative radians")
+            return {"sigma_scale": scale, "novelty": nov, "joint_angle_std": std}
+    return {"sigma_scale": 1.0, "novelty": None, "joint_angle_std": None}
 
 
 def load_model(path_or_name) -> LoadedModel:
@@ -500,6 +508,24 @@ def _unflatten(flat: dict) -> dict:
             node = node.setdefault(p, {})
         node[leaf] = v
     return out
+
+
+def save_joint_angle_std(path_or_name, std) -> pathlib.Path:
+    """Stores (15, k) per-joint angle standard deviations (radians, `imupose.data.stats.joint_angle_std` of the
+    training bank) in the model directory's calibration.json as "joint_angle_std": the sigma floor `imupose
+    predict` gives joints without a sensor. Other keys are kept; the model files record is rewritten."""
+    std = np.asarray(std, np.float64)
+    if std.ndim != 2 or std.shape[0] != 15 or not np.all(np.isfinite(std)) or np.any(std < 0):
+        raise ValueError(f"joint_angle_std must be (15, k) finite non-negative radians, got {std.shape}")
+    d = resolve(path_or_name)
+    f = d / "calibration.json"
+    data = fileio.read_json(f, "a calibration JSON file", expect=dict) if f.is_file() else {}
+    data["joint_angle_std"] = std.round(6).tolist()
+    keys = sorted(data, key=lambda k: (k != "sigma_scale", k))
+    body = ",\n".join(f"  {json.dumps(k)}: {fileio.dumps_json(data[k])}" for k in keys)
+    fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
+    manifest.write_model_manifest(d)
+    return f
 
 
 def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
