@@ -245,7 +245,11 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
     elif suffix == ".json":
-        obj = {k: np.asarray(getattr(pred, k)).round(6).tolist() for k in PosePrediction._fields
+        def plain(a):
+            a = np.asarray(a)
+            return (a.round(6) if np.issubdtype(a.dtype, np.floating) else a).tolist()
+
+        obj = {k: plain(getattr(pred, k)) for k in PosePrediction._fields
                if k not in ("fps", "trans") and getattr(pred, k) is not None}
         obj.update({k: (np.asarray(v).round(6).tolist() if k != "gender" else str(v)) for k, v in
                     amass_arrays(pred).items()})
