@@ -143,7 +143,7 @@ def _cmd_evaluate(a):
     evaluate.run_evaluate(
         checkpoint=a.checkpoint, data=a.data, split=a.split, mode=a.mode, window=a.window,
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
-        seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds,
+        seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride,
     )
 
 
@@ -238,6 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--window", type=_window, default=None, help=_WINDOW_HELP)
     s.add_argument("--window-seconds", type=_window_seconds, default=None, metavar="PAST,FUTURE", help=_WINDOW_S_HELP)
     s.add_argument("--mc-samples", type=int, default=20, help="MC dropout passes (1 = dropout off)")
+    s.add_argument("--stride", type=int, default=None,
+                   help="--mode online: the streaming predictor's scheme, one window of PAST+STRIDE+FUTURE frames "
+                        "every STRIDE frames (about 1/STRIDE of the compute; 20 = predict --stream's default); "
+                        "default: one window per frame")
     s.add_argument("--fps", type=float, default=None,
                    help="sensor rate in Hz: the motion and truth are resampled to it, sensors synthesised at it, "
                         "converted to the model's rate and the predictions back (default: the bank's rate)")

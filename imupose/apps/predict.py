@@ -164,11 +164,25 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
                               f"shorter recording or --mode online need less)", frames=frames, sequences=mc_samples)
     key = jax.random.key(seed)
     if mode == "offline":
-        p = infer.predict_offline(loaded, x[None], key=key, num_samples=mc_samples)
+        from imupose.core import progress
+
+        bar = progress.bar(None, f"offline prediction ({x.shape[0]} frames, M={mc_samples}, one batched call)")
+        try:
+            p = infer.predict_offline(loaded, x[None], key=key, num_samples=mc_samples)
+            jax.block_until_ready(p.mean)
+        finally:
+            progress.close(bar)
         p = p._replace(**{f: np.asarray(getattr(p, f))[0] for f in p._fields
                           if f != "sigma_scale" and getattr(p, f) is not None})
     elif mode == "online":
-        p = infer.predict_online(loaded, x, key=key, num_samples=mc_samples, past=window[0], future=window[1])
+        from imupose.core import progress
+
+        bar = progress.bar(x.shape[0], "online prediction", unit="frame")
+        try:
+            p = infer.predict_online(loaded, x, key=key, num_samples=mc_samples, past=window[0], future=window[1],
+                                     progress=None if bar is None else bar.update)
+        finally:
+            progress.close(bar)
     else:
         raise InputError(f"--mode: expected offline|online, got {mode!r}")
     p = rates.prediction_to_frames(p, cfg.data.output_kind, m_fps, T, fps)

@@ -37,7 +37,7 @@ class Sequences(NamedTuple):
 
 
 def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int = 20,
-                  key: jax.Array, fps: float | None = None) -> Sequences:
+                  key: jax.Array, fps: float | None = None, stride: int | None = None, bar=None) -> Sequences:
     """Offline or online MC-dropout prediction over (Batch, EvalBatch) pairs, unscaled sigma.
 
     Only the first len(ev.names) rows of each batch and the first mask.sum() frames of a row are kept.
@@ -45,7 +45,14 @@ def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int
     x at the model's rate), each row's predictions are converted back to the truth's frames at `fps`
     (`rates.prediction_to_frames`); `Sequences.x` is then the model inputs interpolated linearly to those
     frames (for the per-frame input-novelty term).
+
+    Online mode runs one window per frame (`mc_dropout.predict_online`), or with `stride` the streaming
+    predictor's scheme (`imupose.inference.strided`: one window of past + stride + future frames every `stride`
+    frames, about 1/stride of the compute). `bar` (a `core.progress.bar`, or None) advances by one per sequence.
     """
+    from imupose.core import progress
+    from imupose.inference import strided
+
     out = Sequences([], [], [], [], [], [], [], [])
     past, future = window
     kind, m_fps = loaded.config.data.output_kind, rates.model_fps(loaded)
@@ -58,9 +65,20 @@ def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int
         if mode == "offline":
             p = infer.predict_offline(loaded, x, mask, key=k, num_samples=mc_samples, sigma_scale=1.0)
             rows = [infer.Prediction(*(np.asarray(a)[b, :n] for a in p[:5]), 1.0) for b, n in enumerate(lengths)]
+            progress.tick(bar, len(rows))
+        elif mode == "online" and stride is not None:
+            rows = []
+            for b, n in enumerate(lengths):
+                rows.append(strided.predict_online_strided(
+                    loaded, x[b, :n], key=jax.random.fold_in(k, b), num_samples=mc_samples, past=past,
+                    future=future, stride=stride, sigma_scale=1.0))
+                progress.tick(bar)
         elif mode == "online":
-            rows = [infer.predict_online(loaded, x[b, :n], key=jax.random.fold_in(k, b), num_samples=mc_samples,
-                                         past=past, future=future, sigma_scale=1.0) for b, n in enumerate(lengths)]
+            rows = []
+            for b, n in enumerate(lengths):
+                rows.append(infer.predict_online(loaded, x[b, :n], key=jax.random.fold_in(k, b),
+                                                 num_samples=mc_samples, past=past, future=future, sigma_scale=1.0))
+                progress.tick(bar)
         else:
             raise InputError(f"--mode: expected offline|online, got {mode!r}")
         for b, (n, r) in enumerate(zip(truth, rows)):
@@ -296,7 +314,7 @@ def _is_workdir(ckpt) -> bool:
 
 def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=None, mc_samples=20,
                  fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
-                 store_scale: bool = True, quiet: bool = False, window_seconds=None) -> dict:
+                 store_scale: bool = True, quiet: bool = False, window_seconds=None, stride=None) -> dict:
     """Evaluates a checkpoint on a bank split; prints a table, writes JSON and plots; returns the result.
 
     The sigma scale is fitted on the val split with the same mode, window, MC samples, fps and
@@ -322,6 +340,8 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
       novelty_alpha: fix the novelty exponent instead of fitting it on val (e.g. a cross-content estimate,
         `novelty.fit_transfer_alpha`); the scale is still fitted.
       store_scale: allow storing the fitted scale; quiet: do not print the table.
+      stride: online mode only: the streaming predictor's stride scheme (frames at the model's rate; see
+        `predict_split`); None = one window per frame.
     """
     from imupose.training import checkpoint as ckpt_lib
     from imupose.data import pipeline as data_lib
@@ -335,6 +355,11 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         raise InputError(f"--fps: must be a positive number, got {fps}")
     if mode not in ("offline", "online"):
         raise InputError(f"--mode: expected offline|online, got {mode!r}")
+    if stride is not None and mode != "online":
+        warnings.warn("--stride ignored: it applies to --mode online")
+        stride = None
+    if stride is not None and not 1 <= stride <= 100_000:
+        raise InputError(f"--stride: must be >= 1 and <= 100000, got {stride}")
     loaded = ckpt_lib.load_model(ckpt_name)
     cfg = loaded.config
     bank = data_lib.open_bank(data)
@@ -347,10 +372,18 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     key = jax.random.key(seed)
     kind = cfg.data.output_kind
     settings = dict(mode=mode, window=tuple(window), mc_samples=mc_samples, fps=sensor_fps)
+    if stride is not None:
+        settings["stride"] = int(stride)
 
     def run(name, k):
+        from imupose.core import progress
+
         pairs = data_lib.make_eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed, model_fps=m_fps)
-        return predict_split(loaded, pairs, key=k, **settings)
+        bar = progress.bar(len(bank.split(name)), f"{name} ({mode})", unit="clip")
+        try:
+            return predict_split(loaded, pairs, key=k, bar=bar, **settings)
+        finally:
+            progress.close(bar)
 
     stored = float(loaded.meta.get("sigma_scale", 1.0))
     seqs = run(split, jax.random.fold_in(key, 2))
@@ -390,6 +423,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     res["uncertainty_headline"] = headline
     res.update(
         checkpoint=str(ckpt_name), data=str(data), split=split, mode=mode, window=list(window),
+        **({"stride": int(stride)} if stride is not None else {}),
         mc_samples=int(mc_samples), fps=sensor_fps, bank_fps=float(bank.fps), model_fps=m_fps,
         window_seconds=[w / m_fps for w in window], perturb=perturb, seed=int(seed),
         config=cfg.name, output_kind=kind, sigma_scale=float(scale), sigma_scale_source=scale_source,

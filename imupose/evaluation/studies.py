@@ -66,7 +66,14 @@ def _predict(model, pairs, *, mode, window, mc_samples, key, fps=None) -> evalua
         if mode != "offline":
             raise ValueError("ensembles are evaluated offline only")
         return predict_split_ensemble(model, pairs)
-    return evaluate.predict_split(model, pairs, mode=mode, window=window, mc_samples=mc_samples, key=key, fps=fps)
+    from imupose.core import progress
+
+    bar = progress.bar(None, f"{mode} prediction", unit="clip")  # a terminal only: the demo, the studies
+    try:
+        return evaluate.predict_split(model, pairs, mode=mode, window=window, mc_samples=mc_samples, key=key,
+                                      fps=fps, bar=bar)
+    finally:
+        progress.close(bar)
 
 
 def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str = "offline",

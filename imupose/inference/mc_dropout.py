@@ -246,7 +246,7 @@ def _online_chunk(apply_fn, params, xw, mw, pos, key, *, num_samples):
 
 def predict_online(
     model, x, *, key: jax.Array | None = None, num_samples: int = 20, past: int = 130,
-    future: int = 30, chunk: int = 64, sigma_scale: float | None = None,
+    future: int = 30, chunk: int = 64, sigma_scale: float | None = None, progress=None,
 ) -> Prediction:
     """Online mode: frame t from the window [t - past, t + future] (clipped at the edges).
 
@@ -261,6 +261,7 @@ def predict_online(
       key, num_samples, sigma_scale: as in `predict_offline`.
       past, future: window sizes in frames (paper: 130, 30).
       chunk: windows per batched call (memory: chunk * window * M activations).
+      progress: optional callable(frames) called after each chunk (a progress bar's update).
 
     Returns:
       `Prediction` of (T, O) arrays.
@@ -287,6 +288,8 @@ def predict_online(
         )
         means.append(m)
         sigmas.append(sg)
+        if progress is not None:
+            progress(min(C, T - s))
     means = jnp.concatenate(means, axis=1)[:, :T]
     sigmas = jnp.concatenate(sigmas, axis=1)[:, :T]
     return _prediction(means, sigmas, cal, sigma_scale, x)
