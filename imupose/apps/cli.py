@@ -33,7 +33,7 @@ def _window_seconds(text: str) -> tuple[float, float]:
 
 _WINDOW_HELP = ("online window PAST,FUTURE in frames at the model's rate (default: 2.17 s and 0.5 s, "
                 "i.e. 130,30 for a 60 Hz model, 65,15 for a 30 Hz one)")
-_WINDOW_S_HELP = "online window PAST,FUTURE in seconds (instead of --window)"
+_WINDOW_S_HELP = "online window PAST,FUTURE in seconds (instead of --window; default: 2.17,0.5)"
 
 
 def _fps_or_source(text: str):
@@ -179,6 +179,18 @@ def _cmd_bench(a):
     bench.run_bench(json_out=a.json, quick=a.quick)
 
 
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows "(default: X)" after every option's help, except where the help already says what the default is
+    (or the option is a flag, or required)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("default" in text or action.default is None or action.default is False
+                or action.default is argparse.SUPPRESS or action.required):
+            return text
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="imupose",
@@ -191,15 +203,15 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show Python tracebacks on errors")
 
-    s = sub.add_parser("demo", parents=[common], help="procedural motion -> virtual IMUs -> pose with uncertainty; writes a report")
+    s = sub.add_parser("demo", parents=[common], help="procedural motion -> virtual IMUs -> pose with uncertainty; writes a report", description="procedural motion -> virtual IMUs -> pose with uncertainty; writes a report", formatter_class=_Formatter)
     s.add_argument("--out", default="imupose-demo", help="report folder (default: %(default)s)")
     s.add_argument("--checkpoint", default="paper6", help="checkpoint dir or shipped model name")
-    s.add_argument("--data", default=None, help="'bandai': also evaluate on held-out Bandai motion")
+    s.add_argument("--data", default=None, help="'bandai': also evaluate on held-out Bandai motion (default: procedural motion only)")
     s.add_argument("--seconds", type=float, default=8.0, help="length of generated motion")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="motion, split and dropout seed")
     s.set_defaults(func=_cmd_demo)
 
-    s = sub.add_parser("prepare", parents=[common], help="mocap files/archives -> motion bank (SMPL-24, resampled, split)")
+    s = sub.add_parser("prepare", parents=[common], help="mocap files/archives -> motion bank (SMPL-24, resampled, split)", description="mocap files/archives -> motion bank (SMPL-24, resampled, split)", formatter_class=_Formatter)
     s.add_argument("sources", nargs="+", help="BVH/AMASS files, directories, or .tar/.tar.xz/.tar.gz/.zip")
     s.add_argument("--out", required=True, help="bank directory to write")
     s.add_argument("--fps", type=_fps_or_source, default=60.0,
@@ -212,29 +224,31 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print a JSON summary")
     s.set_defaults(func=_cmd_prepare)
 
-    s = sub.add_parser("info", parents=[common], help="summary of an existing motion bank")
-    s.add_argument("bank")
-    s.add_argument("--json", action="store_true")
+    s = sub.add_parser("info", parents=[common], help="summary of an existing motion bank", description="summary of an existing motion bank", formatter_class=_Formatter)
+    s.add_argument("bank", help="motion bank directory (from `imupose prepare`)")
+    s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.set_defaults(func=_cmd_info)
 
-    s = sub.add_parser("train", parents=[common], help="train a BiRAE model (resumes if WORKDIR has checkpoints)")
+    s = sub.add_parser("train", parents=[common], help="train a BiRAE model (resumes if WORKDIR has checkpoints)", description="train a BiRAE model (resumes if WORKDIR has checkpoints)", formatter_class=_Formatter)
     s.add_argument("--config", default="paper6", help="paper6|zhou6|pitchroll3|pitchroll3_rate|dip9acc|tiny")
     s.add_argument("--data", default=None, help="motion bank; default: the built-in procedural generator")
     s.add_argument("--workdir", default="runs/train", help="checkpoints, config and metrics (default: %(default)s)")
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set model.hidden=256 (repeatable)")
     s.add_argument("--init-from", default=None, metavar="CKPT",
-                   help="start from these weights (fine-tuning: fresh optimiser, learning rate from its start)")
+                   help="start from these weights (fine-tuning: fresh optimiser, learning rate from its start; "
+                        "default: random initialisation)")
     s.add_argument("--continue-from", default=None, metavar="DIR",
                    help="continue that run in a new WORKDIR: its float32 state (parameters, Adam, step, schedule) "
-                        "from a training workdir; from exported weights, the schedule resumes at their step")
+                        "from a training workdir; from exported weights, the schedule resumes at their step (default: a new run)")
     s.set_defaults(func=_cmd_train)
 
-    s = sub.add_parser("evaluate", parents=[common], help="accuracy and uncertainty metrics on a bank split")
+    s = sub.add_parser("evaluate", parents=[common], help="accuracy and uncertainty metrics on a bank split", description="accuracy and uncertainty metrics on a bank split", formatter_class=_Formatter)
     s.add_argument("--checkpoint", required=True, help="checkpoint dir or shipped model name")
     s.add_argument("--data", required=True, help="motion bank")
-    s.add_argument("--split", default="test", choices=["train", "val", "test"])
-    s.add_argument("--mode", default="offline", choices=["offline", "online"])
+    s.add_argument("--split", default="test", choices=["train", "val", "test"], help="bank split to evaluate")
+    s.add_argument("--mode", default="offline", choices=["offline", "online"],
+                   help="offline: whole clips (both directions); online: sliding windows (--window, --stride)")
     s.add_argument("--window", type=_window, default=None, help=_WINDOW_HELP)
     s.add_argument("--window-seconds", type=_window_seconds, default=None, metavar="PAST,FUTURE", help=_WINDOW_S_HELP)
     s.add_argument("--mc-samples", type=int, default=20, help="MC dropout passes (1 = dropout off)")
@@ -245,21 +259,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=float, default=None,
                    help="sensor rate in Hz: the motion and truth are resampled to it, sensors synthesised at it, "
                         "converted to the model's rate and the predictions back (default: the bank's rate)")
-    s.add_argument("--perturb", default="none", choices=["none", "noise", "magnetic"])
-    s.add_argument("--json", default=None, metavar="OUT", help="write metrics JSON here")
-    s.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots here")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--perturb", default="none", choices=["none", "noise", "magnetic"],
+                   help="test-time sensor perturbation (seeded)")
+    s.add_argument("--json", default=None, metavar="OUT", help="write metrics JSON here (default: print the table only)")
+    s.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots here (default: no plots)")
+    s.add_argument("--seed", type=int, default=0, help="dropout and perturbation seed")
     s.add_argument("--novelty-alpha", type=float, default=None, metavar="A",
                    help="fix the input-novelty exponent (e.g. from cross-content calibration) instead of "
-                        "fitting it on val; the scale is still fitted")
+                        "fitting it on val; the scale is still fitted (default: fitted on val)")
     s.set_defaults(func=_cmd_evaluate)
 
-    s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording")
+    s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording", description="pose + sigma from a sensor recording", formatter_class=_Formatter)
     s.add_argument("--checkpoint", default="paper6", help="checkpoint dir or shipped model name")
-    s.add_argument("--input", default=None, help="recording file ('-' or --stream: stdin)")
+    s.add_argument("--input", default=None, help="recording file ('-' or --stream: stdin; default: stdin with --stream, else required)")
     s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
-    s.add_argument("--out", default=None, help=".npz, .json or .bvh output")
-    s.add_argument("--mode", default="offline", choices=["offline", "online"])
+    s.add_argument("--out", default=None, help=".npz, .json or .bvh output (no default: required without --stream)")
+    s.add_argument("--mode", default="offline", choices=["offline", "online"],
+                   help="offline: the whole recording at once; online: sliding windows (--window)")
     s.add_argument("--window", type=_window, default=None, help=_WINDOW_HELP)
     s.add_argument("--window-seconds", type=_window_seconds, default=None, metavar="PAST,FUTURE", help=_WINDOW_S_HELP)
     s.add_argument("--mc-samples", type=int, default=None, help="MC dropout passes (default 20; 4 with --stream)")
@@ -270,32 +286,35 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=float, default=None,
                    help="--stream: rate of the input lines in Hz (default: the model's); a recording file "
                         "carries its own. Output: one pose per input frame")
-    s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate`")
-    s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate` (default: none; raw recordings need one)")
+    s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...), for mvnx and xsens files "
+                        "(default: the file's own labels)")
+    s.add_argument("--seed", type=int, default=0, help="dropout seed")
     s.add_argument("--view", action="store_true",
                    help="--stream: also show the poses live in the browser viewer (needs the [view] extra)")
-    s.add_argument("--port", type=int, default=0, help="--view: viewer port on 127.0.0.1 (0 = a free port)")
+    s.add_argument("--port", type=int, default=0, help="--view: viewer port on 127.0.0.1 (default 0: a free port)")
     s.set_defaults(func=_cmd_predict)
 
-    s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH")
+    s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH", description="the pose in 3D in the browser: a prediction, AMASS npz or BVH", formatter_class=_Formatter)
     s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz or a .bvh")
-    s.add_argument("--truth", default=None, help="overlay: a .bvh or AMASS .npz file, or a motion bank directory")
+    s.add_argument("--truth", default=None, help="overlay: a .bvh or AMASS .npz file, or a motion bank directory (default: none)")
     s.add_argument("--truth-clip", default=None, help="--truth BANK: clip index or part of its name (default 0)")
     s.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default 0: a free port)")
     s.set_defaults(func=_cmd_view)
 
-    s = sub.add_parser("calibrate", parents=[common], help="sensor-to-segment calibration from a static pose (eq. 2)")
-    s.add_argument("--input", required=True)
-    s.add_argument("--format", default="auto")
+    s = sub.add_parser("calibrate", parents=[common], help="sensor-to-segment calibration from a static pose (eq. 2)", description="sensor-to-segment calibration from a static pose (eq. 2)", formatter_class=_Formatter)
+    s.add_argument("--input", required=True, help="recording with raw sensor orientations (calibrated=false)")
+    s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
     s.add_argument("--out", required=True, help="calibration JSON to write")
-    s.add_argument("--pose", default="ipose", choices=["ipose", "tpose"])
+    s.add_argument("--pose", default="ipose", choices=["ipose", "tpose"], help="the static pose held at the start")
     s.add_argument("--seconds", type=float, default=1.0, help="length of the static segment at the start")
-    s.add_argument("--sensor-map", default=None)
+    s.add_argument("--sensor-map", default=None,
+                   help="sensor id -> body position map (JSON file or a=b,...), for mvnx and xsens files; "
+                        "default: the file's own labels")
     s.set_defaults(func=_cmd_calibrate)
 
-    s = sub.add_parser("bench", parents=[common], help="training and inference speed, against PyTorch when installed")
-    s.add_argument("--json", default=None, metavar="OUT")
+    s = sub.add_parser("bench", parents=[common], help="training and inference speed, against PyTorch when installed", description="training and inference speed, against PyTorch when installed", formatter_class=_Formatter)
+    s.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON here; default: none")
     s.add_argument("--quick", action="store_true", help="small shapes, few repeats")
     s.set_defaults(func=_cmd_bench)
     return p
