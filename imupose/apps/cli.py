@@ -143,7 +143,7 @@ def _cmd_evaluate(a):
     evaluate.run_evaluate(
         checkpoint=a.checkpoint, data=a.data, split=a.split, mode=a.mode, window=a.window,
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
-        seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride,
+        seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride, smooth=a.smooth,
     )
 
 
@@ -154,6 +154,7 @@ def _cmd_predict(a):
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
         sensor_map=a.sensor_map, seed=a.seed, stride=a.stride, window_seconds=a.window_seconds, fps=a.fps,
+        smooth=a.smooth,
         view=a.view, port=a.port,
     )
 
@@ -264,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", default=None, metavar="OUT", help="write metrics JSON here (default: print the table only)")
     s.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots here (default: no plots)")
     s.add_argument("--seed", type=int, default=0, help="dropout and perturbation seed")
+    s.add_argument("--smooth", action="store_true",
+                   help="score the predictions smoothed as `imupose predict --smooth` does (offline; default: off)")
     s.add_argument("--novelty-alpha", type=float, default=None, metavar="A",
                    help="fix the input-novelty exponent (e.g. from cross-content calibration) instead of "
                         "fitting it on val; the scale is still fitted (default: fitted on val)")
@@ -286,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=float, default=None,
                    help="--stream: rate of the input lines in Hz (default: the model's); a recording file "
                         "carries its own. Output: one pose per input frame")
+    s.add_argument("--smooth", action="store_true",
+                   help="smooth the result (uncertainty-aware RTS smoother on the exp-map components; its "
+                        "posterior sigma is the output sigma; not with --stream; default: off)")
     s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate` (default: none; raw recordings need one)")
     s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...), for mvnx and xsens files "
                         "(default: the file's own labels)")

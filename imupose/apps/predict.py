@@ -12,7 +12,7 @@ import numpy as np
 
 from imupose.geometry import features, root_motion, rotations, skeleton
 from imupose.geometry import rate
-from imupose.inference import mc_dropout as infer, rates
+from imupose.inference import mc_dropout as infer, rates, smoothing
 from imupose.core import fileio
 from imupose.core.errors import InputError
 
@@ -127,7 +127,7 @@ def _calibrate(rec, calibration, where: str):
 
 
 def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline", window=None,
-                      mc_samples: int = 20, seed: int = 0, present=None) -> PosePrediction:
+                      mc_samples: int = 20, seed: int = 0, present=None, smooth: bool = False) -> PosePrediction:
     """Runs the model on calibrated sensor orientations at any rate; one pose per input frame.
 
     Inputs at another rate than the model's (`config.data.fps`, the rate it was trained at) are converted to
@@ -143,6 +143,7 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
       present: (6,) bool, False for positions without a sensor (default: all present); the joints they leave
         unobserved get the `missing_sensor_floor` sigma.
       window: online (past, future) in frames at the model's rate; None = `rate.ONLINE_WINDOW_S` (2.17 s, 0.5 s).
+      smooth: apply the uncertainty-aware RTS smoother (`smooth_prediction`) to the result.
 
     Returns:
       `PosePrediction` of T frames at `fps`.
@@ -196,6 +197,13 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     root = np.asarray(rotations.so3_log(np.asarray(ori, np.float32)[:, skeleton.SENSOR_JOINTS.index(0)]),
                       np.float32)
     dist = np.full(T, np.nan, np.float32) if p.input_distance is None else np.asarray(p.input_distance, np.float32)
+    pred = PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps))
+    if smooth:  # before the missing-sensor floor, which then still holds
+        if cfg.data.output_kind != "expmap":
+            raise InputError(f"--smooth: needs a model with exp-map outputs (its sigma is per exp-map component); "
+                             f"{cfg.name!r} outputs {cfg.data.output_kind}")
+        pred = smooth_prediction(pred)
+        sig = pred.sigma
     present = np.ones(len(skeleton.SENSOR_NAMES), bool) if present is None else np.asarray(present, bool)
     observed = skeleton.observed_joints(present)
     if not observed.all():
@@ -204,9 +212,26 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
             floor = np.broadcast_to(floor.max(axis=-1, keepdims=True), sig.shape[1:])
         sig = sig.copy()
         sig[:, ~observed] = np.maximum(sig[:, ~observed], floor[~observed])
-    pred = PosePrediction(pose, sig, epi, ale, confidence(sig).astype(np.float32), root, dist, float(fps),
-                          sensor_present=present, joint_observed=observed)
+    pred = pred._replace(sigma=sig, confidence=confidence(sig).astype(np.float32), sensor_present=present,
+                         joint_observed=observed)
     return pred._replace(trans=root_motion.root_translation(global_pose(pred), fps))
+
+
+def smooth_prediction(pred: PosePrediction, accel_psd: float = smoothing.DEFAULT_ACCEL_PSD) -> PosePrediction:
+    """An offline prediction smoothed by `smoothing.rts_smooth` (constant-velocity RTS on the exp-map components
+    of the predicted joints, the prediction's sigma as measurement noise): the posterior mean is the pose, the
+    posterior std the sigma (its epistemic and aleatoric parts scaled with it), confidence recomputed from it."""
+    T, idx = pred.pose.shape[0], list(skeleton.PREDICTED_JOINTS)
+    mean, post = smoothing.rts_smooth(np.asarray(pred.pose)[:, idx].reshape(T, -1),
+                                      np.asarray(pred.sigma).reshape(T, -1), pred.fps, accel_psd=accel_psd)
+    pose = np.array(pred.pose, np.float32)
+    pose[:, idx] = mean.reshape(T, len(idx), 3)
+    shape = np.shape(pred.sigma)
+    epi, ale = smoothing.smooth_parts(np.asarray(pred.sigma).reshape(T, -1), post, np.asarray(
+        pred.sigma_epistemic).reshape(T, -1), np.asarray(pred.sigma_aleatoric).reshape(T, -1))
+    sig = post.reshape(shape).astype(np.float32)
+    return pred._replace(pose=pose, sigma=sig, sigma_epistemic=epi.reshape(shape), sigma_aleatoric=ale.reshape(shape),
+                         confidence=confidence(sig).astype(np.float32))
 
 
 def global_pose(pred: PosePrediction) -> np.ndarray:
@@ -293,7 +318,8 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
 
 def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=None,
                 mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
-                stride=None, *, window_seconds=None, fps=None, view=False, port=0) -> PosePrediction | dict:
+                stride=None, *, window_seconds=None, fps=None, view=False, port=0,
+                smooth=False) -> PosePrediction | dict:
     """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
 
     The output has one pose per input frame, at the recording's rate: a model trained at another rate gets the
@@ -302,11 +328,14 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     instead (default `rate.ONLINE_WINDOW_S`, 2.17 s and 0.5 s). With `stream`, frames are read line by line from
     `input` (default stdin) at `fps` (default: the model's rate) and one JSON line per input frame is written to
     stdout as soon as it is available (`stream.run_stream`); `mc_samples` defaults to 4 there and to 20 otherwise.
-    With `view` (stream only), the poses are also drawn live in the browser viewer (`imupose.apps.view`, on
+    With `smooth` (files only), the offline result is smoothed (`smooth_prediction`). With `view` (stream only),
+    the poses are also drawn live in the browser viewer (`imupose.apps.view`, on
     127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM.
     """
     from imupose.training import checkpoint as ckpt_lib
 
+    if smooth and stream:
+        raise InputError("--smooth: offline only (the smoother needs the whole recording); not with --stream")
     if view and not stream:
         raise InputError("--view: only with --stream (for a file, run `imupose view OUT.npz` on the output)")
     if stream:
@@ -336,8 +365,9 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     present = np.asarray(getattr(rec, "present", None) if getattr(rec, "present", None) is not None
                          else np.ones(len(skeleton.SENSOR_NAMES), bool), bool)
     pred = predict_recording(loaded, np.asarray(rec.ori, np.float32), float(rec.fps), acc=rec.acc, mode=mode,
-                             window=window, mc_samples=mc_samples, seed=seed, present=present)
-    info = {"checkpoint": str(checkpoint), "input": str(input), "mode": mode, "window": list(window),
+                             window=window, mc_samples=mc_samples, seed=seed, present=present, smooth=smooth)
+    info = {"smooth": f"RTS, accel_psd {smoothing.DEFAULT_ACCEL_PSD:g} rad^2/s^3" if smooth else None,
+            "checkpoint": str(checkpoint), "input": str(input), "mode": mode, "window": list(window),
             "window_seconds": [w / model_fps for w in window], "model_fps": model_fps,
             "mc_samples": int(mc_samples), "seed": int(seed), "input_fps": float(rec.fps),
             "sigma_scale": float(loaded.meta.get("sigma_scale", 1.0)),

@@ -13,7 +13,7 @@ import numpy as np
 
 from imupose.training import checkpoint
 from imupose.geometry import features, rate, rotations, skeleton
-from imupose.inference import mc_dropout as infer, novelty, rates
+from imupose.inference import mc_dropout as infer, novelty, rates, smoothing
 from imupose.evaluation import metrics
 from imupose.core import fileio
 from imupose.core.errors import InputError
@@ -131,6 +131,31 @@ def novelty_metrics(scale: float, nov: novelty.InputNovelty, seqs: Sequences) ->
             **metrics.uncertainty_metrics(err, sig), "model": nov.to_dict()}
 
 
+def _stored_factor(cal, x) -> np.ndarray:
+    """(T, 1) per-frame factor of the stored calibration (scale times the novelty term) for inputs x (T, D)."""
+    if cal.novelty is None:
+        return np.full((len(x), 1), float(cal.scale))
+    d = np.asarray(novelty.distance(cal.novelty, np.asarray(x)), np.float64)
+    return float(cal.scale) * np.asarray(novelty.factor_from_distance(d, cal.novelty.alpha), np.float64)[:, None]
+
+
+def smooth_sequences(seqs: Sequences, model, fps: float, accel_psd: float | None = None) -> Sequences:
+    """Each sequence smoothed as `imupose predict --smooth` does (`smoothing.rts_smooth` with the sigma predict
+    outputs, i.e. the stored calibration, as measurement noise); the sigmas (unscaled, as `Sequences` keeps them)
+    are scaled by the smoother's posterior / prior ratio, so that sigma-scaling and the `stored` block see
+    the smoothed sigma. Exp-map models only."""
+    cal, psd = infer.calibration_of(model), smoothing.DEFAULT_ACCEL_PSD if accel_psd is None else accel_psd
+    out = Sequences(list(seqs.names), [], [], [], [], list(seqs.y), list(seqs.rot), list(seqs.x))
+    for mean, sig, epi, ale, x in zip(seqs.mean, seqs.sigma, seqs.sigma_epistemic, seqs.sigma_aleatoric, seqs.x):
+        stored = _stored_factor(cal, x) * np.asarray(sig, np.float64)
+        m, post = smoothing.rts_smooth(mean, stored, fps, accel_psd=psd)
+        parts = smoothing.smooth_parts(stored, post, sig, epi, ale)
+        out.mean.append(m.astype(np.float32))
+        for lst, a in zip(out[2:5], parts):
+            lst.append(a)
+    return out
+
+
 def stored_metrics(seqs: Sequences, model) -> dict:
     """Uncertainty metrics of sigma exactly as `imupose predict` outputs it: the model's stored calibration
     (`mc_dropout.calibration_of`: calibration.json's scale and, when present, its input-novelty term).
@@ -143,10 +168,9 @@ def stored_metrics(seqs: Sequences, model) -> dict:
     err, sigma = sequence_errors(seqs)
     out = {"scale": float(cal.scale), "novelty": cal.novelty is not None, "alpha": None,
            "distance_median": None, "distance_p90": None}
-    f = np.float64(cal.scale)
+    f = _stored_factor(cal, _cat(seqs.x))
     if cal.novelty is not None:
         d = np.asarray(novelty.distance(cal.novelty, _cat(seqs.x)), np.float64)
-        f = cal.scale * np.asarray(novelty.factor_from_distance(d, cal.novelty.alpha), np.float64)[:, None]
         out.update(alpha=float(cal.novelty.alpha), distance_median=float(np.median(d)),
                    distance_p90=float(np.percentile(d, 90)))
     sig = (f * sigma).astype(np.float32)
@@ -314,7 +338,8 @@ def _is_workdir(ckpt) -> bool:
 
 def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=None, mc_samples=20,
                  fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
-                 store_scale: bool = True, quiet: bool = False, window_seconds=None, stride=None) -> dict:
+                 store_scale: bool = True, quiet: bool = False, window_seconds=None, stride=None,
+                 smooth: bool = False) -> dict:
     """Evaluates a checkpoint on a bank split; prints a table, writes JSON and plots; returns the result.
 
     The sigma scale is fitted on the val split with the same mode, window, MC samples, fps and
@@ -342,6 +367,8 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
       store_scale: allow storing the fitted scale; quiet: do not print the table.
       stride: online mode only: the streaming predictor's stride scheme (frames at the model's rate; see
         `predict_split`); None = one window per frame.
+      smooth: smooth every predicted sequence as `imupose predict --smooth` does (`smooth_sequences`) before
+        any metric (sigma-scaling, `stored`, jerk); offline exp-map models only; nothing is stored then.
     """
     from imupose.training import checkpoint as ckpt_lib
     from imupose.data import pipeline as data_lib
@@ -385,12 +412,19 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         finally:
             progress.close(bar)
 
+    if smooth and (mode != "offline" or kind != "expmap"):
+        raise InputError("--smooth: offline mode and an exp-map model only")
+
+    def run_smoothed(name, k):
+        out = run(name, k)
+        return smooth_sequences(out, loaded, sensor_fps) if smooth else out
+
     stored = float(loaded.meta.get("sigma_scale", 1.0))
-    seqs = run(split, jax.random.fold_in(key, 2))
+    seqs = run_smoothed(split, jax.random.fold_in(key, 2))
     if split == "val":
         val = seqs
     elif bank.split("val"):
-        val = run("val", jax.random.fold_in(key, 1))
+        val = run_smoothed("val", jax.random.fold_in(key, 1))
     else:
         val = None
     nov = None
@@ -404,7 +438,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         scale, scale_source = stored, "stored"
     saved = None
     clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)
-    if store_scale and val is not None and clean and _is_workdir(ckpt_name):
+    if store_scale and val is not None and clean and not smooth and _is_workdir(ckpt_name):
         try:  # inference applies the stored calibration: the novelty term with its own jointly fitted scale
             saved = str(ckpt_lib.save_sigma_scale(ckpt_name, nov_scale, novelty=nov))
         except OSError as e:
@@ -425,7 +459,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         checkpoint=str(ckpt_name), data=str(data), split=split, mode=mode, window=list(window),
         **({"stride": int(stride)} if stride is not None else {}),
         mc_samples=int(mc_samples), fps=sensor_fps, bank_fps=float(bank.fps), model_fps=m_fps,
-        window_seconds=[w / m_fps for w in window], perturb=perturb, seed=int(seed),
+        window_seconds=[w / m_fps for w in window], perturb=perturb, seed=int(seed), smooth=bool(smooth),
         config=cfg.name, output_kind=kind, sigma_scale=float(scale), sigma_scale_source=scale_source,
         sigma_scale_previous=stored, sigma_scale_saved_to=saved,
         units={"mpjae": "deg", "jerk": "deg/s^3 (exp-map components)", "nll": "nats per component (radians)",

@@ -80,7 +80,7 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                    window=None, mc_samples: int = 20, fps: float | None = None, perturb: str = "none",
                    seed: int = 0, pairs_fn: PairsFn | None = None, sigma_scale: float | None = None,
                    fit_scale: bool = True, novelty: bool = False, novelty_alpha: float | None = None,
-                   cross_alpha: float | None = None, plots=None) -> tuple[dict, evaluate.Sequences]:
+                   cross_alpha: float | None = None, plots=None, smooth: bool = False) -> tuple[dict, evaluate.Sequences]:
     """`evaluate.run_evaluate` for bank objects: metrics of a model (or an ensemble) on one split.
 
     The sigma scale is `sigma_scale` when given, else fitted (`metrics.fit_sigma_scale`) on the val
@@ -102,6 +102,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
       cross_alpha: with `novelty`, also report the calibration with this fixed exponent (scale fitted) in
         result["novelty_cross"], from the same val and test predictions.
       plots: write the evaluation PNGs into this folder.
+      smooth: score the predictions (val and this split) smoothed as `imupose predict --smooth` does
+        (`evaluate.smooth_sequences`; one model, exp-map outputs).
 
     Returns:
       (result dict as `evaluate.compute_metrics` plus "unscaled", sigma_scale, sigma_scale_source,
@@ -122,6 +124,7 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
     vb = val_bank if val_bank is not None else bank
     if (sigma_scale is None and fit_scale or novelty) and vb.split("val"):
         val = _predict(model, pairs_fn(cfg, vb, "val"), key=jax.random.fold_in(key, 1), **settings)
+        val = evaluate.smooth_sequences(val, model, float(fps or vb.fps)) if smooth else val
     if sigma_scale is None:
         if fit_scale and val is not None:
             sigma_scale, source = metrics.fit_sigma_scale(*evaluate.sequence_errors(val)), "fitted on val"
@@ -129,6 +132,7 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
             sigma_scale, source = 1.0, "none"
     t0 = time.perf_counter()
     seqs = _predict(model, pairs_fn(cfg, bank, split), key=jax.random.fold_in(key, 2), **settings)
+    seqs = evaluate.smooth_sequences(seqs, model, float(fps or bank.fps)) if smooth else seqs
     seconds = time.perf_counter() - t0
     sensor_fps = float(fps or bank.fps)
     res = evaluate.compute_metrics(seqs, output_kind=cfg.data.output_kind, fps=sensor_fps, sigma_scale=sigma_scale)
@@ -138,7 +142,7 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                mc_samples=int(mc_samples) if not _is_ensemble(model) else None,
                ensemble_size=len(model) if _is_ensemble(model) else None,
                fps=sensor_fps, perturb=perturb, seed=int(seed), config=cfg.name, sigma_scale=float(sigma_scale),
-               sigma_scale_source=source, predict_seconds=seconds)
+               sigma_scale_source=source, predict_seconds=seconds, smooth=bool(smooth))
     # The sigma `imupose predict` outputs (the model's stored calibration); ensembles have none.
     res["stored"] = None if _is_ensemble(model) else evaluate.stored_metrics(seqs, model)
     if novelty and val is not None:

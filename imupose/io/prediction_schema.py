@@ -54,7 +54,8 @@ FIELDS: dict[str, Field] = {
     "joint_names": Field((24,), "str", "-", "SMPL-24 joint names, `pose` order"),
     "predicted_joints": Field((15,), "int32", "-", "indices into the 24 joints of the 15 `sigma` rows"),
     "info": Field((), "object", "-", "settings: checkpoint, input, mode, window (frames at the model's rate), "
-                  "window_seconds, model_fps, input_fps, mc_samples, seed, sigma_scale, novelty_alpha, confidence",
+                  "window_seconds, model_fps, input_fps, mc_samples, seed, sigma_scale, novelty_alpha, confidence, smooth "
+                  "(null, or the smoother used: then pose and sigma are its posterior mean and std)",
                   formats=("json",)),
     "units": Field((), "object", "-", "units of the main keys, in words", formats=("json",)),
 }
