@@ -71,8 +71,9 @@ def test_json_matches_the_schema(predicted):
             continue
         shape, leaves = _json_shape(v)
         assert shape == schema.shape_of(f, T), k
-        ok = (str,) if f.dtype == "str" else (int,) if f.dtype.startswith("int") else (int, float)
-        assert all(isinstance(x, ok) or (f.nullable and x is None) for x in leaves), k
+        ok = {"str": (str,), "bool": (bool,)}.get(f.dtype, (int,) if f.dtype.startswith("int") else (int, float))
+        assert all((isinstance(x, ok) and (f.dtype == "bool") == isinstance(x, bool)) or (f.nullable and x is None)
+                   for x in leaves), k
     assert obj["info"]["input_fps"] == obj["fps"] == 60.0 and obj["info"]["model_fps"] == 60.0
 
 

@@ -51,6 +51,10 @@ FIELDS: dict[str, Field] = {
     "betas": Field((10,), "float32", "-", "SMPL shape: zeros (neutral)"),
     "gender": Field((), "str", "-", "\"neutral\""),
     "mocap_framerate": Field((), "float64", "Hz", "AMASS name for `fps`"),
+    "sensor_present": Field((6,), "bool", "-", "False where the recording had no sensor (a stand-in input), "
+                            "`skeleton.SENSOR_NAMES` order"),
+    "joint_observed": Field((15,), "bool", "-", "False where no present sensor constrains the joint (its sigma is "
+                            "then at least the joint's angle std over the training data)"),
     "joint_names": Field((24,), "str", "-", "SMPL-24 joint names, `pose` order"),
     "predicted_joints": Field((15,), "int32", "-", "indices into the 24 joints of the 15 `sigma` rows"),
     "info": Field((), "object", "-", "settings: checkpoint, input, mode, window (frames at the model's rate), "
