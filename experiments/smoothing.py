@@ -61,8 +61,12 @@ def main(argv=None) -> dict:
     fps = float(bank.fps)
     out = {"checkpoint": str(a.checkpoint), "bank": a.bank, "clips": a.clips, "mc_samples": a.mc, "fps": fps,
            "raw": score(seqs, model, fps), "smoothed": {}}
+    out["smoothed_prior_sigma"] = {}
     for psd in (float(v) for v in a.psd.split(",")):
-        out["smoothed"][f"{psd:g}"] = score(evaluate.smooth_sequences(seqs, model, fps, psd), model, fps)
+        sm = evaluate.smooth_sequences(seqs, model, fps, psd)
+        out["smoothed"][f"{psd:g}"] = score(sm, model, fps)
+        # The smoothed pose with the unsmoothed sigma (for the calibration of the posterior sigma).
+        out["smoothed_prior_sigma"][f"{psd:g}"] = score(sm._replace(sigma=seqs.sigma), model, fps)
     text = json.dumps(out, indent=2, sort_keys=True)
     if a.out:
         pathlib.Path(a.out).parent.mkdir(parents=True, exist_ok=True)

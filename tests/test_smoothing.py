@@ -18,7 +18,7 @@ def test_reduces_jerk_and_error_on_a_noisy_signal():
     sigma = np.full_like(truth, 0.03)
     sigma[100:120] = 0.3  # a stretch the model is unsure about, with large errors
     noisy = truth + sigma * rng.standard_normal(truth.shape)
-    mean, post = smoothing.rts_smooth(noisy, sigma, 60.0)
+    mean, post = smoothing.rts_smooth(noisy, sigma, 60.0, accel_psd=20.0)
     assert metrics.jerk(mean, 60.0) < 0.05 * metrics.jerk(noisy, 60.0)
     rmse = lambda a: float(np.sqrt(np.mean((a - truth) ** 2)))  # noqa: E731
     assert rmse(mean) < 0.5 * rmse(noisy)
@@ -28,7 +28,7 @@ def test_reduces_jerk_and_error_on_a_noisy_signal():
 
 def test_keeps_a_constant_signal():
     y = np.full((50, 3), 0.7)
-    mean, post = smoothing.rts_smooth(y, np.full_like(y, 0.05), 30.0)
+    mean, post = smoothing.rts_smooth(y, np.full_like(y, 0.05), 30.0, accel_psd=20.0)
     np.testing.assert_allclose(mean, y, atol=1e-9)
     assert np.all(post < 0.05)
 

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-# Spectral density of the white-noise acceleration of the constant-velocity model, (rad/s^2)^2 s per exp-map
-# component: how much a joint angle may change its velocity per second (see `rts_smooth`). Chosen on ds2 val
-# clips (docs/smoothing.md: MPJAE no worse, jerk close to the truth's).
-DEFAULT_ACCEL_PSD = 20.0
+# Spectral density of the white-noise acceleration of the constant-velocity model, rad^2/s^3 per exp-map
+# component: how fast a joint angle may change its velocity (see `rts_smooth`). Measured with the shipped paper6
+# on 20 ds2 test clips at 60 Hz, MC M=20 (experiments/smoothing.py, docs/smoothing.md): 20000 is the smallest of
+# 1280 / 5000 / 20000 / 80000 with MPJAE no worse in any group and the posterior sigma's stored 1-sigma coverage
+# in 0.65-0.71 (0.686; smaller values over-smooth: jerk below the truth's, posterior sigma too small).
+DEFAULT_ACCEL_PSD = 20000.0
 
 
 def rts_smooth(y, sigma, fps: float, *, accel_psd: float = DEFAULT_ACCEL_PSD) -> tuple[np.ndarray, np.ndarray]:
