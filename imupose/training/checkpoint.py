@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import math
@@ -173,21 +172,13 @@ def step_dir(mngr: ocp.CheckpointManager, step: int) -> pathlib.Path:
     return pathlib.Path(str(mngr.directory)) / str(int(step))
 
 
-def _sha256(path: pathlib.Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 # What `restore` reads, and metrics/ (the validation loss that picks the best step): an edited one is reported.
 _MANIFEST_ITEMS = ("state", "meta", "metrics")
 
 
 def write_manifest(d: pathlib.Path) -> None:
     """Records size and sha256 of every file of the committed step directory `d` that restoring reads."""
-    files = {f.relative_to(d).as_posix(): {"size": f.stat().st_size, "sha256": _sha256(f)}
+    files = {f.relative_to(d).as_posix(): {"size": f.stat().st_size, "sha256": manifest.sha256(f)}
              for item in _MANIFEST_ITEMS for f in sorted((d / item).rglob("*")) if f.is_file()}
     fileio.write_text_atomic(d / MANIFEST, json.dumps({"format": "imupose-ckpt-files-v1", "files": files}, indent=1,
                                            sort_keys=True))
@@ -214,7 +205,7 @@ def verify_step(d: pathlib.Path) -> str | None:
         got = f.stat().st_size
         if got != size:
             return f"{rel} has {got} bytes, expected {size} (truncated or partial)"
-        if _sha256(f) != digest:
+        if manifest.sha256(f) != digest:
             return f"{rel} does not match its checksum (altered or corrupt)"
     return None
 
@@ -398,7 +389,7 @@ def _verify_metrics(d: pathlib.Path) -> None:
             continue  # verify_step reports an unreadable record for the step it loads
         for rel, info in entries.items():
             f = s / rel
-            if not f.is_file() or f.stat().st_size != info.get("size") or _sha256(f) != info.get("sha256"):
+            if not f.is_file() or f.stat().st_size != info.get("size") or manifest.sha256(f) != info.get("sha256"):
                 raise InputError(f"{f}: checkpoint metrics do not match their record in {s / MANIFEST} (edited "
                                  f"or corrupt; they choose the best step); restore the file or move {s} away")
 
