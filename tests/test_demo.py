@@ -24,10 +24,18 @@ def test_demo_writes_a_report(tmp_path, monkeypatch, capsys):
     assert "stand-in" in report["note"]
     for png in ("sigma_bands", "reliability", "sigma_vs_error", "per_joint_error"):
         assert (out / "offline" / f"{png}.png").stat().st_size > 1000
+    assert report["real"]["mpjae_deg"]["all"] > 0 and "held-out" in report["real_data"]
+    assert printed.index("real motion") < printed.index("procedural motion (off-domain)")
+    assert printed.count("1-sigma coverage") == 2  # one per case, under the stored calibration
     from PIL import Image
 
     with Image.open(out / "animation.gif") as gif:
-        assert gif.n_frames > 10
+        assert gif.n_frames > 10 and gif.size[0] >= 800
+    from imupose.apps import view
+
+    clip = view.load_clip(out / "prediction.npz")
+    truth = view.load_truth(out / "truth.npz")
+    assert clip.sigma_deg is not None and truth.sigma_deg is None and len(clip.pos) == len(truth.pos)
 
 
 def test_demo_rejects_unknown_data(tmp_path, capsys):

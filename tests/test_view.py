@@ -328,3 +328,8 @@ def test_real_transpose_recording_in_the_viewer(browser, shared_data, tmp_path):
                        text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     _moving_skeleton(browser, out, "view-transpose.png")
+def test_demo_prediction_in_the_viewer(browser, tmp_path):
+    from imupose.apps import demo
+
+    files = demo.write_view_files(tmp_path, seed=0)
+    _moving_skeleton(browser, files["prediction"], "view-demo.png", ("--truth", str(files["truth"])))

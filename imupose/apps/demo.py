@@ -1,4 +1,5 @@
-"""`imupose demo`: procedural motion -> virtual IMUs with noise -> pose with uncertainty -> a report folder."""
+"""`imupose demo`: shipped real motion, then procedural motion -> virtual IMUs with noise -> pose with uncertainty
+-> a report folder (metrics, plots, a GIF, and a prediction file for `imupose view`)."""
 
 from __future__ import annotations
 
@@ -83,16 +84,46 @@ def _evaluate(loaded, bank, *, mode: str, mc: int, seed: int, perturb: str, out:
     return res, seqs, res["sigma_scale"], res.get("plots", [])
 
 
-def _animation(seqs, scale: float, loaded, out: pathlib.Path, fps: float) -> pathlib.Path | None:
+def _animation(seqs, scale: float, loaded, out: pathlib.Path, fps: float, i: int | None = None) -> pathlib.Path:
     from imupose.evaluation import plots as viz
 
-    if not hasattr(viz, "animate_prediction"):
-        return None
-    i = int(np.argmax([len(m) for m in seqs.mean]))
+    i = int(np.argmax([len(m) for m in seqs.mean])) if i is None else i
     return viz.animate_prediction(
         seqs.rot[i], seqs.mean[i], scale * seqs.sigma[i], out / "animation.gif", fps=fps,
         output_kind=loaded.config.data.output_kind, title=seqs.names[i],
     )
+
+
+def real_bank():
+    """The shipped held-out Bandai clips (`imupose.io.samples`), all in the test split."""
+    from imupose.io import samples
+
+    return bank_lib.MemoryBank(samples.load_sample_motions(), split=(0, 0, 100))
+
+
+def write_view_files(out, loaded=None, *, seed: int = 0, clip: int = 0) -> dict:
+    """`prediction.npz` (as `imupose predict` writes it: clean virtual IMUs of shipped real clip `clip`, MC
+    dropout M=20, the stored calibration) and `truth.npz` (that clip in the AMASS layout) for `imupose view`.
+
+    Returns {"prediction": path, "truth": path, "clip": name}.
+    """
+    from imupose.apps import predict
+    from imupose.geometry import root_motion
+    from imupose.io import amass
+    from imupose.simulation import sensors
+
+    if loaded is None:
+        loaded, _ = demo_model("paper6", seed)
+    m = real_bank().motion(clip)
+    out = pathlib.Path(out)
+    ori = np.asarray(sensors.synthesize(m.rot, m.fps).ori, np.float32)
+    pred = predict.predict_recording(loaded, ori, m.fps, mc_samples=20, seed=seed)
+    pred_path = predict.write_prediction(pred, out / "prediction.npz", info={"demo clip": m.name})
+    trans = np.array(m.trans, np.float32)
+    trans[:, 1] -= root_motion.floor_height(m.rot, trans)  # the template's legs on the floor, as the prediction's
+    truth_path = out / "truth.npz"
+    np.savez(truth_path, **amass.arrays_from_motion(m.rot, trans, m.fps))
+    return {"prediction": pred_path, "truth": truth_path, "clip": m.name}
 
 
 def _bandai(loaded, seed: int, out: pathlib.Path, max_clips: int = 24) -> dict:
@@ -113,13 +144,23 @@ def _bandai(loaded, seed: int, out: pathlib.Path, max_clips: int = 24) -> dict:
     return res
 
 
+def _stored_coverage(res: dict) -> tuple[float, float, str]:
+    """(1-sigma coverage, mean sigma in degrees, what) under the model's stored calibration, as `predict` applies it."""
+    if (st := res.get("stored_calibration")) is not None:
+        return st["coverage_1sigma"], st["sigma_mean_deg"], "stored calibration: scale and input novelty"
+    return res["coverage_1sigma"], res["sigma_mean_deg"], f"stored sigma scale {res['sigma_scale']:.2f}"
+
+
 def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float = 8.0, seed: int = 0) -> dict:
     """Runs the demo and writes the report folder; returns the report dict.
 
-    Steps: a model (the shipped `checkpoint`, or a small stand-in trained on the spot), ten procedural
-    motions (`imupose.simulation.synth`: walk, wave, turn, raise, mixed; half fit the sigma scale), six virtual IMUs
-    with sensor noise (2 deg white noise plus impulses), offline and online (window 130/30) prediction
-    with MC dropout, metrics, uncertainty plots and a skeleton animation.
+    Steps: a model (the shipped `checkpoint`, or a small stand-in trained on the spot); first real motion: the
+    six held-out Bandai clips shipped in the package (`imupose.io.samples`); then, as the off-domain case, ten
+    procedural motions (`imupose.simulation.synth`: walk, wave, turn, raise, mixed; half fit a sigma scale); six
+    virtual IMUs with sensor noise (2 deg white noise plus impulses), offline (MC dropout M=20) and, on the
+    procedural clips, online (window 130/30, M=4) prediction; metrics, uncertainty plots, a GIF of a real clip
+    (prediction and truth on one root, joints by sigma) and `prediction.npz` / `truth.npz` for `imupose view`.
+    The coverage printed is under the model's stored calibration, as `imupose predict` gives it.
     """
     t0 = time.time()
     if not seconds > 0:
@@ -130,48 +171,62 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     loaded, note = demo_model(checkpoint, seed)  # a bad --checkpoint fails before the report folder exists
     out.mkdir(parents=True, exist_ok=True)
     fps = float(loaded.config.data.fps)
+    stored_scale = float(loaded.meta.get("sigma_scale", 1.0))
+    real = real_bank()
+    _say(f"[demo] real motion: offline prediction, MC dropout M=20 on the {len(real)} shipped held-out Bandai clips")
+    real_res, real_seqs, _, real_plots = _evaluate(loaded, real, mode="offline", mc=20, seed=seed, perturb="noise",
+                                                   out=out / "real", scale=stored_scale)
     bank = demo_bank(seconds, fps, seed)
-    _say(f"[demo] offline prediction, MC dropout M=20 on {len(bank.split('test'))} clips of {seconds:g} s")
+    _say(f"[demo] procedural motion: offline prediction, MC dropout M=20 on {len(bank.split('test'))} clips of "
+         f"{seconds:g} s")
     offline, seqs, scale, plots = _evaluate(loaded, bank, mode="offline", mc=20, seed=seed, perturb="noise",
                                             out=out / "offline")
-    _say("[demo] online prediction, window 130/30, MC dropout M=4 (sigma scale of the offline fit)")
+    _say("[demo] procedural motion: online prediction, window 130/30, MC dropout M=4")
     online, _, _, _ = _evaluate(loaded, bank, mode="online", mc=4, seed=seed, perturb="noise", out=None,
                                 scale=scale)
-    anim = _animation(seqs, scale, loaded, out, fps)
+    _say("[demo] animation and the prediction file for `imupose view`")
+    anim = _animation(real_seqs, stored_scale, loaded, out, float(real.fps), i=0)
+    view_files = write_view_files(out, loaded, seed=seed, clip=0)
     report = {
         "note": note,
         "model": {"name": loaded.config.name, "hidden": loaded.config.model.hidden,
                   "input": loaded.config.data.input_kind},
+        "real": real_res,
+        "real_data": f"{len(real)} held-out clips of the Bandai ds2 test split shipped in the package "
+                     f"({', '.join(real.names)}), at {real.fps:g} Hz, virtual IMUs with 2 deg noise and impulses",
         "data": f"procedural motion ({', '.join(DEMO_KINDS)}), {seconds:g} s per clip at {fps:g} Hz, "
                 "virtual IMUs with 2 deg noise and impulses",
         "offline": offline,
         "online": online,
+        "view": {k: str(v) for k, v in view_files.items()},
     }
     if data == "bandai":
         report["bandai"] = _bandai(loaded, seed, out)
     report["seconds"] = time.time() - t0
     fileio.write_text_atomic(out / "metrics.json", fileio.dumps_json(report, indent=2, sort_keys=True, default=float))
-    m = offline["mpjae_deg"]
     print(f"imupose demo ({report['seconds']:.0f} s): {note}")
-    print(f"  offline MPJAE distal/tracking/other: {m['distal']:.1f} / {m['tracking']:.1f} / {m['other']:.1f} deg, "
-          f"1-sigma coverage {offline['coverage_1sigma']:.2f} (sigma scale {scale:.2f}, re-fitted on the demo's "
-          "val clips)")
-    if (st := offline.get("stored_calibration")) is not None:
-        print(f"  with the model's stored calibration (fitted on its training data's val split): input distance "
-              f"median {st['distance_median']:.2f} (1 = typical), mean sigma {st['sigma_mean_deg']:.1f} deg, "
-              f"1-sigma coverage {st['coverage_1sigma']:.2f}")
-        if st["distance_median"] > 1.5:
-            print("  (the procedural motion is unlike the model's training motion, so expect larger errors than its "
-                  "model card's; the stored calibration widens sigma with the input distance, and where its "
-                  "coverage stays below 0.68 it does not widen enough)")
+    for label, res, says in (
+            ("real motion (held-out Bandai clips)", real_res,
+             "motion like the model's training data but never seen in training: its errors and coverage should "
+             "be near the model card's"),
+            ("procedural motion (off-domain)", offline,
+             "synthetic motion unlike the training data: expect larger errors; the stored calibration widens "
+             "sigma with the input distance, and where the coverage stays below 0.68 it does not widen enough")):
+        m = res["mpjae_deg"]
+        cov, sig, what = _stored_coverage(res)
+        print(f"  {label}, offline: MPJAE distal/tracking/other {m['distal']:.1f} / {m['tracking']:.1f} / "
+              f"{m['other']:.1f} deg, mean sigma {sig:.1f} deg, 1-sigma coverage {cov:.2f} ({what})")
+        print(f"    {says}")
     mo = online["mpjae_deg"]
-    print(f"  online  MPJAE distal/tracking/other: {mo['distal']:.1f} / {mo['tracking']:.1f} / {mo['other']:.1f} deg")
+    print(f"  procedural motion, online (window 130/30): MPJAE distal/tracking/other {mo['distal']:.1f} / "
+          f"{mo['tracking']:.1f} / {mo['other']:.1f} deg")
     if "bandai" in report:
         mb = report["bandai"]["mpjae_deg"]
         print(f"  Bandai held-out MPJAE distal/tracking/other: {mb['distal']:.1f} / {mb['tracking']:.1f} / "
               f"{mb['other']:.1f} deg")
-    files = [out / "metrics.json", *plots] + ([anim] if anim else [])
+    files = [out / "metrics.json", *real_plots, *plots, anim, view_files["prediction"], view_files["truth"]]
     print(f"report written to {out.resolve()}:")
     for f in files:
         print(f"  {pathlib.Path(f).relative_to(out) if pathlib.Path(f).is_relative_to(out) else f}")
+    print(f"  see it in 3D: imupose view {out / 'prediction.npz'} --truth {out / 'truth.npz'}")
     return report

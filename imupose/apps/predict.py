@@ -257,14 +257,7 @@ def amass_arrays(pred: PosePrediction) -> dict:
     """
     from imupose.io import amass
 
-    rot = global_pose(pred).astype(np.float64)
-    C = amass.R_YUP_ZUP
-    rot[:, 0] = C.T @ rot[:, 0]
-    poses = np.asarray(rotations.so3_log(rot), np.float64).reshape(len(rot), 72)
-    j0 = np.asarray(skeleton.OFFSETS[0], np.float64)
-    trans = (j0 + prediction_trans(pred).astype(np.float64)) @ C - j0  # inverse of amass.read_amass's mapping
-    return {"poses": poses.astype(np.float32), "trans": trans.astype(np.float32), "betas": np.zeros(10, np.float32),
-            "gender": np.array("neutral"), "mocap_framerate": np.float64(pred.fps)}
+    return amass.arrays_from_motion(global_pose(pred), prediction_trans(pred), pred.fps)
 
 
 def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> pathlib.Path:

@@ -113,20 +113,27 @@ def plot_per_joint_error(per_joint: dict, path, ylabel: str = "MPJAE (deg)") -> 
     return _save(fig, path)
 
 
-def animate_prediction(true_rot, mean, sigma, path, *, fps: float, output_kind: str = "expmap",
-                       title: str | None = None, seconds: float = 6.0, gif_fps: float = 12.0) -> pathlib.Path:
-    """GIF of the predicted skeleton beside the truth, predicted joints coloured by their sigma.
+SIGMA_MAX_DEG = 20.0  # top of the GIF's sigma colour scale (degrees), as in `imupose view`
 
-    Both skeletons use the true root orientation (the model predicts root-relative pose) and no
-    translation; the 9 unpredicted joints take the truth's rotations in the truth and identity in the
-    prediction, as in the model's output.
+
+def animate_prediction(true_rot, mean, sigma, path, *, fps: float, output_kind: str = "expmap",
+                       title: str | None = None, seconds: float = 6.0, gif_fps: float = 12.0,
+                       width_px: int = 880) -> pathlib.Path:
+    """GIF of the predicted skeleton overlaid on the truth at one root, predicted joints coloured by sigma.
+
+    Both skeletons hang from the same pelvis with the true root orientation (the model predicts the
+    root-relative pose) and no translation, so every difference is a joint-angle error; the 9 unpredicted
+    joints take the truth's rotations in the truth and identity in the prediction, as in the model's output.
+    A colour bar gives the sigma scale (rms over the 3 exp-map components, degrees, viridis 0..20).
 
     Args:
       true_rot: (T, 24, 3, 3) true local rotations.
       mean: (T, O) predicted targets; sigma: (T, O) calibrated sigma (radians for exp maps).
       path: .gif file to write.
       fps: frame rate of the sequence; seconds: length shown; gif_fps: GIF frame rate.
+      width_px: GIF width in pixels (the height is 0.6 of it).
     """
+    from matplotlib import cm, colors
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     from imupose.geometry import features, skeleton
@@ -139,40 +146,46 @@ def animate_prediction(true_rot, mean, sigma, path, *, fps: float, output_kind: 
     pred = np.asarray(features.full_pose(pred15, root=true_rot[frames, 0]))
     _, p_true = skeleton.forward_kinematics(true_rot[frames])
     _, p_pred = skeleton.forward_kinematics(pred)
-    p_true, p_pred = np.asarray(p_true), np.asarray(p_pred)
+    p_true = np.asarray(p_true) - np.asarray(p_true)[:, :1]
+    p_pred = np.asarray(p_pred) - np.asarray(p_pred)[:, :1]
     sig = np.degrees(np.sqrt(np.mean(np.asarray(sigma)[frames].reshape(len(frames), 15, -1) ** 2, axis=-1)))
-    vmax = max(float(np.percentile(sig, 95)), 1e-3)
+    norm = colors.Normalize(0.0, SIGMA_MAX_DEG)
+    cmap = "viridis"
 
-    fig = Figure(figsize=(6.4, 4.0))
+    dpi = 80
+    fig = Figure(figsize=(width_px / dpi, 0.6 * width_px / dpi))
     FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.0, 0.0, 1.0, 0.93), projection="3d")
-    lim = max(np.abs(p_true - p_true[:, :1]).max(), np.abs(p_pred - p_pred[:, :1]).max()) * 1.05
+    ax = fig.add_axes((0.0, 0.0, 0.86, 0.92), projection="3d")
+    cax = fig.add_axes((0.88, 0.15, 0.025, 0.65))
+    fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax, extend="max").set_label(
+        "joint sigma (deg, rms of the 3 exp-map components)", fontsize=9)
+    lim = max(np.abs(p_true).max(), np.abs(p_pred).max()) * 1.05
     parents = skeleton.PARENTS
     pred_idx = {j: k for k, j in enumerate(skeleton.PREDICTED_JOINTS)}
+    js = list(pred_idx)
 
     def draw(i):
         ax.cla()
-        for pos, dx, color in ((p_true[i], -0.5 * lim, "0.55"), (p_pred[i], 0.5 * lim, "tab:blue")):
-            # SMPL is Y up; matplotlib's 3D axes are Z up: plot (x, z, y).
-            q = pos - pos[:1] + np.array([dx, 0.0, 0.0], np.float32)
+        # SMPL is Y up; matplotlib's 3D axes are Z up: plot (x, z, y).
+        for pos, color, lw in ((p_true[i], "0.55", 4.0), (p_pred[i], "tab:blue", 2.0)):
             for j, pj in enumerate(parents):
                 if pj >= 0:
-                    ax.plot(q[[pj, j], 0], q[[pj, j], 2], q[[pj, j], 1], color=color, lw=2)
-        q = p_pred[i] - p_pred[i][:1] + np.array([0.5 * lim, 0.0, 0.0], np.float32)
-        js = list(pred_idx)
-        ax.scatter(q[js, 0], q[js, 2], q[js, 1], c=sig[i, [pred_idx[j] for j in js]], cmap="RdYlGn_r",
-                   vmin=0.0, vmax=vmax, s=28, depthshade=False)
-        ax.set_xlim(-1.1 * lim, 1.1 * lim)
-        ax.set_ylim(-0.5 * lim, 0.5 * lim)
+                    ax.plot(pos[[pj, j], 0], pos[[pj, j], 2], pos[[pj, j], 1], color=color, lw=lw,
+                            solid_capstyle="round")
+        q = p_pred[i]
+        ax.scatter(q[js, 0], q[js, 2], q[js, 1], c=sig[i, [pred_idx[j] for j in js]], cmap=cmap, norm=norm, s=40,
+                   depthshade=False, edgecolors="k", linewidths=0.4)
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
         ax.set_zlim(-lim, lim)
-        ax.set_box_aspect((2.2, 1, 2), zoom=1.4)
-        ax.view_init(elev=10, azim=-80)
+        ax.set_box_aspect((1, 1, 1), zoom=1.25)
+        ax.view_init(elev=12, azim=-70)
         ax.set_axis_off()
-        ax.set_title(f"{title or ''}  truth (grey) | prediction, joints by sigma (green low, red "
-                     f"{vmax:.0f} deg)  t={frames[i] / fps:.1f} s", fontsize=7)
+        ax.set_title(f"{title or ''}\ntruth (grey, wide) and prediction (blue) on one root, t = {frames[i] / fps:.1f} s",
+                     fontsize=10)
 
     anim = FuncAnimation(fig, draw, frames=len(frames))
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(path, writer=PillowWriter(fps=gif_fps), dpi=80)
+    anim.save(path, writer=PillowWriter(fps=gif_fps), dpi=dpi)
     return path

@@ -87,3 +87,27 @@ def motion_from_arrays(poses, trans, fps: float, name: str = "<amass>") -> Motio
     tr = (j0 + trans) @ R_YUP_ZUP.T - j0
     return Motion(rot=R.astype(np.float32), fps=fps, name=name, trans=tr.astype(np.float32),
                   source_fps=fps)
+
+
+def arrays_from_motion(rot, trans, fps: float) -> dict:
+    """The AMASS/SMPL layout of Y-up SMPL-24 motion (the inverse of `motion_from_arrays`).
+
+    Args:
+      rot: (T, 24, 3, 3) local rotations, joint 0 the global root orientation (Y-up world).
+      trans: (T, 3) SMPL translation in metres (Y up; pelvis at J0 + trans).
+      fps: frame rate (Hz).
+
+    Returns:
+      {"poses": (T, 72) float32 axis-angle radians, root first, Z-up world; "trans": (T, 3) float32 metres,
+      Z up; "betas": (10,) zeros; "gender": "neutral"; "mocap_framerate": fps}.
+    """
+    from imupose.geometry import rotations, skeleton
+
+    rot = np.array(rot, np.float64)
+    T = rot.shape[0]
+    rot[:, 0] = R_YUP_ZUP.T @ rot[:, 0]
+    poses = np.asarray(rotations.so3_log(rot.astype(np.float32)), np.float32).reshape(T, 72)
+    j0 = np.asarray(skeleton.OFFSETS[0], np.float64)
+    tr = (j0 + np.asarray(trans, np.float64)) @ R_YUP_ZUP - j0  # inverse of motion_from_arrays' mapping
+    return {"poses": poses, "trans": tr.astype(np.float32), "betas": np.zeros(10, np.float32),
+            "gender": np.array("neutral"), "mocap_framerate": np.float64(fps)}
