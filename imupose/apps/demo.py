@@ -185,7 +185,8 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     online, _, _, _ = _evaluate(loaded, bank, mode="online", mc=4, seed=seed, perturb="noise", out=None,
                                 scale=scale)
     _say("[demo] animation and the prediction file for `imupose view`")
-    anim = _animation(real_seqs, stored_scale, loaded, out, float(real.fps), i=0)
+    first = [k for k, n in enumerate(real_seqs.names) if str(n).endswith(real.names[0])]  # the clip of the view files
+    anim = _animation(real_seqs, stored_scale, loaded, out, float(real.fps), i=first[0] if first else 0)
     view_files = write_view_files(out, loaded, seed=seed, clip=0)
     report = {
         "note": note,
