@@ -7,8 +7,12 @@ and augmentation on the fly, the jitted step, checkpointing) for `--minutes` of 
 between, so the budget goes to training). The learning rate follows `imupose.training.batch_scaling`
 (default: lr x sqrt(B / 16), decay steps x 16 / B).
 
-Throughput, `motion_s_per_s` = valid frames trained / data.fps / seconds, in steady state: from the fetch
-of batch `WARMUP_BATCHES` (compilation excluded) to the fetch of the last one, data synthesis included.
+Throughput, `motion_s_per_s` = valid frames trained / data.fps / seconds, in steady state (compilation
+excluded, data synthesis included), between two batch fetches at which every earlier step has finished:
+JAX dispatches steps asynchronously, and the loop waits for them only when it logs training metrics (every
+`train.LOG_EVERY` steps), so the clock runs from fetch LOG_EVERY to the last fetch at a multiple of it
+(`steady_window` "synchronized"). Runs shorter than two such points (smoke tests) use fetch
+`WARMUP_BATCHES` to the end instead (`steady_window` "approximate": the last steps may still be running).
 `motion_s_per_s_overall` divides all frames trained by the whole run's wall clock (compilation, checkpoints
 and the final evaluation included). Training at a lower data.fps covers more seconds of motion per frame.
 
@@ -72,6 +76,27 @@ def setting_config(args, batch: int, precision: str) -> configs.Config:
     return configs.get_config(args.config, overrides)
 
 
+def steady_rate(fetch_times: list[float], frames: list[float], fps: float, log_every: int):
+    """(motion s per s, steps per s, "synchronized" | "approximate", (a, b)) from batch fetch times (s) and
+    the valid frames of the trained batches (len(frames) <= len(fetch_times)); rates are None when the
+    window is empty.
+
+    Batches a .. b-1 were trained between fetch a and fetch b (fetch b exists: the batch fetched when a
+    limit stopped the loop, or the next one). Fetches at multiples of `log_every` come after the loop
+    waited for every earlier step; without two of them the window is fetch WARMUP_BATCHES .. the end.
+    """
+    trained = len(frames)
+    sync = [i for i in range(log_every, trained + 1, log_every) if i < len(fetch_times)]
+    if len(sync) >= 2:
+        a, b, window = sync[0], sync[-1], "synchronized"
+    else:
+        a, b, window = WARMUP_BATCHES, trained, "approximate"
+    if not a < b < len(fetch_times):
+        return None, None, window, (a, b)
+    dt = fetch_times[b] - fetch_times[a]
+    return sum(frames[a:b]) / fps / dt, (b - a) / dt, window, (a, b)
+
+
 def _cpu_seconds() -> float:
     u = resource.getrusage(resource.RUSAGE_SELF)
     return u.ru_utime + u.ru_stime
@@ -95,12 +120,7 @@ def run_setting(args, batch: int, precision: str, bank) -> dict:
     fps = float(cfg.data.fps)
     trained = len(source.frames) - (1 if res["stop_reason"] in ("max_minutes", "max_steps") else 0)
     frames = source.frames[:trained]  # the last fetched batch is not trained when a limit stops the loop
-    k = WARMUP_BATCHES
-    # Steady state: batches k .. trained-1 were trained between fetch k and the fetch after the last one.
-    end = source.fetch_times[trained] if trained < len(source.fetch_times) else None
-    steady = None
-    if end is not None and trained > k:
-        steady = sum(frames[k:trained]) / fps / (end - source.fetch_times[k])
+    steady, steps_per_s, window, (a, b) = steady_rate(source.fetch_times, frames, fps, train.LOG_EVERY)
     last = res.get("last", {})
     result = {
         "setting": out.name, "batch_size": batch, "precision": precision, "config": cfg.name,
@@ -109,7 +129,7 @@ def run_setting(args, batch: int, precision: str, bank) -> dict:
         "wall_s": wall, "cpu_s": cpu, "fps": fps, "window": configs.window_frames(cfg.data),
         "motion_s_trained": sum(frames) / fps,
         "motion_s_per_s": steady, "motion_s_per_s_overall": sum(frames) / fps / wall,
-        "steps_per_s": (trained - k) / (end - source.fetch_times[k]) if steady is not None else None,
+        "steps_per_s": steps_per_s, "steady_window": window, "steady_batches": [a, b],
         "val_mpjae_deg": last.get("mpjae_deg"), "val_loss": last.get("val_loss"),
         "loadavg_start": load0, "loadavg_end": bench.loadavg(), "overrides": list(args.set),
     }

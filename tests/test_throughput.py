@@ -36,10 +36,22 @@ def test_sqrt_rule():
         batch_scaling.scaled_train_overrides(base, 32, "cube")
 
 
+def test_steady_window_between_synchronized_fetches():
+    mod = _script()
+    times = [0.0, 5.0] + [5.0 + i for i in range(1, 400)]  # a slow first step, then one step per second
+    frames = [10.0] * 350  # 350 batches trained, the 351st fetched when the limit stopped the loop
+    rate, steps, window, (a, b) = mod.steady_rate(times[:351], frames, 10.0, 100)
+    assert window == "synchronized" and (a, b) == (100, 300)
+    assert steps == 1.0 and rate == 1.0  # 200 batches of 10 frames at 10 Hz in 200 s
+    rate, steps, window, (a, b) = mod.steady_rate(times[:8], frames[:7], 10.0, 100)
+    assert window == "approximate" and (a, b) == (3, 7) and steps == 1.0
+    assert mod.steady_rate(times[:7], frames[:7], 10.0, 100)[0] is None  # no fetch after the last batch
+
+
 @pytest.mark.slow
 def test_throughput_smoke_and_resume(tmp_path):
     mod = _script()
-    argv = ["--config", "tiny", "--minutes", "1", "--max-steps", "6", "--batch", "4", "--precision", "float32",
+    argv = ["--config", "tiny", "--minutes", "30", "--max-steps", "6", "--batch", "4", "--precision", "float32",
             "bfloat16", "--out", str(tmp_path)]
     r = mod.main(argv)
     saved = json.loads((tmp_path / "throughput.json").read_text())
@@ -50,6 +62,7 @@ def test_throughput_smoke_and_resume(tmp_path):
         # 6 training windows of 60 frames at 60 Hz: 4 rows x 1 s each (tiny windows are fully valid)
         assert math.isclose(s["motion_s_trained"], 6 * 4 * 60 / 60.0), s
         assert s["motion_s_per_s"] > 0 and s["motion_s_per_s_overall"] > 0 and s["steps_per_s"] > 0
+        assert s["steady_window"] == "approximate" and s["steady_batches"] == [3, 6]  # 6 steps < 2 x LOG_EVERY
         assert s["motion_s_per_s_overall"] < s["motion_s_per_s"]  # overall includes compilation and evaluation
         assert s["val_mpjae_deg"] > 0 and s["cpu_s"] > 0
         assert (tmp_path / name / "result.json").is_file()
