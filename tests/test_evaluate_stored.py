@@ -77,6 +77,7 @@ def test_stored_block_in_every_evaluate_json(calibrated, bank, tmp_path, mode, e
     assert "stored_scale" not in res and STORED_KEYS <= set(res["stored"])
     assert res["stored"]["scale"] == pytest.approx(1.7) and 0 <= res["stored"]["coverage_1sigma"] <= 1
     assert res["uncertainty_headline"] == "fitted on val"
+    assert set(res["posture_split"]) == {"component_deg", "offset_deg", "residual_deg", "clips"}
     for path in res.get("nulls", {}):  # every null says why
         node = res
         for part in path.split("."):
@@ -104,3 +105,20 @@ def test_studies_evaluate_model_reports_stored(calibrated, bank):
     assert STORED_KEYS <= set(res["stored"]) and res["stored"]["scale"] == pytest.approx(1.7)
     null = evaluate.null_reasons({"a": {"spearman_sigma_error": float("nan"), "x": float("inf"), "ok": 1.0}})
     assert set(null) == {"a.spearman_sigma_error", "a.x"} and "constant" in null["a.spearman_sigma_error"]
+
+
+def test_posture_split_separates_a_constant_offset():
+    """A prediction that is the truth plus a constant per clip: all error is offset, the residual is zero; a
+    zero-mean wiggle is all residual."""
+    rng = np.random.default_rng(0)
+    ys = [0.3 * rng.standard_normal((50, 45)).astype(np.float32) for _ in range(3)]
+    offs = [np.full((1, 45), 0.02 * (i + 1), np.float32) for i in range(3)]
+    seqs = evaluate.Sequences(["a", "b", "c"], [y + o for y, o in zip(ys, offs)], [], [], [], ys, [], [])
+    split = evaluate.posture_split(seqs, "expmap")
+    assert split["residual_deg"]["all"] == pytest.approx(0.0, abs=1e-4)
+    assert split["offset_deg"]["all"] == pytest.approx(split["component_deg"]["all"], rel=1e-5)
+    assert split["offset_deg"]["all"] == pytest.approx(np.degrees(0.04), rel=1e-4)  # frame-weighted mean
+    wiggle = np.sin(np.linspace(0, 2 * np.pi, 50, endpoint=False))[:, None].astype(np.float32) * 0.01
+    seqs2 = seqs._replace(mean=[y + wiggle for y in ys])
+    split2 = evaluate.posture_split(seqs2, "expmap")
+    assert split2["offset_deg"]["all"] == pytest.approx(0.0, abs=1e-4) and split2["residual_deg"]["all"] > 0.3

@@ -209,6 +209,27 @@ def _angles(targets: np.ndarray, output_kind: str) -> np.ndarray:
     return np.asarray(rotations.so3_log(R)).reshape(targets.shape[0], -1)
 
 
+def posture_split(seqs: Sequences, output_kind: str) -> dict:
+    """The exp-map component error split into each clip's constant part and the residual (issue 18, lever 6).
+
+    Per clip, e = predicted - true exp-map components (T, 15, 3); its mean over the clip's frames is the constant
+    offset (a posture the model assumes), e minus it the residual. Mean absolute values in degrees, frame-weighted
+    over all clips, per joint group as `metrics.mpjae_component_deg`: "component_deg" (of e itself, the
+    exp-map column of the headline), "offset_deg" (of the per-clip constant) and "residual_deg". A residual much
+    smaller than the component error says the error is mostly posture, not motion.
+    """
+    errs = [_angles(m, output_kind).reshape(-1, 15, 3) - _angles(y, output_kind).reshape(-1, 15, 3)
+            for m, y in zip(seqs.mean, seqs.y)]
+    e = np.concatenate(errs)
+    off = np.concatenate([np.broadcast_to(x.mean(axis=0), x.shape) for x in errs])
+    zero = np.zeros_like(e)
+    groups = ("distal", "tracking", "other", "all")
+    pick = lambda d: {k: float(d[k]) for k in groups}  # noqa: E731
+    return {"component_deg": pick(metrics.mpjae_component_deg(e, zero)),
+            "offset_deg": pick(metrics.mpjae_component_deg(off, zero)),
+            "residual_deg": pick(metrics.mpjae_component_deg(e - off, zero)), "clips": len(errs)}
+
+
 def compute_metrics(seqs: Sequences, *, output_kind: str, fps: float, sigma_scale: float) -> dict:
     """All accuracy and (scaled) uncertainty metrics of predicted sequences."""
     mean, y, rot = _cat(seqs.mean), _cat(seqs.y), _cat(seqs.rot)
@@ -236,6 +257,7 @@ def compute_metrics(seqs: Sequences, *, output_kind: str, fps: float, sigma_scal
         "sip_deg": glob["sip"],
         "jerk": float(np.dot(w, jerks) / wsum),
         "jerk_truth": float(np.dot(w, jerks_true) / wsum),
+        "posture_split": posture_split(seqs, output_kind),
         **unc,
         "sigma_mean_deg": float(np.degrees(sigma_scale * sigma.mean())),
         "sigma_epistemic_mean_deg": float(np.degrees(sigma_scale * _cat(seqs.sigma_epistemic).mean())),
