@@ -3,6 +3,8 @@
 import json
 import math
 
+import pytest
+
 from imupose.apps import bench, bench_torch
 
 KEYS = [
@@ -26,6 +28,7 @@ def _run_quick(tmp_path):
     return saved
 
 
+@pytest.mark.slow
 def test_run_bench_quick(tmp_path, capsys):
     saved = _run_quick(tmp_path)
     assert set(KEYS) <= set(saved), set(KEYS) - set(saved)

@@ -60,6 +60,7 @@ def _root_relative(R):
     return np.asarray(encodings.root_relative(np.asarray(R, np.float32)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_shared_frame_recovers_clean_inputs(ipose_motion, seed):
     R_W_B, acc_W = ipose_motion

@@ -33,6 +33,7 @@ def _close(a, b, atol=0.0):
                for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
+@pytest.mark.slow
 def test_load_workdir_gives_best(trained):
     cfg, wd, res = trained
     loaded = checkpoint.load_model(wd)

@@ -27,6 +27,7 @@ def test_train_batches_have_model_shapes(small_bank):
     assert np.all(np.isfinite(b.x))
 
 
+@pytest.mark.slow
 def test_padded_frames_are_zero(small_bank):
     cfg = configs.get_config("tiny", ["data.window=300"])
     src = data.DataSource(cfg, small_bank)
@@ -44,6 +45,7 @@ def _first_batch(bank, overrides, *augment):
     return [src.make_batch(jax.random.key(0), raw, augment=a) for a in augment]
 
 
+@pytest.mark.slow
 def test_sensor_augmentation_changes_inputs_not_targets(small_bank):
     clean, noisy, again = _first_batch(small_bank, ["data.augment.noise_deg=3"], False, True, True)
     assert not np.allclose(clean.x, noisy.x)
@@ -51,6 +53,7 @@ def test_sensor_augmentation_changes_inputs_not_targets(small_bank):
     np.testing.assert_array_equal(clean.y, noisy.y)
 
 
+@pytest.mark.slow
 def test_time_warp_changes_targets_and_masks_frames_past_the_clip(small_bank):
     plain, warped = _first_batch(small_bank, ["data.augment.time_warp=0.3"], False, True)
     assert warped.y.shape == plain.y.shape
@@ -60,6 +63,7 @@ def test_time_warp_changes_targets_and_masks_frames_past_the_clip(small_bank):
     assert np.all(np.asarray(warped.y)[pad] == 0)
 
 
+@pytest.mark.slow
 def test_rate_config_has_aux_targets(small_bank):
     cfg = configs.get_config("tiny", ["data.input_kind=pitchroll3", "data.use_rate=true"])
     src = data.DataSource(cfg, small_bank)
@@ -67,6 +71,7 @@ def test_rate_config_has_aux_targets(small_bank):
     assert b.aux.shape[-1] == 15 == cfg.model.aux_dim
 
 
+@pytest.mark.slow
 def test_eval_batches_cover_the_split_once(small_bank):
     cfg = configs.get_config("tiny")
     pairs = list(data.make_eval_batches(cfg, small_bank, "test", batch_size=2))
@@ -77,6 +82,7 @@ def test_eval_batches_cover_the_split_once(small_bank):
     assert len({b.x.shape for b, _ in pairs}) <= 2, "bucketed shapes"
 
 
+@pytest.mark.slow
 def test_eval_resampling_changes_length(small_bank):
     cfg = configs.get_config("tiny")
     (b60, ev60), *_ = data.make_eval_batches(cfg, small_bank, "test", batch_size=1)
@@ -84,6 +90,7 @@ def test_eval_resampling_changes_length(small_bank):
     assert ev15.mask.sum() == pytest.approx((ev60.mask.sum() - 1) / 4 + 1, abs=1)
 
 
+@pytest.mark.slow
 def test_magnetic_perturbation_spares_pitchroll3(small_bank):
     """Heading errors move paper6 inputs; pitchroll3 only through the pelvis' small tilt (eq. 1)."""
 

@@ -2,9 +2,12 @@
 
 import json
 
+import pytest
+
 from imupose.apps import cli, demo
 
 
+@pytest.mark.slow
 def test_demo_writes_a_report(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("IMUPOSE_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(demo, "FALLBACK_OVERRIDES", ("model.dense=16", "model.hidden=8", "data.window=60",

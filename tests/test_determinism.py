@@ -25,6 +25,7 @@ def _losses(workdir):
     return [(r["step"], r["val_loss"], r["train_loss"]) for r in lines if r["type"] == "eval"]
 
 
+@pytest.mark.slow
 def test_two_tiny_trainings_are_bit_identical(tmp_path):
     cfg = configs.get_config("tiny")
     a = train.run_training(cfg, tmp_path / "a")

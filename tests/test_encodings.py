@@ -200,6 +200,7 @@ def test_decode_arbitrary_input_is_rotation(kind, dtype):
 # ----------------------------------------------------------------------------- gradients, transforms
 
 
+@pytest.mark.slow
 def test_decode_gradients_finite(x64):
     near = (
         Rotation.from_rotvec([1e-7, -2e-7, 0.5e-7])
@@ -225,6 +226,7 @@ def test_decode_gradients_finite(x64):
             assert _finite(jax.jacfwd(f)(x)), (kind, R)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["paper6", "zhou6", "pitchroll3"])
 def test_decode_gradients_numerical(x64, kind):
     x = enc.encode(rand_rot((), seed=9), kind) + 0.01
@@ -233,6 +235,7 @@ def test_decode_gradients_numerical(x64, kind):
     )
 
 
+@pytest.mark.slow
 def test_jit_vmap_match_eager(x64):
     R = rand_rot((4, 5), seed=10)
     for kind in KINDS:

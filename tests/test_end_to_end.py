@@ -27,6 +27,7 @@ def bandai_clips(tmp_path_factory, shared_data):
     return out
 
 
+@pytest.mark.slow
 def test_prepare_then_train_tiny_on_bandai(bandai_clips, tmp_path, capsys):
     bank = tmp_path / "bank"
     assert cli.main(["prepare", str(bandai_clips), "--out", str(bank), "--json", "--workers", "1"]) == 0

@@ -33,6 +33,7 @@ def small_bank(monkeypatch):
     return bank
 
 
+@pytest.mark.slow
 def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     out = tmp_path / "res.json"
     rc = cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mc-samples", "3",
@@ -75,6 +76,7 @@ def test_evaluate_with_a_fixed_novelty_alpha(model_dir, small_bank, tmp_path):
     assert json.loads((model_dir / "calibration.json").read_text())["novelty"]["alpha"] == pytest.approx(0.7)
 
 
+@pytest.mark.slow
 def test_evaluate_online_and_fps(model_dir, small_bank):
     from imupose.evaluation import evaluate
 
@@ -95,6 +97,7 @@ def recording(tmp_path_factory):
     return p, ori.shape[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", [".npz", ".json", ".bvh"])
 def test_predict_outputs(model_dir, recording, tmp_path, suffix):
     path, T = recording
@@ -115,6 +118,7 @@ def test_predict_outputs(model_dir, recording, tmp_path, suffix):
         assert out.read_text().startswith("HIERARCHY")
 
 
+@pytest.mark.slow
 def test_predict_online_and_errors(model_dir, recording, tmp_path, capsys):
     path, T = recording
     pred = predict.run_predict(checkpoint=str(model_dir), input=str(path), out=str(tmp_path / "o.npz"),
@@ -128,6 +132,7 @@ def test_predict_online_and_errors(model_dir, recording, tmp_path, capsys):
     assert "error" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_predict_stream_from_a_file(model_dir, tmp_path, capsys):
     """`imupose predict --stream` reads frames line by line and writes one JSON line per pose."""
     motion = synth.generate(0, "walk", 1.0, 60.0)

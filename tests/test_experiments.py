@@ -67,6 +67,7 @@ def _shared(env, info: dict, earlier: str, path) -> None:
         assert info["reused"] and wd == pathlib.Path(ref), (info, earlier)
 
 
+@pytest.mark.slow
 def test_content_parsing_and_hold_out(env):
     assert subsets.content_of("x.tar.xz:data/dataset-2_walk-turn-left_active_001.bvh") == "walk-turn-left"
     assert subsets.content_of("dataset-2_run_normal_012") == "run"
@@ -81,6 +82,7 @@ def test_content_parsing_and_hold_out(env):
         subsets.hold_out(b, "swim")
 
 
+@pytest.mark.slow
 def test_content_families_and_clips(env):
     b = bank_lib.Bank(env["bank"])
     assert subsets.family(b, "wave") == ["wave-left-hand"] and subsets.family(b, "walk") == ["walk"]

@@ -92,6 +92,7 @@ def test_heading_invariance(motion, name):
     np.testing.assert_allclose(x2, x, atol=2e-3)
 
 
+@pytest.mark.slow
 def test_single_sensor_yaw_pitchroll_vs_paper6():
     """Yawing one sensor of an upright body about world Y: pitchroll3 unchanged, paper6 changes."""
     m = synth.generate(2, "wave", 0.5, FPS)

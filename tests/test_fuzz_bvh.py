@@ -70,6 +70,7 @@ def _mutate(rng: np.random.Generator, data: bytes) -> bytes:
     return b
 
 
+@pytest.mark.slow
 def test_bvh_fuzz(base):
     d = bvh.parse_bvh(base, name="base.bvh")
     assert d.num_frames == 3 and len(d.skeleton.names) == 24

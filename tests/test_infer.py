@@ -113,6 +113,7 @@ def test_online_window_equals_direct_call(fake):
     assert mc.mean.shape == (9, 6) and float(jnp.max(mc.sigma_epistemic)) > 0
 
 
+@pytest.mark.slow
 def test_real_model_online_matches_window():
     model = pytest.importorskip("imupose.network.model")
     cfg = configs.get_config("tiny").model

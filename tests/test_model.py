@@ -93,6 +93,7 @@ def test_bilstm_scan_matches_per_step_numpy(params):
         np.testing.assert_allclose(got[:, bi], np.concatenate([fwd, bwd], -1), atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("impl", ["fast", "reference"])
 def test_masked_padding_equals_unpadded(cfg, params, impl):
     p = params if impl == "fast" else model.fast_to_reference(params)

@@ -34,6 +34,7 @@ def kernel_env(tmp_path_factory):
     mp.undo()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_runs(kernel_env, name, tmp_path):
     import nbformat

@@ -55,6 +55,7 @@ def _readme_example() -> tuple[str, list[str]]:
     return code, [printed.group(1), printed.group(2)]
 
 
+@pytest.mark.slow
 def test_readme_example_runs_and_prints_what_it_says():
     code, expected = _readme_example()
     assert len(code.strip().splitlines()) <= 6

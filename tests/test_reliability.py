@@ -133,6 +133,7 @@ def reference(tmp_path_factory):
     return w, state
 
 
+@pytest.mark.slow
 def test_sigkill_then_sigint_then_resume_equals_uninterrupted(reference_subprocess, tmp_path, capsys):
     w = tmp_path / "w"
     # 1. SIGKILL once at least one checkpoint is committed: nothing gets a chance to clean up.
@@ -203,6 +204,7 @@ def sigterm_workdir(reference, tmp_path_factory):
     return w, time.monotonic() - t0
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_current_step_and_resumes_exactly(reference, sigterm_workdir, tmp_path, capsys):
     w, _ = sigterm_workdir
     step, state, meta = _latest_state(w)

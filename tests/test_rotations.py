@@ -332,6 +332,7 @@ def test_orthonormality_error(x64):
 # ----------------------------------------------------------------------------- gradients, transforms
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [0.0, 1e-7, 1.0, np.pi])
 def test_gradients_finite(x64, scale):
     axis = np.array([0.48, -0.6, 0.64])
@@ -379,6 +380,7 @@ def test_gradients_numerical(x64, scale):
     )
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_match_eager(x64):
     R = rand_rot((4, 3), seed=25)
     R2 = rand_rot((4, 3), seed=27)

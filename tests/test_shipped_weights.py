@@ -32,6 +32,7 @@ def test_card_states_licence_data_and_measured_metrics(name):
     assert (d / "params.npz").stat().st_size < 20e6, "shipped weight files stay small"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SHIPPED)
 def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
     loaded = checkpoint.load_model(name)

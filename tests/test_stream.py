@@ -86,6 +86,7 @@ def test_bounded_buffer_frame_order_and_latency(tiny, frames):
     assert pred.push(frames[0]) == [] and pred.frames_received == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["tiny", "tiny_rate"])
 def test_deterministic_equals_direct_call_on_each_window(which, frames, request):
     cfg, params = request.getfixturevalue(which)
