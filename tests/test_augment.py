@@ -99,6 +99,7 @@ def test_drift_grows_with_time():
     assert np.sqrt(np.mean(ang[:, 300] ** 2)) < rms_end
 
 
+@pytest.mark.slow
 def test_vmappable(ori):
     cfg = configs.AugmentConfig(noise_deg=1.0, impulse_prob=0.05, impulse_deg=5.0,
                                 drift_deg_per_s=0.5, mounting_deg=2.0)  # fmt: skip
@@ -112,6 +113,7 @@ def test_vmappable(ori):
     assert augment.apply is augment.apply_sensor_noise
 
 
+@pytest.mark.slow
 def test_random_heading_rotates_root_only():
     m = synth.generate(0, "walk", 1.0, FPS)
     rot = jnp.asarray(np.stack([m.rot, m.rot]))
@@ -135,6 +137,7 @@ def test_random_heading_rotates_root_only():
     assert vm.shape == rot.shape
 
 
+@pytest.mark.slow
 def test_time_warp():
     m = synth.generate(0, "walk", 2.0, FPS)
     rot = jnp.asarray(m.rot)

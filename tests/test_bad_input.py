@@ -237,6 +237,7 @@ def test_info_bad_banks(d, banks, capsys, tmp_path):
 # ----------------------------------------------------------------------------- train
 
 
+@pytest.mark.slow
 def test_train_bad_config_and_data(d, banks, capsys, tmp_path):
     w = tmp_path / "w"
     base = ["train", "--config", "tiny", "--workdir", w]
@@ -396,6 +397,7 @@ def test_small_errors_are_fixed_with_a_warning(tmp_path):
     assert recording.read_recording(tmp_path / "ts.npz").fps == 60.0
 
 
+@pytest.mark.slow
 def test_predict_end_to_end_with_fixed_input(d, model_dir, tmp_path, capsys):
     """Slightly non-orthonormal matrices in a real CLI run: a warning, then a complete output."""
     R = np.load(d / "rec.npz")["ori"].astype(np.float64)

@@ -54,6 +54,7 @@ def test_run_bench_quick(tmp_path, capsys):
     assert "train step, PyTorch bf16 autocast" in table and "forward, PyTorch bf16 autocast" in table
 
 
+@pytest.mark.slow
 def test_run_bench_quick_without_torch(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(bench_torch, "available", lambda: False)
     saved = _run_quick(tmp_path)

@@ -53,6 +53,7 @@ def test_load_workdir_gives_best(trained):
     assert out.mean.shape == (1, 5, cfg.model.output_dim)
 
 
+@pytest.mark.slow
 def test_sigma_scale_roundtrip(trained, tmp_path):
     _, wd, _ = trained
     copy = tmp_path / "run"
@@ -64,6 +65,7 @@ def test_sigma_scale_roundtrip(trained, tmp_path):
         checkpoint.save_sigma_scale(copy, -1.0)
 
 
+@pytest.mark.slow
 def test_novelty_calibration_roundtrip(trained, tmp_path):
     """The novelty term is stored with its scale, loaded into meta, and dropped when a plain scale replaces it."""
     cfg, wd, _ = trained
@@ -85,6 +87,7 @@ def test_novelty_calibration_roundtrip(trained, tmp_path):
         checkpoint.load_model(copy)
 
 
+@pytest.mark.slow
 def test_export_and_load_shipped(trained, tmp_path):
     cfg, wd, _ = trained
     out = checkpoint.export_weights(wd, tmp_path / "w")
@@ -98,6 +101,7 @@ def test_export_and_load_shipped(trained, tmp_path):
     assert json.loads((out / "meta.json").read_text())["num_params"] == model.num_params(full.params)
 
 
+@pytest.mark.slow
 def test_shipped_name_resolution(trained, tmp_path, monkeypatch):
     _, wd, _ = trained
     monkeypatch.setattr(checkpoint, "WEIGHTS_DIR", tmp_path / "weights")
@@ -116,6 +120,7 @@ def _corrupt(step_dir):
             f.write_bytes(b"garbage")
 
 
+@pytest.mark.slow
 def test_corrupt_best_falls_back_with_warning(trained, tmp_path):
     _, wd, res = trained
     ck = tmp_path / "run" / "ckpt"

@@ -13,7 +13,7 @@ from imupose.training import checkpoint, continuation, train
 
 from helpers.fakes import FakeSource
 
-pytestmark = pytest.mark.usefixtures("fast_compile")
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("fast_compile")]  # slow: every test trains or evaluates a model
 
 
 def _equal(a, b):

@@ -67,6 +67,7 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     assert "MPJAE" in printed and "input distance" in printed
 
 
+@pytest.mark.slow
 def test_evaluate_with_a_fixed_novelty_alpha(model_dir, small_bank, tmp_path):
     out = tmp_path / "res.json"
     assert cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mc-samples", "2",

@@ -17,6 +17,8 @@ from imupose.training import checkpoint
 
 from helpers.models import write_untrained_model
 
+pytestmark = pytest.mark.slow  # every test trains or evaluates a model
+
 TINY = configs.get_config("tiny")
 TINY = dataclasses.replace(TINY, model=dataclasses.replace(TINY.model, dense=8, hidden=4))
 STORED_KEYS = {"scale", "novelty", "alpha", "distance_median", "distance_p90", "sigma_mean_deg",

@@ -35,6 +35,7 @@ def test_shapes(cfg, params):
     assert float(jnp.min(out.sigma)) > cfg.sigma_floor * 0.999
 
 
+@pytest.mark.slow
 def test_aux_head_shape():
     cfg = configs.get_config("tiny", ["data.input_kind=pitchroll3", "data.use_rate=true"]).model
     assert cfg.aux_dim == 15
@@ -59,6 +60,7 @@ def test_param_count_paper():
     assert model.num_params(ref_shapes) == expected
 
 
+@pytest.mark.slow
 def test_fast_matches_flax_reference(cfg, params):
     ref = model.fast_to_reference(params)
     x = _x(cfg)

@@ -45,6 +45,7 @@ def _json_shape(v):
     return (), [v]
 
 
+@pytest.mark.slow
 def test_npz_matches_the_schema(predicted):
     paths, T = predicted
     with np.load(paths["npz"]) as z:
@@ -60,6 +61,7 @@ def test_npz_matches_the_schema(predicted):
         assert np.all((z["confidence"] > 0) & (z["confidence"] <= 1)) and np.all(z["sigma"] > 0)
 
 
+@pytest.mark.slow
 def test_json_matches_the_schema(predicted):
     paths, T = predicted
     obj = json.loads(paths["json"].read_text(), parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))

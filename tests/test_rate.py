@@ -83,6 +83,7 @@ def test_model_fps_of_old_models_is_60():
     assert rates.model_fps(_model_at(30.0)) == 30.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["offline", "online"])
 def test_30hz_model_on_60hz_recording(rec60, mode):
     from imupose.apps import predict
@@ -98,6 +99,7 @@ def test_30hz_model_on_60hz_recording(rec60, mode):
     np.testing.assert_allclose(pred.sigma[::2], direct.sigma, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_stream_at_60hz_with_a_30hz_model(rec60):
     loaded = _model_at(30.0)
     s = stream_rates.make_stream(loaded, fps=60.0, mc_samples=1, stride=5)
@@ -117,6 +119,7 @@ def test_stream_at_60hz_with_a_30hz_model(rec60):
     assert np.isfinite(pose).all() and np.abs(pose - off.pose).max() < np.radians(20)
 
 
+@pytest.mark.slow
 def test_evaluate_converts_to_the_model_rate():
     """`studies.evaluate_model` of a 30 Hz model on a 60 Hz bank: metrics at 60 Hz over every frame."""
     from imupose.data import pipeline

@@ -22,6 +22,8 @@ from imupose.apps import cli
 from imupose.core import configs
 from imupose.data import pipeline as data
 
+pytestmark = pytest.mark.slow  # every test trains or evaluates a model
+
 N_STEPS = 100
 EVERY = 5
 SETS = [f"train.max_steps={N_STEPS}", f"train.eval_every={EVERY}", "train.max_epochs=1000", "train.patience=1000"]

@@ -185,6 +185,7 @@ def _bandai_member(tar_path, member):
     raise AssertionError(member)
 
 
+@pytest.mark.slow
 def test_bandai_walk_sanity(shared_data):
     """Knee flexion = +x of the knee, elbow flexion mostly about y (-left, +right), little twist."""
     data = _bandai_member(shared_data / "bandai-namco-ds2/ds2_bvh.tar.xz",

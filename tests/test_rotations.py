@@ -352,6 +352,7 @@ def test_gradients_finite(x64, scale):
         )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [1e-7, 0.5, 2.0])
 def test_gradients_numerical(x64, scale):
     w = np.array([0.48, -0.6, 0.64]) * scale

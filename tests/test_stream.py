@@ -107,6 +107,7 @@ def test_deterministic_equals_direct_call_on_each_window(which, frames, request)
     assert len({r.window for r in tail}) >= 2  # the end of the stream took more than one clipped window
 
 
+@pytest.mark.slow
 def test_stride_one_equals_predict_online(tiny, frames):
     cfg, _ = tiny
     T, past, future = 23, 7, 4
@@ -231,6 +232,7 @@ def test_measure_reports_rates(tiny):
     assert r["latency_ms_max"] >= r["latency_ms_mean"] >= 1e3 * 5 / 60
 
 
+@pytest.mark.slow
 def test_stored_novelty_widens_streamed_sigma(tiny, frames):
     """A LoadedModel's novelty term multiplies each streamed sigma by max(d, 1)^alpha of that frame's input."""
     from imupose.inference import novelty

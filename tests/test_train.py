@@ -57,6 +57,7 @@ def test_train_one_step_and_retrace_guard(cfg):
     assert set(m) >= {"loss", "nll", "mse", "grad_norm"}
 
 
+@pytest.mark.slow
 def test_aux_loss_enters_the_loss():
     cfg = configs.get_config("tiny", ["data.input_kind=pitchroll3", "data.use_rate=true"])
     state = train.create_train_state(jax.random.key(0), cfg)

@@ -211,6 +211,7 @@ VIRIDIS_LOW = view.sigma_colors([1.0])[0]
 VIRIDIS_HIGH = view.sigma_colors([19.0])[0]
 
 
+@pytest.mark.slow
 def test_page_draws_the_skeleton_scrubs_and_colours_by_sigma(browser, tmp_path):
     npz, m = _prediction_file(tmp_path / "walk.npz")
     truth = tmp_path / "truth.bvh"
@@ -254,6 +255,7 @@ def _jsonl_lines(seconds=4.0, seed=2):
     return [json.dumps({"ori": np.round(R, 6).tolist()}) + "\n" for R in ori]
 
 
+@pytest.mark.slow
 def test_live_view_shows_streamed_poses_with_latency(browser):
     lines = _jsonl_lines()
     srv = Served(["predict", "--stream", "--view", "--port", "0", "--checkpoint", "paper6", "--mc-samples", "2"],
@@ -320,6 +322,7 @@ def _moving_skeleton(browser, pred_file, shot_name, args=()):
         assert srv.stop() == 0
 
 
+@pytest.mark.slow
 def test_real_transpose_recording_in_the_viewer(browser, shared_data, tmp_path):
     rec = shared_data / "real-imu" / "transpose_example" / "ori.pt"
     out = tmp_path / "transpose.npz"
@@ -328,6 +331,7 @@ def test_real_transpose_recording_in_the_viewer(browser, shared_data, tmp_path):
                        text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     _moving_skeleton(browser, out, "view-transpose.png")
+@pytest.mark.slow
 def test_demo_prediction_in_the_viewer(browser, tmp_path):
     from imupose.apps import demo
 
