@@ -246,3 +246,19 @@ def test_prepare_at_the_source_rate(tmp_path):
     _write_set(tmp_path / "src" / "fast", lengths=(9,), fps=60.0)
     with pytest.raises(errors.InputError, match="different rates"):
         bank.prepare([tmp_path / "src"], tmp_path / "bank3", fps="source", workers=1, progress=False)
+
+
+def test_views_of_each_bandai_set():
+    """`subsets.of_dataset` keeps one set's sequences in each of the bank's own splits (both sets in one bank)."""
+    from imupose.data import subsets
+    from imupose.simulation import synth
+
+    names = [f"ds.tar.xz:data/dataset-{1 + i % 2}_walk_normal_{i:03d}.bvh" for i in range(20)]
+    motions = [Motion(rot=synth.generate(i, "walk", 0.5, 30.0).rot, fps=30.0, name=n) for i, n in enumerate(names)]
+    b = bank.MemoryBank(motions)
+    assert subsets.dataset_of(names[0]) == "dataset-1" and subsets.dataset_of("walk.bvh") == ""
+    views = {d: subsets.of_dataset(b, d) for d in ("dataset-1", "dataset-2")}
+    for s in ("train", "val", "test"):
+        got = views["dataset-1"].split(s) + views["dataset-2"].split(s)
+        assert sorted(got) == sorted(b.split(s))
+        assert all(subsets.dataset_of(b.names[i]) == "dataset-1" for i in views["dataset-1"].split(s))

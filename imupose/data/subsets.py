@@ -28,6 +28,19 @@ def content_of(name: str) -> str:
     return base.split("_", 1)[0]
 
 
+def dataset_of(name: str) -> str:
+    """The Bandai set of a sequence name: `dataset-1_bow_angry_001` -> `dataset-1`; other names give ''."""
+    m = _DATASET_PREFIX.match(os.path.splitext(os.path.basename(bank_lib.split_key(name)))[0])
+    return m.group(0)[:-1] if m else ""
+
+
+def of_dataset(bank, dataset: str) -> BankView:
+    """The bank's own splits restricted to one set's sequences (`dataset_of`), e.g. to report the test split of
+    each set of a bank prepared from both Bandai archives separately."""
+    keep = {s: [i for i in bank.split(s) if dataset_of(bank.names[i]) == dataset] for s in bank_lib.SPLITS}
+    return BankView(getattr(bank, "base", bank), keep, f"sequences of {dataset}")
+
+
 def contents(bank) -> dict[str, int]:
     """{content: number of sequences} over the whole bank, most frequent first."""
     return dict(collections.Counter(content_of(n) for n in bank.names).most_common())
