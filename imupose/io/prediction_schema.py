@@ -42,6 +42,10 @@ FIELDS: dict[str, Field] = {
     "input_distance": Field(("T",), "float32", "1", "distance of the frame's input from the calibration inputs "
                             "(1 = typical, > 2 rare in-domain); NaN when the model has no novelty calibration",
                             nullable=True),
+    "sensor_present": Field((6,), "bool", "-", "per sensor position (left/right forearm, left/right lower leg, "
+                            "head, pelvis): False where the recording had no sensor"),
+    "joint_observed": Field((15,), "bool", "-", "per predicted joint: False where no present sensor constrains it; "
+                            "there `sigma` is at least the joint's angle std over the training data"),
     "fps": Field((), "float64", "Hz", "frame rate of every T axis: the recording's (the model's own rate may "
                  "differ, `info.model_fps`)"),
     "poses": Field(("T", 72), "float32", "rad", "AMASS layout: root orientation (Z-up world) then the 23 body "
