@@ -203,6 +203,15 @@ def _status(page) -> str:
     return page.inner_text("body")
 
 
+def _wait_for(page, text: str, present: bool = True, timeout_s: float = 60.0) -> None:
+    """Polls the page until `text` is (or is no longer) shown; then one more second for the 3D frame."""
+    t0 = time.time()
+    while (text in _status(page)) != present:
+        assert time.time() - t0 < timeout_s, f"{text!r} {'never' if present else 'still'} shown: {_status(page)[:300]}"
+        page.wait_for_timeout(250)
+    page.wait_for_timeout(1000)
+
+
 def _scene_changed(a, b) -> int:
     return int(np.count_nonzero(np.any(np.abs(a[SCENE] - b[SCENE]) > 40, axis=-1)))
 
@@ -228,19 +237,16 @@ def test_page_draws_the_skeleton_scrubs_and_colours_by_sigma(browser, tmp_path):
         slider.focus()
         for _ in range(20):
             page.keyboard.press("ArrowRight")
-        page.wait_for_timeout(1500)
+        _wait_for(page, "frame 20 / 119")
         b = _shot(page)
-        assert "frame 20 / 119" in _status(page)
         assert _scene_changed(a, b) > 200, "scrubbing moves the skeleton"
         page.keyboard.press("End")
-        page.wait_for_timeout(1500)
+        _wait_for(page, "frame 119 / 119")
         c = _shot(page)
-        assert "frame 119 / 119" in _status(page)
         assert _mask(c, VIRIDIS_HIGH).sum() > 50, "joints turn yellow where sigma is high"
         assert _mask(c, VIRIDIS_LOW).sum() < 10
         page.get_by_text("play", exact=True).click()  # the checkbox's label starts playback
-        page.wait_for_timeout(1500)
-        assert "frame 119 / 119" not in _status(page), "play advances the frame"
+        _wait_for(page, "frame 119 / 119", present=False)  # play advances the frame
         page.close()
         assert browser.outside == [], f"the page requested outside resources: {browser.outside}"
     finally:
@@ -309,10 +315,9 @@ def _moving_skeleton(browser, pred_file, shot_name, args=()):
         slider.focus()
         for _ in range(90):
             page.keyboard.press("ArrowRight")
-        page.wait_for_timeout(2000)
+        _wait_for(page, "frame 90 /")
         save = _save_dir()
         b = _shot(page, None if save is None else str(save / shot_name))
-        assert "frame 90 /" in _status(page)
         colored = ~np.all(np.abs(b[SCENE] - b[SCENE].mean(axis=(0, 1))) < 30, axis=-1)
         assert colored.sum() > 500, "not blank"
         assert _scene_changed(a, b) > 200, "the skeleton moves"
