@@ -1,6 +1,6 @@
 """Where the paper-shape train step spends its time, from a JAX profiler trace (XLA CPU thunk events).
 
-Runs two jitted `train.train_step` calls (B=16, T=300, hidden 512, paper6) under `jax.profiler.trace` with
+Runs two jitted `step.train_step` calls (B=16, T=300, hidden 512, paper6) under `jax.profiler.trace` with
 XLA's per-thunk trace events on, and prints per step: the time in matmul thunks (YNNPACK fusions and dots),
 in the per-frame elementwise fusions of the recurrences, and in everything else, then the largest thunks.
 Plain `dot` thunks (Eigen) run asynchronously on the intra-op pool, so their events show only their launch;
@@ -24,7 +24,7 @@ import jax  # (imported after setting XLA_FLAGS)
 
 from imupose.apps import bench
 from imupose.core import configs
-from imupose.training import train
+from imupose.training import step as step_lib
 
 STEPS = 2
 WRAPPERS = ("ThunkExecutor", "$", "SlinkyThreadPool")
@@ -41,7 +41,7 @@ def main() -> None:
     cfg = configs.get_config(bench.PAPER["config"], [*bench.PAPER["overrides"], f"model.matmul_dtype={args.dtype}"])
     batch = bench._batch(cfg, 16, 300)
     box = {"state": bench._state(cfg)}
-    step = jax.jit(train.train_step, donate_argnums=0)
+    step = jax.jit(step_lib.train_step, donate_argnums=0)
     key = jax.random.key(1)
 
     def run():

@@ -1,7 +1,7 @@
 """The paper's case against accelerations: dip9acc vs paper6 when the body at test time differs from training.
 
 Both configs train with --budget on the bank's train split (SMPL neutral bones, nominal sensor placement).
-Test clips are then re-synthesised on other bodies (`perturb.make_eval_batches`: bone lengths with relative
+Test clips are then re-synthesised on other bodies (`data.make_eval_batches(body=perturb.BodyPerturbation.of(...))`: bone lengths with relative
 std --bone-std, forearm / lower-leg sensors slid along their bone by up to --placement of its length, head
 and pelvis sensors moved by up to 0.1 x --placement m), in-domain motion. Orientations do not change with
 either, accelerations do. The sigma scale is fitted on the nominal val split (calibrated on the training body).
@@ -18,8 +18,9 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
+from imupose.data import pipeline as data
 from imupose.simulation import perturb
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 
 
 def main(argv=None) -> dict:
@@ -39,7 +40,7 @@ def main(argv=None) -> dict:
         scale = None
         for cond, (bone, place) in conditions.items():
             pairs = functools.partial(_pairs, bone_std=bone, placement=place, seed=a.seed)
-            res, _ = studies.evaluate_model(loaded, bank, "test", mc_samples=a.mc, seed=a.seed, pairs_fn=pairs,
+            res, _ = evaluate.evaluate_model(loaded, bank, "test", mc_samples=a.mc, seed=a.seed, pairs_fn=pairs,
                                             sigma_scale=scale)
             scale = res["sigma_scale"]  # fitted on the nominal val split, kept for the perturbed bodies
             out[name][cond] = common.brief(res)
@@ -52,7 +53,7 @@ def main(argv=None) -> dict:
 
 
 def _pairs(cfg, bank, split, *, bone_std, placement, seed):
-    return perturb.make_eval_batches(cfg, bank, split, bone_std=bone_std, placement=placement, seed=seed)
+    return data.make_eval_batches(cfg, bank, split, body=perturb.BodyPerturbation.of(bone_std, placement), seed=seed)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 
 
 def main(argv=None) -> dict:
@@ -33,7 +33,7 @@ def main(argv=None) -> dict:
         loaded = common.load(info)
         out[dtype] = {"train": info}
         for label, m in ((f"MC M={a.mc}", a.mc), ("dropout off", 1)):
-            res, _ = studies.evaluate_model(loaded, bank, "test", mc_samples=m, seed=a.seed)
+            res, _ = evaluate.evaluate_model(loaded, bank, "test", mc_samples=m, seed=a.seed)
             out[dtype][label] = common.brief(res)
             mpjae[dtype, label] = res["mpjae_deg"]
             rows.append([dtype, label, *common.mpjae_cells(res), res["coverage_1sigma"], info["train_seconds"] / 60])

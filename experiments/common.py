@@ -1,6 +1,6 @@
 """Shared plumbing of the experiment scripts: arguments, budgets, cached training, results files, plots.
 
-Everything that computes something lives in the library (`imupose.training.train`, `imupose.evaluation.studies`,
+Everything that computes something lives in the library (`imupose.training.train`, `imupose.evaluation.evaluate`,
 `imupose.data.subsets`, `imupose.simulation.perturb`, `imupose.evaluation.metrics`); this file only wires it up.
 """
 
@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from imupose.training import checkpoint, train
+from imupose.inference import loading
 from imupose.core import configs
 from imupose.data import pipeline as data, subsets
 from imupose.evaluation import studies
@@ -133,13 +134,13 @@ def cross_content_alpha(args, bank, families: str, tag: str) -> dict:
 
 def load(info_or_path):
     path = info_or_path["workdir"] if isinstance(info_or_path, dict) else info_or_path
-    return checkpoint.load_model(path)
+    return loading.load_model(path)
 
 
 def model_for(name: str, args, bank, extra=()) -> tuple[object, dict]:
     """--checkpoint if given, else a model of config `name` trained with the budget: (LoadedModel, info)."""
     if getattr(args, "checkpoint", None):
-        return checkpoint.load_model(args.checkpoint), {"checkpoint": str(args.checkpoint), "trained_here": False}
+        return loading.load_model(args.checkpoint), {"checkpoint": str(args.checkpoint), "trained_here": False}
     info = train_model(make_config(name, args, bank, extra), bank, args)
     return load(info), {**info, "trained_here": True}
 
@@ -203,7 +204,7 @@ MPJAE_HEADERS = ["distal (geo)", "tracking (geo)", "other (geo)", "distal (comp)
 
 
 def brief(res: dict) -> dict:
-    """The headline numbers of a `studies.evaluate_model` result (JSON-sized)."""
+    """The headline numbers of a `evaluate.evaluate_model` result (JSON-sized)."""
     keep = ("mpjae_deg", "mpjae_component_deg", "global_angle_deg", "sip_deg", "jerk", "jerk_truth",
             "coverage_1sigma", "coverage_2sigma", "nll", "ece", "spearman_sigma_error", "ause", "unscaled",
             "sigma_mean_deg", "sigma_unscaled_mean_deg", "sigma_epistemic_mean_deg", "sigma_aleatoric_mean_deg",

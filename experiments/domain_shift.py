@@ -27,7 +27,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 from imupose.data import subsets
 
 
@@ -69,16 +69,16 @@ def main(argv=None) -> dict:
     cross = common.cross_content_alpha(a, seen, a.calibration_holdouts, f"{a.config}-no-{a.content}") \
         if a.calibration_holdouts else None
     ev_before = {**ev, "cross_alpha": cross["alpha"] if cross else None}
-    before_seen, _ = studies.evaluate_model(base, seen, "test", **ev_before)
-    before_unseen, _ = studies.evaluate_model(base, unseen, "test", val_bank=seen, **ev_before)
+    before_seen, _ = evaluate.evaluate_model(base, seen, "test", **ev_before)
+    before_unseen, _ = evaluate.evaluate_model(base, unseen, "test", val_bank=seen, **ev_before)
     limits, _ = common.parse_budget(a.finetune_budget)
     # The base model's own model and data settings, with the fine-tuning budget and learning rate.
     train_cfg = common.make_config(a.config, a, unseen, extra=[*limits, f"train.learning_rate={a.finetune_lr}"]).train
     ft_cfg = dataclasses.replace(base.config, train=train_cfg)
     ft_info = common.train_model(ft_cfg, unseen, a, tag=f"finetune-{a.content}", init_from=base_info["workdir"])
     ft = common.load(ft_info)
-    after_unseen, _ = studies.evaluate_model(ft, unseen, "test", **ev)
-    after_seen, _ = studies.evaluate_model(ft, seen, "test", **ev)
+    after_unseen, _ = evaluate.evaluate_model(ft, unseen, "test", **ev)
+    after_seen, _ = evaluate.evaluate_model(ft, seen, "test", **ev)
     cases = [("before fine-tuning", "seen test", before_seen), ("before fine-tuning", f"held-out {a.content}", before_unseen),
              ("after fine-tuning", f"held-out {a.content}", after_unseen), ("after fine-tuning", "seen test", after_seen)]
     rows = [[m, d, *common.mpjae_cells(r), r["sigma_mean_deg"], r["sigma_unscaled_mean_deg"], r["coverage_1sigma"],

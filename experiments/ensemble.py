@@ -3,7 +3,7 @@
 All models train on the seen contents of experiment 6 (`subsets.hold_out`: --content held out, same seed),
 each with --budget: one --config model evaluated with MC dropout (M = --mc), and K members (--member-set
 overrides, default hidden/dense 256, seeds seed+1..seed+K), evaluated deterministically and combined as a
-mixture (`studies.predict_split_ensemble`). Member 0 with MC dropout is the same-size MC baseline.
+mixture (`evaluate.predict_split` with a list of models). Member 0 with MC dropout is the same-size MC baseline.
 Evaluation: the seen test split (in-domain) and the held-out content's test clips; the sigma scale is
 fitted on the seen val split. Cost: training seconds (all members together) and prediction seconds.
 
@@ -20,7 +20,7 @@ import common
 from domain_shift import add_hold_out_args, held_out_views
 
 from imupose.network import model as model_lib
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 
 MEMBER_SET = ("model.hidden=256", "model.dense=256")
 
@@ -56,7 +56,7 @@ def main(argv=None) -> dict:
     for label, (m, mc, train_s, params) in methods.items():
         out[label] = {"train_seconds": train_s, "params": params}
         for dname, view in (("seen test", seen), (f"held-out {a.content}", unseen)):
-            res, _ = studies.evaluate_model(m, view, "test", val_bank=seen, mc_samples=mc, seed=a.seed, novelty=True)
+            res, _ = evaluate.evaluate_model(m, view, "test", val_bank=seen, mc_samples=mc, seed=a.seed, novelty=True)
             out[label][dname] = common.brief(res)
             nov = res["novelty"]
             rows.append([label, dname, *common.mpjae_cells(res)[:3], res["coverage_1sigma"], res["ece"],

@@ -33,11 +33,12 @@ import time
 from imupose.core.version import __version__
 from imupose.apps import bench
 from imupose.training import batch_scaling, checkpoint, train
+from imupose.inference import loading
 from imupose.core import configs
 from imupose.data import pipeline as data, subsets
 from imupose.network import model
 from imupose.inference import novelty
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 
 # Sensor and motion augmentation of the fine-tuning phase (paper: Gaussian noise, impulses, yaw drift;
 # plus mounting offsets and mirroring to widen the training distribution).
@@ -220,16 +221,16 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
 
     history: `phase_rows` of every phase that trained the weights, earlier runs included (default: `phases`).
     """
-    shipped = checkpoint.load_model(out)
+    shipped = loading.load_model(out)
     val_bank = subsets.limit(bank, a.val_clips, splits=("val",))
     print(f"[eval] test split, offline, MC M={a.mc}; sigma scale from {a.val_clips} val clips", flush=True)
-    res, _ = studies.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc, novelty=True,
+    res, _ = evaluate.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc, novelty=True,
                                     novelty_alpha=a.novelty_alpha)
     nov = res["novelty"]
     checkpoint.save_sigma_scale(out, nov["scale"], novelty=novelty.InputNovelty.from_dict(nov.pop("model")))
     print("[eval] fp16 weights vs fp32 checkpoint, dropout off", flush=True)
-    det16, _ = studies.evaluate_model(shipped, bank, "test", mc_samples=1, fit_scale=False)
-    det32, _ = studies.evaluate_model(checkpoint.load_model(workdir / "finetune"), bank, "test", mc_samples=1,
+    det16, _ = evaluate.evaluate_model(shipped, bank, "test", mc_samples=1, fit_scale=False)
+    det32, _ = evaluate.evaluate_model(loading.load_model(workdir / "finetune"), bank, "test", mc_samples=1,
                                       fit_scale=False)
     delta = {g: det16["mpjae_deg"][g] - det32["mpjae_deg"][g] for g in det16["mpjae_deg"]}
     phase_min = {k: p.get("wall_minutes_total", p.get("wall_minutes_this_run", 0.0)) for k, p in phases.items()}
@@ -281,7 +282,7 @@ MODEL_CARD = """# imupose shipped model `{name}`
 
 BiRAE (Butt et al., IEEE Access 2021) as implemented by imupose {version}: config `{config}`, inputs
 `{input_kind}`, outputs `{output_kind}` with a per-component sigma (aleatoric head) and MC dropout.
-Load it by name: `imupose predict --checkpoint {name} ...`, `checkpoint.load_model("{name}")`.
+Load it by name: `imupose predict --checkpoint {name} ...`, `imupose.inference.loading.load_model("{name}")`.
 
 ## Licence and training data (read this first)
 

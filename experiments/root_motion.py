@@ -105,9 +105,9 @@ def main(argv=None):
     tmpl = template_leg_length()
     loaded = None
     if a.checkpoint:
-        from imupose.training import checkpoint
+        from imupose.inference import loading
 
-        loaded = checkpoint.load_model(a.checkpoint)
+        loaded = loading.load_model(a.checkpoint)
     rows = []
     every = idx if not a.max_predicted or len(idx) <= a.max_predicted else \
         [idx[k] for k in np.linspace(0, len(idx) - 1, a.max_predicted).round().astype(int)]

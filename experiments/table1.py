@@ -15,7 +15,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 
 CONFIGS = ("paper6", "zhou6", "pitchroll3", "pitchroll3_rate", "dip9acc")
 
@@ -28,7 +28,7 @@ def main(argv=None) -> dict:
     rows, out = [], {}
     for name in a.configs.split(","):
         info = common.train_model(common.make_config(name, a, bank), bank, a)
-        res, _ = studies.evaluate_model(common.load(info), bank, "test", mc_samples=a.mc, seed=a.seed)
+        res, _ = evaluate.evaluate_model(common.load(info), bank, "test", mc_samples=a.mc, seed=a.seed)
         out[name] = {"train": info, "test": common.brief(res)}
         rows.append([name, *common.mpjae_cells(res), res["coverage_1sigma"], info["train_seconds"] / 60])
     table = common.md_table(["config", *common.MPJAE_HEADERS, "1σ coverage (scaled)", "train min"], rows)

@@ -16,7 +16,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 
 
 def main(argv=None) -> dict:
@@ -30,7 +30,7 @@ def main(argv=None) -> dict:
     capture = max(binfo["source_fps"]) if binfo["source_fps"] else float(bank.fps)
     rows, out = [], {}
     for f in (float(r) for r in a.rates.split(",")):
-        res, _ = studies.evaluate_model(loaded, bank, "test", mc_samples=a.mc, fps=f, seed=a.seed)
+        res, _ = evaluate.evaluate_model(loaded, bank, "test", mc_samples=a.mc, fps=f, seed=a.seed)
         note = "interpolated" if f > capture + 1e-6 else ("capture rate" if abs(f - capture) < 1e-6 else "")
         out[f"{f:g}"] = {**common.brief(res), "note": note}
         rows.append([f"{f:g}", note, *common.mpjae_cells(res), res["coverage_1sigma"], res["jerk"]])

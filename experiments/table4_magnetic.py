@@ -16,7 +16,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 
 
 def main(argv=None) -> dict:
@@ -30,7 +30,7 @@ def main(argv=None) -> dict:
         loaded = common.load(info)
         out[name] = {"train": info}
         for perturb in ("none", "magnetic"):
-            res, _ = studies.evaluate_model(loaded, bank, "test", mc_samples=a.mc, perturb=perturb, seed=a.seed)
+            res, _ = evaluate.evaluate_model(loaded, bank, "test", mc_samples=a.mc, perturb=perturb, seed=a.seed)
             out[name][perturb] = common.brief(res)
             rows.append([name, perturb, *common.mpjae_cells(res), res["coverage_1sigma"]])
     table = common.md_table(["config", "perturb", *common.MPJAE_HEADERS, "1σ coverage"], rows)

@@ -15,7 +15,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose.evaluation import evaluate, metrics, studies
+from imupose.evaluation import evaluate, metrics
 
 KEYS = ("coverage_1sigma", "coverage_2sigma", "ece", "nll", "spearman_sigma_error", "ause")
 
@@ -30,7 +30,7 @@ def main(argv=None) -> dict:
     out, rows, curves = {}, [], []
     for label, m in ((f"MC dropout M={a.mc}", a.mc), ("dropout off (M=1)", 1)):
         plots = wd / "plots" if m == a.mc else None
-        res, seqs = studies.evaluate_model(loaded, bank, "test", mc_samples=m, seed=a.seed, plots=plots, novelty=True)
+        res, seqs = evaluate.evaluate_model(loaded, bank, "test", mc_samples=m, seed=a.seed, plots=plots, novelty=True)
         out[label] = common.brief(res)
         nov = res["novelty"]
         for when, u, s in (("before", res["unscaled"], 1.0), ("after", res, res["sigma_scale"]),

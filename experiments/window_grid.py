@@ -18,7 +18,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
-from imupose.evaluation import studies
+from imupose.evaluation import evaluate
 
 
 def _ints(text: str) -> list[int]:
@@ -41,13 +41,13 @@ def main(argv=None) -> dict:
     cells, rows = {}, []
     for i, pa in enumerate(past):
         for j, fu in enumerate(future):
-            res, _ = studies.evaluate_model(loaded, bank, "test", mode="online", window=(pa, fu), mc_samples=a.mc,
+            res, _ = evaluate.evaluate_model(loaded, bank, "test", mode="online", window=(pa, fu), mc_samples=a.mc,
                                             seed=a.seed, fit_scale=False)
             err[i, j], distal[i, j], jerk[i, j] = res["mpjae_deg"]["all"], res["mpjae_deg"]["distal"], res["jerk"]
             cells[f"{pa},{fu}"] = common.brief(res)
             rows.append([pa, fu, res["mpjae_deg"]["all"], *common.mpjae_cells(res)[:3], res["jerk"],
                          res["predict_seconds"]])
-    off, _ = studies.evaluate_model(loaded, bank, "test", mc_samples=a.mc, seed=a.seed, fit_scale=False)
+    off, _ = evaluate.evaluate_model(loaded, bank, "test", mc_samples=a.mc, seed=a.seed, fit_scale=False)
     rows.append(["offline", "offline", off["mpjae_deg"]["all"], *common.mpjae_cells(off)[:3], off["jerk"],
                  off["predict_seconds"]])
     png = common.plot_heatmaps(

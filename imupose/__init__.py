@@ -21,8 +21,8 @@ from imupose.core.version import __version__
 # public name -> (module, attribute in that module)
 _EXPORTS = {
     # models and inference
-    "load_model": ("imupose.training.checkpoint", "load_model"),
-    "read_recording": ("imupose.io.recording", "read_recording"),
+    "load_model": ("imupose.inference.loading", "load_model"),
+    "read_recording": ("imupose.io.formats", "read_recording"),
     "predict_recording": ("imupose.apps.predict", "predict_recording"),
     "predict_offline": ("imupose.inference.mc_dropout", "predict_offline"),
     "predict_online": ("imupose.inference.mc_dropout", "predict_online"),
@@ -33,7 +33,7 @@ _EXPORTS = {
     "open_bank": ("imupose.data.pipeline", "open_bank"),
     "run_training": ("imupose.training.train", "run_training"),
     "run_evaluate": ("imupose.evaluation.evaluate", "run_evaluate"),
-    "evaluate_model": ("imupose.evaluation.studies", "evaluate_model"),
+    "evaluate_model": ("imupose.evaluation.evaluate", "evaluate_model"),
     # geometry and simulated sensors
     "encode": ("imupose.geometry.encodings", "encode"),
     "decode": ("imupose.geometry.encodings", "decode"),

@@ -4,10 +4,10 @@ import sys
 
 
 def console_main() -> int:
-    from imupose.apps import hugepages
+    from imupose.apps import hugepages  # lazy: nothing imported before the re-exec below
 
     hugepages.maybe_reexec()  # before JAX is imported: see imupose/apps/hugepages.py
-    from imupose.apps import cli
+    from imupose.apps import cli  # lazy: after the re-exec
 
     return cli.main()
 

@@ -23,7 +23,7 @@ from imupose.inference import mc_dropout as infer
 from imupose.network import model
 from imupose.simulation import synth
 from imupose.core.errors import InputError
-from imupose.io import bvh, recording
+from imupose.io import bvh, formats, recording
 
 from helpers.models import write_untrained_model
 
@@ -390,11 +390,11 @@ def test_small_errors_are_fixed_with_a_warning(tmp_path):
     q = np.asarray(rotations.matrix_to_quat(R.astype(np.float32)), np.float64) * 1.01  # norms 1.01
     np.savez(tmp_path / "q.npz", quat=q, fps=60.0)
     with pytest.warns(UserWarning, match="normalised"):
-        rec = recording.read_recording(tmp_path / "q.npz")
+        rec = formats.read_recording(tmp_path / "q.npz")
     np.testing.assert_allclose(rec.ori, R, atol=1e-5)
     # timestamps within 2% of the stated rate are fine (jitter), and so is a file with only one of the two
     np.savez(tmp_path / "ts.npz", ori=R, fps=60.0, timestamps=np.arange(20) / 60.0 + rng.normal(0, 1e-4, 20))
-    assert recording.read_recording(tmp_path / "ts.npz").fps == 60.0
+    assert formats.read_recording(tmp_path / "ts.npz").fps == 60.0
 
 
 @pytest.mark.slow

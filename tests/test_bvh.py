@@ -6,7 +6,7 @@ import pytest
 from imupose.core import errors
 from imupose.io import retarget
 from imupose.geometry import rotations_np
-from imupose.io import bvh
+from imupose.io import bvh, mocap
 
 from helpers.motions import random_motion
 from helpers.rotations import angle_deg as _angle_deg
@@ -112,8 +112,8 @@ def test_crlf_and_tabs():
 def test_read_motion_resamples(tmp_path):
     m = random_motion(T=11, fps=30.0)
     bvh.write_smpl_bvh(m, tmp_path / "a.bvh")
-    out = bvh.read_motion(tmp_path / "a.bvh", fps=60.0)
+    out = mocap.read_motion(tmp_path / "a.bvh", fps=60.0)
     assert out.num_frames == 21 and out.fps == 60.0 and out.source_fps == 30.0
     assert _angle_deg(out.rot[::2], m.rot).max() < 0.1
-    same = bvh.read_motion(tmp_path / "a.bvh")
+    same = mocap.read_motion(tmp_path / "a.bvh")
     assert same.num_frames == 11 and same.fps == 30.0

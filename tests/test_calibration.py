@@ -13,7 +13,7 @@ from imupose.apps import cli
 from imupose.geometry import encodings, rotations
 from imupose.simulation import sensors, synth
 from imupose.core.errors import InputError
-from imupose.io import recording
+from imupose.io import formats, recording
 from imupose.io.recording import Recording
 
 FPS = 60.0
@@ -180,7 +180,7 @@ def test_cli_calibrate(ipose_motion, tmp_path, capsys):
     assert cli.main(["calibrate", "--input", str(tmp_path / "raw.npz"), "--out", str(tmp_path / "c.json")]) == 0
     assert "residual" in capsys.readouterr().out
     calib = calibration.SensorCalibration.load(tmp_path / "c.json")
-    back = recording.read_recording(tmp_path / "raw.npz")
+    back = formats.read_recording(tmp_path / "raw.npz")
     assert _deg(_root_relative(calibration.apply(calib, back).ori), _root_relative(R_W_B)).max() < 1.0
     code = cli.main(["calibrate", "--input", str(tmp_path / "nope.npz"), "--out", str(tmp_path / "d.json")])
     assert code == 2 and "file not found" in capsys.readouterr().err
@@ -193,7 +193,7 @@ def test_shared_mvnx_calibrates(shared_data, tmp_path):
         warnings.simplefilter("ignore")  # the take does not start in an I-pose: residual warnings expected
         calib = calibration.run_calibrate(input=str(path), format="auto", out=str(tmp_path / "m.json"),
                                           pose="ipose", seconds=0.5, sensor_map=None)
-        raw = recording.read_recording(path, source="sensors")
+        raw = formats.read_recording(path, source="sensors")
     assert list(calib.present) == [True, True, False, False, True, True]
     assert np.all(np.isfinite(calib.residual_deg[calib.present]))
     out = calibration.apply(calib, raw)

@@ -10,6 +10,7 @@ import pytest
 from helpers.fakes import FakeSource
 
 from imupose.training import checkpoint, train
+from imupose.inference import loading
 from imupose.core import configs
 from imupose.network import model
 from imupose.inference import novelty
@@ -36,7 +37,7 @@ def _close(a, b, atol=0.0):
 @pytest.mark.slow
 def test_load_workdir_gives_best(trained):
     cfg, wd, res = trained
-    loaded = checkpoint.load_model(wd)
+    loaded = loading.load_model(wd)
     assert loaded.config == cfg
     assert loaded.meta["step"] == res["best_step"]
     assert loaded.meta["sigma_scale"] == 1.0 and loaded.meta["format"] == "orbax"
@@ -45,9 +46,9 @@ def test_load_workdir_gives_best(trained):
         state, _ = checkpoint.restore(mngr, res["best_step"], res["state"])
     assert _close(loaded.params, state.params)
     # the ckpt/ dir and a step dir load too
-    assert checkpoint.load_model(wd / "ckpt").meta["step"] == res["best_step"]
+    assert loading.load_model(wd / "ckpt").meta["step"] == res["best_step"]
     latest = max(int(p.name) for p in (wd / "ckpt").iterdir() if p.name.isdigit())
-    assert checkpoint.load_model(wd / "ckpt" / str(latest)).meta["step"] == latest
+    assert loading.load_model(wd / "ckpt" / str(latest)).meta["step"] == latest
     out = model.apply(loaded.params, np.zeros((1, 5, cfg.model.input_dim), np.float32),
                       config=loaded.config.model, deterministic=True)
     assert out.mean.shape == (1, 5, cfg.model.output_dim)
@@ -60,7 +61,7 @@ def test_sigma_scale_roundtrip(trained, tmp_path):
     shutil.copytree(wd, copy)
     f = checkpoint.save_sigma_scale(copy, 1.7)
     assert f == copy / "calibration.json"
-    assert checkpoint.load_model(copy).meta["sigma_scale"] == pytest.approx(1.7)
+    assert loading.load_model(copy).meta["sigma_scale"] == pytest.approx(1.7)
     with pytest.raises(ValueError):
         checkpoint.save_sigma_scale(copy, -1.0)
 
@@ -71,20 +72,20 @@ def test_novelty_calibration_roundtrip(trained, tmp_path):
     cfg, wd, _ = trained
     copy = tmp_path / "run"
     shutil.copytree(wd, copy)
-    assert checkpoint.load_model(copy).meta["novelty"] is None
+    assert loading.load_model(copy).meta["novelty"] is None
     x = np.random.default_rng(0).normal(size=(300, cfg.model.input_dim))
     _, nov = novelty.calibrate(x, np.ones((300, 2)), np.ones((300, 2)))
     checkpoint.save_sigma_scale(copy, 1.3, novelty=nov)
-    meta = checkpoint.load_model(copy).meta
+    meta = loading.load_model(copy).meta
     assert meta["sigma_scale"] == pytest.approx(1.3)
     np.testing.assert_allclose(meta["novelty"].precision, nov.precision, rtol=1e-6)
     checkpoint.save_sigma_scale(copy, 1.1)
-    assert checkpoint.load_model(copy).meta["novelty"] is None
+    assert loading.load_model(copy).meta["novelty"] is None
     cal = json.loads((copy / "calibration.json").read_text())
     cal["novelty"] = {"mean": [0.0], "precision": [[1.0], [2.0]], "median": 1.0, "alpha": 0.1}
     (copy / "calibration.json").write_text(json.dumps(cal))
     with pytest.raises(InputError, match="novelty"):
-        checkpoint.load_model(copy)
+        loading.load_model(copy)
 
 
 @pytest.mark.slow
@@ -92,8 +93,8 @@ def test_export_and_load_shipped(trained, tmp_path):
     cfg, wd, _ = trained
     out = checkpoint.export_weights(wd, tmp_path / "w")
     assert {p.name for p in out.iterdir()} >= {"params.npz", "config.json", "meta.json", "README.md"}
-    shipped = checkpoint.load_model(out)
-    full = checkpoint.load_model(wd)
+    shipped = loading.load_model(out)
+    full = loading.load_model(wd)
     assert shipped.config == cfg and shipped.meta["format"] == "npz"
     assert shipped.meta["step"] == full.meta["step"]
     assert all(np.asarray(a).dtype == np.float32 for a in jax.tree.leaves(shipped.params))
@@ -106,12 +107,12 @@ def test_shipped_name_resolution(trained, tmp_path, monkeypatch):
     _, wd, _ = trained
     monkeypatch.setattr(checkpoint, "WEIGHTS_DIR", tmp_path / "weights")
     with pytest.raises(InputError, match="none shipped"):
-        checkpoint.load_model("paper6")
+        loading.load_model("paper6")
     checkpoint.export_weights(wd, tmp_path / "weights" / "tinyw")
     assert checkpoint.available_models() == ["tinyw"]
-    assert checkpoint.load_model("tinyw").meta["format"] == "npz"
+    assert loading.load_model("tinyw").meta["format"] == "npz"
     with pytest.raises(InputError, match="tinyw"):
-        checkpoint.load_model("nosuch")
+        loading.load_model("nosuch")
 
 
 def _corrupt(step_dir):
@@ -130,25 +131,25 @@ def test_corrupt_best_falls_back_with_warning(trained, tmp_path):
     shutil.copytree(ck / str(best), ck / str(best + 1000))
     (ck / str(best + 1000) / "metrics" / "metrics").write_text(json.dumps({"val_loss": 1e9}))
     checkpoint.write_manifest(ck / str(best + 1000))  # the metrics are recorded: an edit without this is refused
-    assert checkpoint.load_model(tmp_path / "run").meta["step"] == best
+    assert loading.load_model(tmp_path / "run").meta["step"] == best
     _corrupt(ck / str(best))
     with pytest.warns(UserWarning, match="unreadable"):
-        loaded = checkpoint.load_model(tmp_path / "run")
+        loaded = loading.load_model(tmp_path / "run")
     assert loaded.meta["step"] == best + 1000
     _corrupt(ck / str(best + 1000))
     with pytest.raises(InputError, match="no readable checkpoint"):
-        checkpoint.load_model(tmp_path / "run")
+        loading.load_model(tmp_path / "run")
 
 
 def test_no_checkpoint_is_a_clear_error(tmp_path):
     (tmp_path / "ckpt").mkdir()
     with pytest.raises(InputError, match="config.json"):
-        checkpoint.load_model(tmp_path)
+        loading.load_model(tmp_path)
     with pytest.raises(InputError, match="not an imupose checkpoint"):
-        checkpoint.load_model(tmp_path / "ckpt" / ".." / "ckpt")
+        loading.load_model(tmp_path / "ckpt" / ".." / "ckpt")
     bad = tmp_path / "ship"
     bad.mkdir()
     (bad / "config.json").write_text(configs.to_json(configs.get_config("tiny")))
     (bad / "params.npz").write_bytes(b"not a zip")
     with pytest.raises(InputError, match="params.npz"):
-        checkpoint.load_model(bad)
+        loading.load_model(bad)

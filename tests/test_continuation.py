@@ -9,7 +9,9 @@ import optax
 import pytest
 
 from imupose.core import configs
+from imupose.inference import loading
 from imupose.training import checkpoint, continuation, train
+from imupose.training import state as state_lib
 
 from helpers.fakes import FakeSource
 
@@ -55,12 +57,12 @@ def test_fallback_from_exported_weights_resumes_the_schedule(cfg, tmp_path):
     out = checkpoint.export_weights(tmp_path / "run", tmp_path / "export", dtype="float16")
     step = json.loads((out / "meta.json").read_text())["step"]
     assert step > 0
-    fresh = train.create_train_state(jax.random.key(0), cfg)
+    fresh = state_lib.create_train_state(jax.random.key(0), cfg)
     c = continuation.continue_state(fresh, out)
     assert c.kind == "weights" and c.step == step and int(c.state.step) == step
     counts = _schedule_counts(c.state.opt_state)
     assert counts == {"ScaleByAdamState": 0, "ScaleByScheduleState": step}  # fresh moments, schedule at the step
-    assert _equal(c.state.params, checkpoint.load_model(out).params)
+    assert _equal(c.state.params, loading.load_model(out).params)
     # A workdir gives the whole state instead.
     w = continuation.continue_state(fresh, tmp_path / "run")
     assert w.kind == "state" and w.step == 12 and _schedule_counts(w.state.opt_state)["ScaleByAdamState"] == 12
@@ -76,4 +78,4 @@ def test_continue_from_another_model_is_an_input_error(cfg, tmp_path):
     train.train_and_evaluate(cfg, tmp_path / "run", FakeSource(cfg, n_train=1, n_val=1))
     other = configs.get_config("tiny", ["model.hidden=8"])
     with pytest.raises(InputError, match="different layer sizes"):
-        continuation.continue_state(train.create_train_state(jax.random.key(0), other), tmp_path / "run")
+        continuation.continue_state(state_lib.create_train_state(jax.random.key(0), other), tmp_path / "run")

@@ -58,9 +58,9 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     assert stored["sigma_scale"] == pytest.approx(res["novelty"]["scale"])
     assert stored["novelty"]["alpha"] == pytest.approx(res["novelty"]["alpha"])
     assert 0 <= res["novelty"]["coverage_1sigma"] <= 1 and res["novelty"]["distance_median"] > 0
-    from imupose.training import checkpoint
+    from imupose.inference import loading
 
-    assert checkpoint.load_model(model_dir).meta["novelty"] is not None
+    assert loading.load_model(model_dir).meta["novelty"] is not None
     for name in ("sigma_bands.png", "reliability.png", "sigma_vs_error.png", "per_joint_error.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 1000
     printed = capsys.readouterr().out
@@ -87,6 +87,27 @@ def test_evaluate_online_and_fps(model_dir, small_bank):
     assert res["perturb"] == "magnetic" and res["sigma_scale_saved_to"] is None
     n60 = sum(small_bank.motion(i).num_frames for i in small_bank.split("test"))
     assert res["frames"] < 0.6 * n60  # resampled to half the rate
+
+
+def test_cli_and_studies_share_one_pipeline(model_dir, small_bank):
+    """`run_evaluate` (the CLI) and `evaluate_model` (demo, experiments) give the same numbers, keys included."""
+    from imupose.evaluation import evaluate
+    from imupose.inference import loading
+
+    cli_res = evaluate.run_evaluate(checkpoint=str(model_dir), data="BANK", mc_samples=2, seed=4,
+                                    store_scale=False, quiet=True)
+    lib_res, seqs = evaluate.evaluate_model(loading.load_model(model_dir), small_bank, "test", mc_samples=2,
+                                            seed=4, novelty=True)
+    assert cli_res["sigma_scale_source"] == lib_res["sigma_scale_source"] == "fitted on val"
+    for k in ("mpjae_deg", "sigma_scale", "coverage_1sigma", "nll", "unscaled", "frames"):
+        assert cli_res[k] == lib_res[k], k
+    assert cli_res["novelty"]["alpha"] == lib_res["novelty"]["alpha"]
+    assert len(seqs.names) == lib_res["sequences"] == len(small_bank.split("test"))
+    # The val split evaluated: its predictions also fit the scale (one prediction pass, the split's key).
+    val_res, _ = evaluate.evaluate_model(loading.load_model(model_dir), small_bank, "val", mc_samples=2, seed=4)
+    cli_val = evaluate.run_evaluate(checkpoint=str(model_dir), data="BANK", split="val", mc_samples=2, seed=4,
+                                    store_scale=False, quiet=True)
+    assert val_res["sigma_scale"] == cli_val["sigma_scale"] and val_res["mpjae_deg"] == cli_val["mpjae_deg"]
 
 
 @pytest.fixture(scope="module")

@@ -107,8 +107,9 @@ def test_geometry_perturbation_changes_accelerations_only(env):
     b = bank_lib.Bank(env["bank"])
     cfg = configs.get_config("dip9acc", ["data.fps=30"])
     clean = [np.asarray(x.x) for x, _ in data.make_eval_batches(cfg, b, "test")]
-    same = [np.asarray(x.x) for x, _ in perturb.make_eval_batches(cfg, b, "test")]
-    moved = [np.asarray(x.x) for x, _ in perturb.make_eval_batches(cfg, b, "test", bone_std=0.1, placement=0.25)]
+    same = [np.asarray(x.x) for x, _ in data.make_eval_batches(cfg, b, "test", body=perturb.BodyPerturbation.of())]
+    moved = [np.asarray(x.x) for x, _ in data.make_eval_batches(cfg, b, "test",
+                                                                  body=perturb.BodyPerturbation.of(0.1, 0.25))]
     np.testing.assert_allclose(np.concatenate(same), np.concatenate(clean), atol=1e-4)
     ori = slice(0, 45)  # five rotmat9 sensors
     np.testing.assert_allclose(np.concatenate(moved)[..., ori], np.concatenate(clean)[..., ori], atol=1e-5)

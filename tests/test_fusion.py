@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from imupose.io import fusion
 from imupose.core.errors import InputError
-from imupose.io import recording, xsens_mt
+from imupose.io import formats, recording, xsens_mt
 
 
 def test_missing_vqf_is_a_clear_error(monkeypatch):
@@ -74,7 +74,7 @@ def test_fuse_recording_6d_recommends_pitchroll3(shared_data):
     pytest.importorskip("vqf")
     folder = shared_data / "real-imu" / "skinematics_xsens_walk"
     with pytest.warns(UserWarning):
-        rec = recording.read_recording(folder / "walking_xsens_lowerLeg.txt",
+        rec = formats.read_recording(folder / "walking_xsens_lowerLeg.txt",
                                        sensor_map="walking_xsens_lowerLeg=pelvis", fusion="9d")
     six = recording.Recording(**{**rec.__dict__, "mag": None})
     with pytest.warns(UserWarning, match="pitchroll3"):

@@ -7,10 +7,9 @@ import warnings
 import numpy as np
 import pytest
 
-from imupose.data import bank
 from imupose.simulation import synth
 from imupose.core.errors import InputError
-from imupose.io import bvh
+from imupose.io import bvh, mocap
 
 N_MUTATIONS = 1000
 _NUMBER = re.compile(rb"-?\d+(?:\.\d+)?(?:e[+-]?\d+)?")
@@ -74,7 +73,7 @@ def _mutate(rng: np.random.Generator, data: bytes) -> bytes:
 def test_bvh_fuzz(base):
     d = bvh.parse_bvh(base, name="base.bvh")
     assert d.num_frames == 3 and len(d.skeleton.names) == 24
-    m = bank.load_motion("base.bvh", base, skeleton="auto", fps=60.0)
+    m = mocap.load_motion("base.bvh", base, skeleton="auto", fps=60.0)
     assert m.rot.shape[1:] == (24, 3, 3)
     rng = np.random.default_rng(20261213)
     outcomes = {"ok": 0, "InputError": 0}
@@ -87,7 +86,7 @@ def test_bvh_fuzz(base):
                 d = bvh.parse_bvh(data, name=name)
                 rot = d.local_rotations()
                 # what `imupose prepare` does with each file: retarget to SMPL-24 and resample
-                motion = bank.load_motion(name, data, skeleton="auto", fps=60.0)
+                motion = mocap.load_motion(name, data, skeleton="auto", fps=60.0)
         except InputError as e:
             msg = str(e)
             assert msg.startswith(name) and msg.strip() != name, f"mutation {k}: message {msg!r}"

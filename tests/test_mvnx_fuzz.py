@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from imupose.core.errors import InputError
-from imupose.io import mvnx, recording
+from imupose.io import formats, mvnx
 
 N_MUTATIONS = 1000
 _TOKENS = [b"nan", b"inf", b"-", b"1e999", b"<", b">", b"&", b"&amp;", b'"', b"</frame>", b"<frame>", b"\x00",
@@ -56,7 +56,7 @@ def test_mvnx_fuzz(shared_data, tmp_path):
     (tmp_path / "base.mvnx").write_bytes(base)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert recording.read_recording(tmp_path / "base.mvnx").num_frames == 3
+        assert formats.read_recording(tmp_path / "base.mvnx").num_frames == 3
     rng = np.random.default_rng(20240601)
     outcomes = {"ok": 0, "InputError": 0}
     path = tmp_path / "m.mvnx"
@@ -66,7 +66,7 @@ def test_mvnx_fuzz(shared_data, tmp_path):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                rec = recording.read_recording(path, source=("segments", "sensors")[k % 2])
+                rec = formats.read_recording(path, source=("segments", "sensors")[k % 2])
         except InputError as e:
             assert str(e).strip(), f"mutation {k}: empty error message"
             outcomes["InputError"] += 1

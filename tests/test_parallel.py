@@ -11,7 +11,7 @@ _SCRIPT = textwrap.dedent(
     """
     import jax, jax.numpy as jnp, numpy as np
     from imupose.core import configs
-    from imupose.training import parallel, train
+    from imupose.training import parallel, state as state_lib, step as step_lib
     from imupose.data.batch import Batch
 
     assert jax.device_count() == 2, jax.devices()
@@ -26,8 +26,8 @@ _SCRIPT = textwrap.dedent(
         aux=jnp.zeros((b, t, 0), jnp.float32),
     )
     key = jax.random.key(7)
-    state = train.create_train_state(jax.random.key(0), cfg)
-    one, m1 = jax.jit(train.train_step)(state, batch, key)
+    state = state_lib.create_train_state(jax.random.key(0), cfg)
+    one, m1 = jax.jit(step_lib.train_step)(state, batch, key)
     assert parallel.use_data_parallel(b)
     step = parallel.train_step_for(b)
     two, m2 = step(state, batch, key)

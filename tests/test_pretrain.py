@@ -11,6 +11,7 @@ import pytest
 
 from imupose.core.version import __version__
 from imupose.data import bank as bank_lib
+from imupose.inference import loading
 from imupose.training import checkpoint
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -50,7 +51,7 @@ def test_pretrain_tiny_budget_exports_a_loadable_model(content_bank, tmp_path, c
     assert {params[k].dtype for k in params.files} == {np.dtype(np.float16)}
     meta = json.loads((out / "meta.json").read_text())
     assert meta["imupose_version"] == __version__ and meta["dtype"] == "float16"
-    loaded = checkpoint.load_model(out)
+    loaded = loading.load_model(out)
     assert loaded.config.model.hidden == 8 and loaded.config.data.input_kind == "paper6"
     report = json.loads((out / "test_metrics.json").read_text())
     res = report["test_offline_mc"]
@@ -94,6 +95,6 @@ def test_pretrain_continues_and_lists_every_phase(content_bank, tmp_path):
     cum = [r["cumulative_minutes"] for r in rows]
     assert cum == sorted(cum) and abs(cum[-1] - sum(r["minutes"] for r in rows)) < 1e-9
     assert rows[0]["data"]["fps"] == 30.0
-    assert checkpoint.load_model(run2 / "finetune").config.data.fps == 30.0
+    assert loading.load_model(run2 / "finetune").config.data.fps == 30.0
     table = pre.phases_table(rows)
     assert table.count("\n") == 5 and "state from" in table and "3 -> 6" in table

@@ -11,6 +11,7 @@ from imupose.geometry import rate, rotations
 from imupose.inference import rates, stream_rates
 from imupose.network import model
 from imupose.simulation import sensors, synth
+from imupose.inference import loading
 from imupose.training import checkpoint
 
 
@@ -79,7 +80,7 @@ def rec60():
 
 
 def test_model_fps_of_old_models_is_60():
-    assert rates.model_fps(checkpoint.load_model("paper6")) == 60.0
+    assert rates.model_fps(loading.load_model("paper6")) == 60.0
     assert rates.model_fps(_model_at(30.0)) == 30.0
 
 
@@ -121,13 +122,13 @@ def test_stream_at_60hz_with_a_30hz_model(rec60):
 
 @pytest.mark.slow
 def test_evaluate_converts_to_the_model_rate():
-    """`studies.evaluate_model` of a 30 Hz model on a 60 Hz bank: metrics at 60 Hz over every frame."""
+    """`evaluate.evaluate_model` of a 30 Hz model on a 60 Hz bank: metrics at 60 Hz over every frame."""
     from imupose.data import pipeline
-    from imupose.evaluation import studies
+    from imupose.evaluation import evaluate
 
     loaded = _model_at(30.0)
     bank = pipeline.synthetic_bank(configs.get_config("tiny"), seed=3, n=8)  # 60 Hz
-    res, seqs = studies.evaluate_model(loaded, bank, "test", mc_samples=2, fit_scale=False)
+    res, seqs = evaluate.evaluate_model(loaded, bank, "test", mc_samples=2, fit_scale=False)
     n60 = sum(bank.motion(i).num_frames for i in bank.split("test"))
     assert res["fps"] == 60.0 and res["frames"] == n60
     assert all(np.isfinite(s).all() for s in seqs.sigma) and np.isfinite(res["mpjae_deg"]["all"])

@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from imupose.core.errors import InputError
-from imupose.io import dip, mvnx, recording, transpose, xsens_mt
+from imupose.io import dip, formats, mvnx, recording, transpose, xsens_mt
 
 from helpers.torch_zip import write_torch_zip
 
@@ -39,7 +39,7 @@ def test_transpose_pt_pair(tmp_path):
         np.testing.assert_allclose(rec.ori, ori, atol=1e-6)
         np.testing.assert_array_equal(rec.acc, acc)
         assert rec.calibrated and rec.fps == 60 and rec.acc_frame == "world"
-    rec = recording.read_recording(tmp_path / "ori.pt", fps=30)
+    rec = formats.read_recording(tmp_path / "ori.pt", fps=30)
     assert rec.fps == 30
     _torch_zip(tmp_path / "acc.pt", acc[:5])
     with pytest.raises(InputError, match="frames"):
@@ -48,8 +48,8 @@ def test_transpose_pt_pair(tmp_path):
 
 def test_transpose_shared(shared_data):
     folder = shared_data / "real-imu" / "transpose_example"
-    a = recording.read_recording(folder / "ori.pt", format="transpose")
-    b = recording.read_recording(folder / "transpose_example_6imu.npz", format="transpose")
+    a = formats.read_recording(folder / "ori.pt", format="transpose")
+    b = formats.read_recording(folder / "transpose_example_6imu.npz", format="transpose")
     assert a.ori.shape == (1760, 6, 3, 3) and a.acc.shape == (1760, 6, 3) and a.fps == b.fps == 60
     np.testing.assert_array_equal(a.ori, b.ori)
     np.testing.assert_array_equal(a.acc, b.acc)
@@ -69,7 +69,7 @@ def test_dip_pkl(tmp_path):
     with open(tmp_path / "s_01_01.pkl", "wb") as f:
         pickle.dump({"imu_ori": ori, "imu_acc": acc, "gt": gt, "imu": np.zeros((t, 17, 12))}, f, protocol=2)
     with pytest.warns(UserWarning) as w:
-        rec = recording.read_recording(tmp_path / "s_01_01.pkl")
+        rec = formats.read_recording(tmp_path / "s_01_01.pkl")
     msgs = " ".join(str(x.message) for x in w)
     assert "trimmed to the shorter (20)" in msgs and "NaN" in msgs
     idx = list(dip.DIP_SENSORS)
@@ -83,13 +83,13 @@ def test_dip_pkl(tmp_path):
     with open(tmp_path / "bad.pkl", "wb") as f:
         pickle.dump({"imu_ori": ori[:, :6], "imu_acc": acc[:, :6]}, f)
     with pytest.raises(InputError, match="17"):
-        recording.read_recording(tmp_path / "bad.pkl")
+        formats.read_recording(tmp_path / "bad.pkl")
     allnan = ori.copy()
     allnan[:, 8] = np.nan
     with open(tmp_path / "nan.pkl", "wb") as f:
         pickle.dump({"imu_ori": allnan, "imu_acc": acc}, f)
     with pytest.raises(InputError, match="no valid frame"):
-        recording.read_recording(tmp_path / "nan.pkl")
+        formats.read_recording(tmp_path / "nan.pkl")
 
 
 def test_totalcapture_order_and_trim(tmp_path):
@@ -101,21 +101,21 @@ def test_totalcapture_order_and_trim(tmp_path):
     with open(tmp_path / "s1_acting1.pkl", "wb") as f:
         pickle.dump({"ori": tc, "acc": acc[:, [2, 3, 0, 1, 4, 5]], "gt": np.zeros((n - 3, 72))}, f, protocol=2)
     with pytest.warns(UserWarning, match="trimmed to the shorter"):
-        rec = recording.read_recording(tmp_path / "s1_acting1.pkl")  # auto: keys say TotalCapture
+        rec = formats.read_recording(tmp_path / "s1_acting1.pkl")  # auto: keys say TotalCapture
     assert rec.num_frames == n - 3
     np.testing.assert_allclose(rec.ori, ours[: n - 3], atol=1e-6)
     np.testing.assert_allclose(rec.acc, acc[: n - 3], atol=1e-6)
     assert rec.source_ids == recording.SENSOR_NAMES
     with pytest.warns(UserWarning):
-        assert recording.read_recording(tmp_path / "s1_acting1.pkl", format="totalcapture").num_frames == n - 3
+        assert formats.read_recording(tmp_path / "s1_acting1.pkl", format="totalcapture").num_frames == n - 3
     with open(tmp_path / "other.pkl", "wb") as f:
         pickle.dump({"pose": np.zeros(3)}, f)
     with pytest.raises(InputError, match="neither DIP-IMU"):
-        recording.read_recording(tmp_path / "other.pkl")
+        formats.read_recording(tmp_path / "other.pkl")
     with open(tmp_path / "list.pkl", "wb") as f:
         pickle.dump([1, 2], f)
     with pytest.raises(InputError, match="dict"):
-        recording.read_recording(tmp_path / "list.pkl", format="dip")
+        formats.read_recording(tmp_path / "list.pkl", format="dip")
 
 
 # ---------------------------------------------------------------------------------------------- MVNX
@@ -144,7 +144,7 @@ def test_mvnx_small(tmp_path):
     Rs, Rn = _rots(4, 6, seed=3), _rots(4, 3, seed=4)
     (tmp_path / "a.mvnx").write_text(_mvnx_text(segs, sensors, _wxyz(Rs), _wxyz(Rn)))
     with pytest.warns(UserWarning, match="right_forearm, left_lower_leg, right_lower_leg"):
-        rec = recording.read_recording(tmp_path / "a.mvnx")
+        rec = formats.read_recording(tmp_path / "a.mvnx")
     P = mvnx.XSENS_TO_SMPL
     assert rec.calibrated and rec.fps == 60 and list(rec.present) == [True, False, False, False, True, True]
     np.testing.assert_allclose(rec.ori[:, 0], P @ Rs[:, 2] @ P.T, atol=1e-5)  # LeftForeArm segment
@@ -152,15 +152,15 @@ def test_mvnx_small(tmp_path):
     np.testing.assert_allclose(rec.acc[:, 0], np.tile(P @ [0.1, 0.2, 0.3], (4, 1)), atol=1e-6)
     np.testing.assert_allclose(rec.timestamps, [0, 0.017, 0.033, 0.05])
     with pytest.warns(UserWarning):
-        raw = recording.read_recording(tmp_path / "a.mvnx", source="sensors")
+        raw = formats.read_recording(tmp_path / "a.mvnx", source="sensors")
     assert not raw.calibrated and raw.acc_frame == "inertial" and raw.mag is not None
     np.testing.assert_allclose(raw.ori[:, 4], Rn[:, 2], atol=1e-5)  # Head sensor, untouched axes
     with pytest.warns(UserWarning):
-        rec = recording.read_recording(tmp_path / "a.mvnx", sensor_map="Head=right_forearm,Pelvis=pelvis",
+        rec = formats.read_recording(tmp_path / "a.mvnx", sensor_map="Head=right_forearm,Pelvis=pelvis",
                                        source="sensors")
     np.testing.assert_allclose(rec.ori[:, 1], Rn[:, 2], atol=1e-5)
     with pytest.raises(InputError, match="not among"):
-        recording.read_recording(tmp_path / "a.mvnx", sensor_map="Foo=head")
+        formats.read_recording(tmp_path / "a.mvnx", sensor_map="Foo=head")
 
 
 @pytest.mark.parametrize("text, match", [
@@ -173,15 +173,15 @@ def test_mvnx_small(tmp_path):
 def test_mvnx_errors(tmp_path, text, match):
     (tmp_path / "b.mvnx").write_text(text)
     with pytest.raises(InputError, match=match):
-        recording.read_recording(tmp_path / "b.mvnx")
+        formats.read_recording(tmp_path / "b.mvnx")
 
 
 def test_mvnx_shared(shared_data):
     path = shared_data / "real-imu" / "blender_mvnx_upperbody" / "test_mocap.mvnx"
     with pytest.warns(UserWarning, match="UpperBody configuration.*left_lower_leg, right_lower_leg"):
-        seg = recording.read_recording(path)
+        seg = formats.read_recording(path)
     with pytest.warns(UserWarning):
-        raw = recording.read_recording(path, source="sensors")
+        raw = formats.read_recording(path, source="sensors")
     assert seg.num_frames == raw.num_frames == 112 and seg.fps == 60
     assert seg.missing == ("left_lower_leg", "right_lower_leg")
     assert seg.source_ids == ("LeftForeArm", "RightForeArm", "", "", "Head", "Pelvis")
@@ -222,14 +222,14 @@ def test_xsens_mt_small(tmp_path):
     d = xsens_mt.read_xsens_mt(tmp_path / "pelvis.txt")
     assert d.fps == 100 and d.device_id == "00B4DEAD" and d.acc.shape == (50, 3) and d.mag is None
     with pytest.warns(UserWarning, match="common samples"):
-        rec = recording.read_recording(tmp_path, format="xsens")
+        rec = formats.read_recording(tmp_path, format="xsens")
     assert not rec.calibrated and rec.fps == 100 and rec.acc_frame == "sensor"
     assert list(rec.present) == [True, False, False, False, False, True]
     assert rec.num_frames == 50  # aligned on the packet counter: 100..149 in both
     np.testing.assert_allclose(rec.ori[:, 5], R1, atol=1e-5)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rec = recording.read_recording(f"{tmp_path / 'pelvis.txt'},{tmp_path / 'LeftForeArm.txt'}",
+        rec = formats.read_recording(f"{tmp_path / 'pelvis.txt'},{tmp_path / 'LeftForeArm.txt'}",
                                        sensor_map="pelvis=head")
     assert list(rec.present) == [False, False, False, False, True, False]
 
@@ -246,13 +246,13 @@ def test_xsens_mt_errors(tmp_path):
         xsens_mt.read_xsens_mt(tmp_path / "c.txt")
     _mt_file(tmp_path / "walk_shank.txt")
     with pytest.raises(InputError, match="sensor-map"):
-        recording.read_recording(tmp_path / "walk_shank.txt")
+        formats.read_recording(tmp_path / "walk_shank.txt")
     _mt_file(tmp_path / "pelvis.txt", rate_line=False)
     with pytest.raises(InputError, match="Sample rate"):
-        recording.read_recording(tmp_path / "pelvis.txt")
+        formats.read_recording(tmp_path / "pelvis.txt")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert recording.read_recording(tmp_path / "pelvis.txt", fps=50).fps == 50
+        assert formats.read_recording(tmp_path / "pelvis.txt", fps=50).fps == 50
 
 
 def test_xsens_mt_shared(shared_data):
@@ -262,7 +262,7 @@ def test_xsens_mt_shared(shared_data):
     assert d.fps == 120 and d.acc.shape == (3511, 3) and d.mag.shape == (3511, 3) and d.quat is None
     assert abs(np.median(np.linalg.norm(d.acc, axis=1)) - 9.81) < 0.5
     with pytest.warns(UserWarning, match="no sensor for"):
-        rec = recording.read_recording(folder, sensor_map="walking_xsens_lowerLeg=right_lower_leg,"
+        rec = formats.read_recording(folder, sensor_map="walking_xsens_lowerLeg=right_lower_leg,"
                                                           "walking_xsens_upperLeg=pelvis")
     assert rec.num_frames == 3511 and rec.fps == 120 and not rec.calibrated
     assert list(rec.present) == [False, False, False, True, False, True]
@@ -284,6 +284,6 @@ def test_dip_python2_pickle(tmp_path):
     data = (b"\x80\x02}(U\x07imu_ori" + _py2_array(ori) + b"U\x07imu_acc" + _py2_array(acc) + b"U\x02gt"
             + _py2_array(np.zeros((3, 72))) + b"u.")
     (tmp_path / "py2.pkl").write_bytes(data)
-    rec = recording.read_recording(tmp_path / "py2.pkl", format="dip")
+    rec = formats.read_recording(tmp_path / "py2.pkl", format="dip")
     np.testing.assert_allclose(rec.ori, ori[:, list(dip.DIP_SENSORS)], atol=1e-6)
     np.testing.assert_allclose(rec.acc, acc[:, list(dip.DIP_SENSORS)], atol=1e-6)

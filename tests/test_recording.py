@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from imupose.io import sensormap
 from imupose.core.errors import InputError
-from imupose.io import recording
+from imupose.io import formats, recording
 from imupose.io.recording import Recording
 
 
@@ -91,28 +91,28 @@ def test_npz_round_trip_and_defaults(tmp_path):
     rec = Recording(ori=_rots(7), fps=100, acc=np.ones((7, 6, 3)), gyro=np.zeros((7, 6, 3)), calibrated=False,
                     acc_frame="sensor")
     recording.write_npz(tmp_path / "r.npz", rec)
-    back = recording.read_recording(tmp_path / "r.npz")
+    back = formats.read_recording(tmp_path / "r.npz")
     np.testing.assert_array_equal(back.ori, rec.ori)
     assert back.fps == 100 and not back.calibrated and back.acc_frame == "sensor" and back.mag is None
     q = Rotation.from_matrix(_rots(3).reshape(-1, 3, 3)).as_quat()[:, [3, 0, 1, 2]].reshape(3, 6, 4)
     np.savez(tmp_path / "q.npz", quat=q, timestamps=np.array([0.0, 0.02, 0.04]))
-    back = recording.read_recording(tmp_path / "q.npz")
+    back = formats.read_recording(tmp_path / "q.npz")
     assert back.calibrated and back.fps == pytest.approx(50)
     np.savez(tmp_path / "none.npz", acc=np.zeros((3, 6, 3)))
     with pytest.raises(InputError, match="'ori'"):
-        recording.read_recording(tmp_path / "none.npz")
+        formats.read_recording(tmp_path / "none.npz")
     np.savez(tmp_path / "norate.npz", ori=_rots(3))
     with pytest.raises(InputError, match="frame rate"):
-        recording.read_recording(tmp_path / "norate.npz")
+        formats.read_recording(tmp_path / "norate.npz")
     np.savez(tmp_path / "obj.npz", ori=np.array([{"a": 1}], dtype=object))
     with pytest.raises(InputError, match="not a plain npz"):
-        recording.read_recording(tmp_path / "obj.npz")
+        formats.read_recording(tmp_path / "obj.npz")
 
 
 def test_csv_round_trip_and_quaternion_columns(tmp_path):
     rec = Recording(ori=_rots(6), fps=50, acc=np.random.default_rng(0).normal(size=(6, 6, 3)))
     recording.write_csv(tmp_path / "r.csv", rec)
-    back = recording.read_recording(tmp_path / "r.csv")
+    back = formats.read_recording(tmp_path / "r.csv")
     np.testing.assert_allclose(back.ori, rec.ori, atol=1e-6)
     np.testing.assert_allclose(back.acc, rec.acc, atol=1e-6)
     assert back.fps == pytest.approx(50) and back.calibrated
@@ -122,7 +122,7 @@ def test_csv_round_trip_and_quaternion_columns(tmp_path):
     lines = ["# fps=30, calibrated=false", ",".join(header)] + [",".join(f"{v:.9f}" for v in row.ravel())
                                                                for row in q]
     (tmp_path / "q.csv").write_text("\n".join(lines) + "\n")
-    back = recording.read_recording(tmp_path / "q.csv")
+    back = formats.read_recording(tmp_path / "q.csv")
     assert back.fps == 30 and not back.calibrated
     np.testing.assert_allclose(back.ori, R, atol=1e-6)
 
@@ -137,20 +137,20 @@ def test_csv_round_trip_and_quaternion_columns(tmp_path):
 def test_csv_errors(tmp_path, text, match):
     (tmp_path / "bad.csv").write_text(text)
     with pytest.raises(InputError, match=match):
-        recording.read_recording(tmp_path / "bad.csv")
+        formats.read_recording(tmp_path / "bad.csv")
 
 
 def test_dispatch_errors(tmp_path):
     with pytest.raises(InputError, match="file not found"):
-        recording.read_recording(tmp_path / "missing.npz")
+        formats.read_recording(tmp_path / "missing.npz")
     (tmp_path / "x.weird").write_text("1")
     with pytest.raises(InputError, match="cannot tell the format"):
-        recording.read_recording(tmp_path / "x.weird")
+        formats.read_recording(tmp_path / "x.weird")
     with pytest.raises(InputError, match="unknown format"):
-        recording.read_recording(tmp_path / "x.weird", format="bvh")
+        formats.read_recording(tmp_path / "x.weird", format="bvh")
     (tmp_path / "garbage.npz").write_bytes(b"not a zip")
     with pytest.raises(InputError, match="npz"):
-        recording.read_recording(tmp_path / "garbage.npz")
+        formats.read_recording(tmp_path / "garbage.npz")
 
 
 def test_sensor_map_text_and_json(tmp_path):
@@ -177,4 +177,4 @@ def test_corrupt_npz_is_an_input_error(tmp_path):
     (tmp_path / "cut.npz").write_bytes(bytes(data[: len(data) // 2]))
     for name in ("crc.npz", "cut.npz"):
         with pytest.raises(InputError, match="npz"):
-            recording.read_recording(tmp_path / name)
+            formats.read_recording(tmp_path / name)

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from imupose.training import checkpoint
+from imupose.inference import loading
 from imupose.apps import cli
 from imupose.core import configs
 from imupose.data import pipeline as data
@@ -270,7 +271,7 @@ def test_damaged_best_checkpoint_is_never_used_silently(sigterm_workdir, tmp_pat
     b[len(b) // 2] ^= 0x01  # one flipped bit: Orbax itself would not notice
     f.write_bytes(bytes(b))
     with pytest.warns(UserWarning, match=r"step 20: state/.*checksum.*loaded step 22"):
-        loaded = checkpoint.load_model(run)
+        loaded = loading.load_model(run)
     assert loaded.meta["step"] == 22
 
 
@@ -283,7 +284,7 @@ def test_damaged_metrics_file_is_named(sigterm_workdir, tmp_path):
     from imupose.core.errors import InputError
 
     with pytest.raises(InputError, match=f"{bad}: damaged checkpoint metrics"):  # inference: an error naming it
-        checkpoint.load_model(run)
+        loading.load_model(run)
     # training: moved aside
     with pytest.warns(UserWarning, match="damaged checkpoint metrics.*moved to"), checkpoint.open_manager(run) as mngr:
         assert mngr.all_steps() == [22]

@@ -5,7 +5,7 @@ import pytest
 
 from imupose.apps import predict
 from imupose.geometry import rotations, root_motion, skeleton
-from imupose.io import amass, bvh
+from imupose.io import amass, bvh, mocap
 from imupose.simulation import synth
 
 
@@ -78,7 +78,7 @@ def test_amass_layout_round_trips_through_the_amass_reader(tmp_path):
 def test_bvh_output_stands_on_the_floor_and_walks(tmp_path):
     pred = _prediction()
     out = predict.write_prediction(pred, tmp_path / "x.bvh")
-    m = bvh.read_motion(out, skeleton="smpl")
+    m = mocap.read_motion(out, skeleton="smpl")
     np.testing.assert_allclose(_lowest_foot(m.rot, m.trans)[0], 0.0, atol=2e-3)
     assert np.linalg.norm(m.trans[-1, [0, 2]] - m.trans[0, [0, 2]]) > 0.5  # the root moves
 

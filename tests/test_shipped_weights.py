@@ -8,6 +8,7 @@ import pytest
 
 from imupose.data import bank as bank_lib
 from imupose.training import checkpoint
+from imupose.inference import loading
 from imupose.core import configs
 from imupose.data import pipeline as data
 from imupose.inference import mc_dropout as infer
@@ -35,7 +36,7 @@ def test_card_states_licence_data_and_measured_metrics(name):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SHIPPED)
 def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
-    loaded = checkpoint.load_model(name)
+    loaded = loading.load_model(name)
     assert loaded.meta["sigma_scale"] > 0 and loaded.meta["sigma_scale"] != 1.0, "scale fitted and stored"
     cfg = loaded.config
     motion = synth.generate(0, "walk", 2.0, cfg.data.fps)
@@ -60,4 +61,4 @@ def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
 
 def test_paper6_is_the_default_for_predict_and_demo():
     assert "paper6" in SHIPPED
-    assert configs.get_config("paper6").data.input_kind == checkpoint.load_model("paper6").config.data.input_kind
+    assert configs.get_config("paper6").data.input_kind == loading.load_model("paper6").config.data.input_kind

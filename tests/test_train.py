@@ -9,7 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imupose.training import checkpoint, train
+from imupose.training import checkpoint, losses, train
+from imupose.training import state as state_lib
+from imupose.training import step as step_lib
+from imupose.inference import loading
 from imupose.core import configs
 from imupose.data.batch import Batch
 
@@ -37,15 +40,15 @@ def test_gaussian_nll_matches_formula():
         sum(np.sum((y[b, t] - mean[b, t]) ** 2 / sigma[b, t] ** 2 + np.log(sigma[b, t] ** 2))
             for t in range(3) if mask[b, t]) for b in range(2)
     ])
-    got = train.gaussian_nll(*(jnp.asarray(a, jnp.float32) for a in (mean, sigma, y)), jnp.asarray(mask))
+    got = losses.gaussian_nll(*(jnp.asarray(a, jnp.float32) for a in (mean, sigma, y)), jnp.asarray(mask))
     np.testing.assert_allclose(got, want, rtol=1e-5)
 
 
 def test_train_one_step_and_retrace_guard(cfg):
     src = FakeSource(cfg)
     batch = src.make_batch(jax.random.key(0), src.train[0], augment=True)
-    state = train.create_train_state(jax.random.key(0), cfg)
-    step = jax.jit(chex.assert_max_traces(train.train_step, n=1), donate_argnums=0)
+    state = state_lib.create_train_state(jax.random.key(0), cfg)
+    step = jax.jit(chex.assert_max_traces(step_lib.train_step, n=1), donate_argnums=0)
     key = jax.random.key(1)
     losses = []
     for _ in range(6):
@@ -60,22 +63,22 @@ def test_train_one_step_and_retrace_guard(cfg):
 @pytest.mark.slow
 def test_aux_loss_enters_the_loss():
     cfg = configs.get_config("tiny", ["data.input_kind=pitchroll3", "data.use_rate=true"])
-    state = train.create_train_state(jax.random.key(0), cfg)
+    state = state_lib.create_train_state(jax.random.key(0), cfg)
     b, t = 2, 5
     x = jax.random.normal(jax.random.key(1), (b, t, cfg.model.input_dim))
     batch = Batch(x=x, y=jnp.zeros((b, t, 45)), mask=jnp.ones((b, t)), aux=x[..., -15:])
-    _, m = jax.jit(train.train_step)(state, batch, jax.random.key(2))
+    _, m = jax.jit(step_lib.train_step)(state, batch, jax.random.key(2))
     np.testing.assert_allclose(m["loss"], m["nll"] + cfg.train.aux_weight * m["aux_loss"], rtol=1e-5)
 
 
 def test_eval_step_aggregates_exactly(cfg):
     src = FakeSource(cfg)
-    params = train.create_train_state(jax.random.key(0), cfg).params
+    params = state_lib.create_train_state(jax.random.key(0), cfg).params
     whole = src.val[0]
     halves = [Batch(*(a[i : i + 2] for a in whole)) for i in (0, 2)]
-    fn = jax.jit(train.eval_step, static_argnames="config")
-    a = train.evaluate(fn, params, [whole], cfg)
-    b = train.evaluate(fn, params, halves, cfg)
+    fn = jax.jit(step_lib.eval_step, static_argnames="config")
+    a = step_lib.evaluate(fn, params, [whole], cfg)
+    b = step_lib.evaluate(fn, params, halves, cfg)
     for k in a:
         np.testing.assert_allclose(a[k], b[k], rtol=1e-5)
     assert set(a) == {"val_loss", "nll", "mse", "mpjae_deg"}  # tiny has no auxiliary output
@@ -138,7 +141,7 @@ def test_init_from_loads_params(cfg, tmp_path):
     base = train.train_and_evaluate(c, tmp_path / "base", src)
     c0 = dataclasses.replace(c, train=dataclasses.replace(c.train, learning_rate=0.0, seed=7))
     tuned = train.train_and_evaluate(c0, tmp_path / "tuned", src, init_from=tmp_path / "base")
-    best = checkpoint.load_model(tmp_path / "base").params
+    best = loading.load_model(tmp_path / "base").params
     assert _params_equal(tuned["state"].params, best)  # lr 0 keeps the loaded weights
     assert base["best_step"] == 2
 

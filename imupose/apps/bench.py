@@ -23,9 +23,11 @@ import numpy as np
 
 from imupose.core import configs
 from imupose.apps import hugepages
+from imupose.data import bank
 from imupose.inference import mc_dropout as infer, stream
 from imupose.network import model
-from imupose.training import train
+from imupose.training import state as state_lib
+from imupose.training import step as step_lib
 from imupose.data.batch import Batch
 
 # Paper shapes (Butt et al. 2021): batch 16 subsequences of 300 frames, paper6 input (D=30), 2 x BiLSTM(512).
@@ -149,16 +151,16 @@ def _params(cfg: configs.Config, impl: str = "fast"):
     return _PARAMS[k]
 
 
-def _state(cfg: configs.Config, impl: str = "fast") -> train.TrainState:
+def _state(cfg: configs.Config, impl: str = "fast") -> state_lib.TrainState:
     params = jax.tree.map(jnp.copy, _params(cfg, impl))  # the step donates its state
-    fn = train.ModelFn(cfg.model, float(cfg.train.aux_weight))
-    return train.TrainState.create(apply_fn=fn, params=params, tx=train.make_optimizer(cfg.train))
+    fn = state_lib.ModelFn(cfg.model, float(cfg.train.aux_weight))
+    return state_lib.TrainState.create(apply_fn=fn, params=params, tx=state_lib.make_optimizer(cfg.train))
 
 
 def time_train_step(cfg: configs.Config, batch: Batch, repeats: int, warmup: int, impl: str = "fast") -> float:
-    """Median seconds of the jitted `train.train_step` (donated state), compilation excluded."""
+    """Median seconds of the jitted `step.train_step` (donated state), compilation excluded."""
     box = {"state": _state(cfg, impl)}
-    step = jax.jit(train.train_step, donate_argnums=0)
+    step = jax.jit(step_lib.train_step, donate_argnums=0)
     key = jax.random.key(1)
 
     def run():
@@ -212,7 +214,6 @@ def time_prepare(num_files: int, archive: pathlib.Path = BVH_ARCHIVE, workers: i
     to a temporary folder first; extraction is not timed), or a note when the shared data is absent."""
     if not archive.is_file():
         return {"prepare_note": f"skipped: {archive} not found"}
-    from imupose.data import bank
 
     with tempfile.TemporaryDirectory(prefix="imupose-bench-") as tmp:
         src = pathlib.Path(tmp) / "bvh"
@@ -232,7 +233,7 @@ def time_prepare(num_files: int, archive: pathlib.Path = BVH_ARCHIVE, workers: i
 
 
 def time_torch(cfg: configs.Config, b: int, t: int, repeats: int, warmup: int) -> dict:
-    from imupose.apps import bench_torch
+    from imupose.apps import bench_torch  # lazy: it imports PyTorch (optional) when present
 
     if not bench_torch.available():
         return {"torch_note": "skipped: PyTorch not installed (pip install -e '.[bench]')"}

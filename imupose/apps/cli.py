@@ -95,13 +95,13 @@ def _print_json(obj) -> None:
 
 
 def _cmd_demo(a):
-    from imupose.apps import demo
+    from imupose.apps import demo  # lazy: CLI start-up imports no JAX
 
     return demo.run_demo(out=a.out, checkpoint=a.checkpoint, data=a.data, seconds=a.seconds, seed=a.seed)
 
 
 def _cmd_prepare(a):
-    from imupose.data import bank
+    from imupose.data import bank  # lazy: CLI start-up imports no JAX
 
     summary = bank.prepare(
         a.sources, a.out, fps=a.fps, skeleton=a.skeleton, split=a.split, seed=a.seed,
@@ -116,7 +116,7 @@ def _cmd_prepare(a):
 
 
 def _cmd_info(a):
-    from imupose.data import bank
+    from imupose.data import bank  # lazy: CLI start-up imports no JAX
 
     summary = bank.Bank(a.bank).summary()
     if a.json:
@@ -126,10 +126,10 @@ def _cmd_info(a):
 
 
 def _cmd_train(a):
-    from imupose.core import configs
+    from imupose.core import configs  # lazy: CLI start-up imports no JAX
 
     cfg = configs.get_config(a.config, a.set)  # validate overrides before the heavy imports
-    from imupose.training import train
+    from imupose.training import train  # lazy: CLI start-up imports no JAX
 
     result = train.run_training(cfg, workdir=a.workdir, data=a.data, init_from=a.init_from,
                                 continue_from=a.continue_from)
@@ -138,7 +138,7 @@ def _cmd_train(a):
 
 
 def _cmd_evaluate(a):
-    from imupose.evaluation import evaluate
+    from imupose.evaluation import evaluate  # lazy: CLI start-up imports no JAX
 
     evaluate.run_evaluate(
         checkpoint=a.checkpoint, data=a.data, split=a.split, mode=a.mode, window=a.window,
@@ -148,7 +148,7 @@ def _cmd_evaluate(a):
 
 
 def _cmd_predict(a):
-    from imupose.apps import predict
+    from imupose.apps import predict  # lazy: CLI start-up imports no JAX
 
     predict.run_predict(
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
@@ -166,7 +166,7 @@ def _cmd_view(a):
 
 
 def _cmd_calibrate(a):
-    from imupose.io import sensor_calibration as calibration
+    from imupose.io import sensor_calibration as calibration  # lazy: CLI start-up imports no JAX
 
     calibration.run_calibrate(
         input=a.input, format=a.format, out=a.out, pose=a.pose, seconds=a.seconds,
@@ -175,7 +175,7 @@ def _cmd_calibrate(a):
 
 
 def _cmd_bench(a):
-    from imupose.apps import bench
+    from imupose.apps import bench  # lazy: CLI start-up imports no JAX
 
     bench.run_bench(json_out=a.json, quick=a.quick)
 

@@ -10,13 +10,15 @@ import time
 
 import numpy as np
 
-from imupose.data import bank as bank_lib
-from imupose.training import checkpoint
 from imupose.core import configs, fileio
+from imupose.core.errors import InputError
+from imupose.data import bank as bank_lib
 from imupose.data import pipeline as data, subsets
 from imupose.evaluation import evaluate
+from imupose.evaluation import plots as viz
+from imupose.inference import loading
 from imupose.simulation import synth
-from imupose.core.errors import InputError
+from imupose.training import checkpoint, train
 
 DEMO_KINDS = ("walk", "wave", "turn", "raise", "mixed")
 # Settings of the stand-in model trained when no shipped weights are installed: small enough to train
@@ -39,8 +41,6 @@ def _say(msg: str) -> None:
 
 def fallback_model(seed: int = 0) -> tuple[checkpoint.LoadedModel, str]:
     """A small paper6-shaped model trained on procedural motion (cached after the first run)."""
-    from imupose.training import train
-
     cfg = configs.get_config("tiny", list(FALLBACK_OVERRIDES) + [f"train.seed={seed}"])
     cfg = configs.Config(name="demo-fallback", model=cfg.model, data=cfg.data, train=cfg.train)
     workdir = cache_dir() / f"demo-fallback-s{seed}"
@@ -52,13 +52,13 @@ def fallback_model(seed: int = 0) -> tuple[checkpoint.LoadedModel, str]:
         motions = synth.generate_set(seed + 1000, FALLBACK_SEQUENCES, 4.0, cfg.data.fps)
         source = data.DataSource(cfg, bank_lib.MemoryBank(motions, seed=seed))
         train.train_and_evaluate(cfg, workdir, source)
-    return checkpoint.load_model(workdir), note
+    return loading.load_model(workdir), note
 
 
 def demo_model(name: str, seed: int = 0) -> tuple[checkpoint.LoadedModel, str]:
     if name == "paper6" and "paper6" not in checkpoint.available_models():
         return fallback_model(seed)
-    return checkpoint.load_model(name), f"model: {name}"
+    return loading.load_model(name), f"model: {name}"
 
 
 def demo_bank(seconds: float, fps: float, seed: int) -> bank_lib.MemoryBank:
@@ -72,11 +72,9 @@ def demo_bank(seconds: float, fps: float, seed: int) -> bank_lib.MemoryBank:
 
 def _evaluate(loaded, bank, *, mode: str, mc: int, seed: int, perturb: str, out: pathlib.Path | None,
               scale: float | None = None):
-    """`studies.evaluate_model` on the test clips (sigma scale fitted on the val clips unless `scale` is
+    """`evaluate.evaluate_model` on the test clips (sigma scale fitted on the val clips unless `scale` is
     given), plus the test uncertainty under the model's own stored calibration when it has a novelty term."""
-    from imupose.evaluation import studies
-
-    res, seqs = studies.evaluate_model(loaded, bank, "test", mode=mode, mc_samples=mc, perturb=perturb, seed=seed,
+    res, seqs = evaluate.evaluate_model(loaded, bank, "test", mode=mode, mc_samples=mc, perturb=perturb, seed=seed,
                                        sigma_scale=scale, plots=out)
     if loaded.meta.get("novelty") is not None:  # the model's own calibration, as `predict` applies it
         stored = evaluate.novelty_metrics(loaded.meta["sigma_scale"], loaded.meta["novelty"], seqs)
@@ -85,7 +83,6 @@ def _evaluate(loaded, bank, *, mode: str, mc: int, seed: int, perturb: str, out:
 
 
 def _animation(seqs, scale: float, loaded, out: pathlib.Path, fps: float, i: int | None = None) -> pathlib.Path:
-    from imupose.evaluation import plots as viz
 
     i = int(np.argmax([len(m) for m in seqs.mean])) if i is None else i
     return viz.animate_prediction(
@@ -128,7 +125,6 @@ def write_view_files(out, loaded=None, *, seed: int = 0, clip: int = 0) -> dict:
 
 def _bandai(loaded, seed: int, out: pathlib.Path, max_clips: int = 24) -> dict:
     """Held-out Bandai clips (test split of the default `imupose prepare` bank), if the data is here."""
-    from imupose.data import pipeline as data_lib
 
     root = pathlib.Path(os.environ.get("IMUPOSE_SHARED_DATA", pathlib.Path.cwd().parent / "shared" / "data"))
     tar = root / "bandai-namco-ds2" / "ds2_bvh.tar.xz"
@@ -137,7 +133,7 @@ def _bandai(loaded, seed: int, out: pathlib.Path, max_clips: int = 24) -> dict:
     bank_dir = cache_dir() / "bank-ds2-60"
     _say(f"[demo] preparing the Bandai bank in {bank_dir} (about 2 minutes, once)...")
     bank_lib.prepare([str(tar)], str(bank_dir), fps=float(loaded.config.data.fps), progress=sys.stderr.isatty())
-    bank = data_lib.open_bank(bank_dir)
+    bank = data.open_bank(bank_dir)
     sub = subsets.limit(bank, max_clips, splits=("val", "test"))
     res, _, _, _ = _evaluate(loaded, sub, mode="offline", mc=20, seed=seed, perturb="none", out=out / "bandai")
     res["clips"] = f"{max_clips} clips of the val and test splits, evenly spread over each"

@@ -10,15 +10,16 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from imupose.geometry import features, root_motion, rotations, skeleton
-from imupose.geometry import rate
-from imupose.inference import mc_dropout as infer, rates, smoothing
-from imupose.core import fileio
+from imupose.core import configs, fileio, progress
 from imupose.core.errors import InputError
+from imupose.geometry import features, rate, root_motion, rotations, skeleton
+from imupose.inference import loading, rates, smoothing, stream_rates
+from imupose.inference import mc_dropout as infer
+from imupose.inference import stream as stream_lib
+from imupose.inference.confidence import confidence
+from imupose.io import amass, bvh
+from imupose.io.motion import Motion
 
-# Per-frame confidence = exp(-rms(sigma) / CONFIDENCE_SIGMA_REF): 1 with no uncertainty, 1/e when the
-# root-mean-square sigma over the 45 exp-map components equals this (10 degrees).
-CONFIDENCE_SIGMA_REF = float(np.radians(10.0))
 OUTPUT_SUFFIXES = (".npz", ".json", ".bvh")
 
 
@@ -28,7 +29,7 @@ class PosePrediction(NamedTuple):
     pose: (T, 24, 3) SMPL local axis-angle (radians); the 9 unpredicted joints (root included) are 0.
     sigma: (T, 15, 3) calibrated per-component std of the predicted joints (radians, exp-map space).
     sigma_epistemic, sigma_aleatoric: (T, 15, 3) the two parts of `sigma` (eq. 7-8).
-    confidence: (T,) in (0, 1], see CONFIDENCE_SIGMA_REF.
+    confidence: (T,) in (0, 1], see `imupose.inference.confidence`.
     root: (T, 3) axis-angle of the pelvis sensor's orientation R_world_pelvis (for viewing; not predicted).
     input_distance: (T,) how unlike the model's calibration inputs each frame is (`imupose.inference.novelty`: 1 = a
       typical frame, > 2 rare in-domain, the sigma grows with it); NaN when the model has no novelty calibration.
@@ -71,20 +72,14 @@ def missing_sensor_floor(loaded) -> np.ndarray:
     return np.asarray(std, np.float32).reshape(skeleton.NUM_PREDICTED, -1)
 
 
-def confidence(sigma) -> np.ndarray:
-    """(T,) per-frame confidence from (T, ...) sigmas in radians: exp(-rms(sigma) / 10 deg)."""
-    s = np.asarray(sigma, np.float64).reshape(np.shape(sigma)[0], -1)
-    return np.exp(-np.sqrt(np.mean(s**2, axis=1)) / CONFIDENCE_SIGMA_REF)
-
-
 def _read_input(path, format: str, sensor_map):
     """(ori (T, 6, 3, 3) R_world_segment, fps, acc or None, name) from a recording file."""
     try:
-        from imupose.io import recording
+        from imupose.io import formats
     except ImportError:  # the device readers are optional at this layer
-        recording = None
-    if recording is not None and hasattr(recording, "read_recording"):
-        rec = recording.read_recording(path, format, sensor_map=sensor_map)
+        formats = None
+    if formats is not None and hasattr(formats, "read_recording"):
+        rec = formats.read_recording(path, format, sensor_map=sensor_map)
         return rec
     p = pathlib.Path(path)
     if not p.is_file():
@@ -157,16 +152,12 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     ori_m, acc_m = rates.sensors_to_model_rate(ori, acc if cfg.data.use_acc else None, fps, m_fps)
     x = features.model_inputs(ori_m[None], cfg.data, m_fps, acc=None if acc_m is None else np.asarray(acc_m)[None])
     x = np.asarray(x)[0]
-    from imupose.core import configs
-
     # frames x samples x model, refused before XLA allocates it (online: 64 windows at a time)
     frames = x.shape[0] if mode == "offline" else 64 * min(x.shape[0], window[0] + window[1] + 1)
     configs.check_memory(cfg, f"--mc-samples {mc_samples} on {x.shape[0]} frames ({mode}; fewer samples, a "
                               f"shorter recording or --mode online need less)", frames=frames, sequences=mc_samples)
     key = jax.random.key(seed)
     if mode == "offline":
-        from imupose.core import progress
-
         bar = progress.bar(None, f"offline prediction ({x.shape[0]} frames, M={mc_samples}, one batched call)")
         try:
             p = infer.predict_offline(loaded, x[None], key=key, num_samples=mc_samples)
@@ -176,8 +167,6 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
         p = p._replace(**{f: np.asarray(getattr(p, f))[0] for f in p._fields
                           if f != "sigma_scale" and getattr(p, f) is not None})
     elif mode == "online":
-        from imupose.core import progress
-
         bar = progress.bar(x.shape[0], "online prediction", unit="frame")
         try:
             p = infer.predict_online(loaded, x, key=key, num_samples=mc_samples, past=window[0], future=window[1],
@@ -187,10 +176,7 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     else:
         raise InputError(f"--mode: expected offline|online, got {mode!r}")
     p = rates.prediction_to_frames(p, cfg.data.output_kind, m_fps, T, fps)
-    R15 = features.targets_to_rotations(np.asarray(p.mean), cfg.data.output_kind)
-    R24 = np.array(features.full_pose(R15))
-    R24[:, 0] = np.eye(3, dtype=R24.dtype)
-    pose = np.asarray(rotations.so3_log(R24), np.float32)
+    pose = np.asarray(rotations.so3_log(features.assemble_pose(np.asarray(p.mean), cfg.data.output_kind)), np.float32)
     shape = (T, 15, -1)
     sig, epi, ale = (np.asarray(a, np.float32).reshape(shape) for a in
                      (p.sigma, p.sigma_epistemic, p.sigma_aleatoric))
@@ -255,8 +241,6 @@ def amass_arrays(pred: PosePrediction) -> dict:
     trans: (T, 3) metres, Z up; the lowest foot is at height 0 (see `PosePrediction.trans`).
     betas: (10,) zeros (neutral shape); gender: "neutral"; mocap_framerate: Hz.
     """
-    from imupose.io import amass
-
     return amass.arrays_from_motion(global_pose(pred), prediction_trans(pred), pred.fps)
 
 
@@ -295,9 +279,6 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
             with open(tmp, "w") as f:
                 f.write(fileio.dumps_json(obj))
     elif suffix == ".bvh":
-        from imupose.io import bvh
-        from imupose.io.motion import Motion
-
         # the measured heading, and the pelvis walked over the floor by the support foot
         motion = Motion(rot=global_pose(pred), fps=pred.fps, name="imupose predict", trans=prediction_trans(pred))
 
@@ -325,8 +306,6 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     the poses are also drawn live in the browser viewer (`imupose.apps.view`, on
     127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM.
     """
-    from imupose.training import checkpoint as ckpt_lib
-
     if smooth and stream:
         raise InputError("--smooth: offline only (the smoother needs the whole recording); not with --stream")
     if view and not stream:
@@ -341,8 +320,7 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         raise InputError("--out: give an output file (.npz, .json or .bvh)")
     if pathlib.Path(out).suffix.lower() not in OUTPUT_SUFFIXES:
         raise InputError(f"--out {out}: unknown output type; use .npz, .json or .bvh")
-    if mc_samples < 1:
-        raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
     if mode == "offline" and (window is not None or window_seconds is not None):
         warnings.warn("--window ignored: offline mode runs the whole recording as one window (use --mode online)")
     if stride is not None:
@@ -351,7 +329,7 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         warnings.warn(f"--fps {fps:g} ignored: a recording file carries its own rate (--fps is for --stream)")
     # The recording first: its errors need no model, and they are the likelier ones.
     rec = _calibrate(_read_input(input, format, sensor_map), calibration, str(input))
-    loaded = ckpt_lib.load_model(checkpoint)
+    loaded = loading.load_model(checkpoint)
     model_fps = rates.model_fps(loaded)
     window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds, model_fps) \
         if window is None else tuple(window)
@@ -403,20 +381,16 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
                 fps=None, view=False, port=0) -> dict:
     import sys
 
-    from imupose.training import checkpoint as ckpt_lib
-    from imupose.inference import stream as stream_lib, stream_rates
-
-    if mc_samples < 1:
-        raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
     if fps is not None and not fps > 0:
         raise InputError(f"--fps: must be a positive number, got {fps}")
     viewer = None
     if view:
-        from imupose.apps import view as view_lib
+        from imupose.apps import view as view_lib  # lazy: the browser viewer (viser) loads only with --view
 
         viewer = view_lib.Viewer(port, title="imupose live")
     try:
-        loaded = ckpt_lib.load_model(checkpoint)
+        loaded = loading.load_model(checkpoint)
         if window is None:
             window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds,
                                         rates.model_fps(loaded))

@@ -20,7 +20,9 @@ from typing import NamedTuple
 import numpy as np
 
 from imupose.core.errors import InputError
+from imupose.data import bank as bank_lib
 from imupose.geometry import root_motion, rotations, skeleton
+from imupose.io import amass, mocap
 
 SIGMA_MAX_DEG = 20.0  # top of the sigma colour scale (degrees)
 COLORMAP = "viridis"
@@ -87,13 +89,11 @@ def _arrays(path: pathlib.Path) -> dict:
 
 def load_clip(path) -> Clip:
     """A prediction (`imupose predict` .npz/.json), an AMASS-layout .npz, or a BVH file as a `Clip`."""
-    from imupose.io import amass, bvh
-
     p = pathlib.Path(path)
     if not p.is_file():
         raise InputError(f"{p}: file not found")
     if p.suffix.lower() == ".bvh":
-        m = bvh.read_motion(p)
+        m = mocap.read_motion(p)
         trans = np.zeros((m.num_frames, 3), np.float32) if m.trans is None else m.trans
         return clip_from_rotations(p.name, m.rot, trans, m.fps)
     if p.suffix.lower() not in (".npz", ".json"):
@@ -121,8 +121,6 @@ def load_truth(spec, clip: str | None = None) -> Clip:
     """--truth: a BVH or AMASS .npz file, or a motion bank directory (`clip`: index or name substring)."""
     p = pathlib.Path(spec)
     if p.is_dir():
-        from imupose.data import bank as bank_lib
-
         b = bank_lib.Bank(p)
         if clip is None or str(clip).isdigit():
             i = int(clip or 0)

@@ -37,7 +37,8 @@ import numpy as np
 from imupose.core import errors, fileio, limits
 from imupose.data.batch import RawBatch
 from imupose.geometry import rotations_np
-from imupose.io import archives
+from imupose.geometry import skeleton as smpl
+from imupose.io import archives, mocap
 from imupose.io.motion import Motion
 
 FORMAT_VERSION = 1
@@ -54,59 +55,10 @@ def _max_angles(q: np.ndarray) -> np.ndarray:
     return np.rad2deg(2.0 * np.arccos(w.min(axis=0))).astype(np.float32)
 
 
-def _convert(name: str, data: bytes, skeleton, fps: float | None):
-    """One member -> (quat (T, 24, 4) float64, trans (T, 3), source fps, skeleton name)."""
-    from imupose.io import retarget
-    from imupose.io import amass, bvh
-
-    if name.lower().endswith(".npz"):
-        m = amass.read_amass(data, name=name)
-        rot, trans, src_fps, skel = m.rot, m.trans, m.fps, "amass"
-    else:
-        d = bvh.parse_bvh(data, name=name)
-        jm = retarget.resolve(skeleton, d.skeleton.names)
-        rot, trans = retarget.retarget(d, jm)
-        src_fps, skel = d.fps, jm.name
-    if not (np.all(np.isfinite(rot)) and np.all(np.isfinite(trans))):
-        raise errors.InputError(f"{name}: NaN values after retargeting")
-    q = rotations_np.matrix_to_quat(rot)
-    trans = np.asarray(trans, np.float64)
-    if fps is not None and abs(fps - src_fps) > 1e-6 * fps:
-        limits.check_resample(q.shape[0], src_fps, fps, q[0].nbytes + 24, name)
-        q = rotations_np.resample_quats(q, src_fps, fps)
-        trans = rotations_np.resample_linear(trans, src_fps, fps)
-    return q, trans, float(src_fps), skel
-
-
-def _named(name: str, e: Exception) -> errors.InputError:
-    msg = str(e)
-    return errors.InputError(msg if msg.startswith(name) else f"{name}: {msg}")
-
-
-def load_motion(name: str, data: bytes, skeleton="auto", fps: float | None = None) -> Motion:
-    """Reads one BVH/npz file's bytes into a `Motion`, resampled to `fps` when given.
-
-    Raises:
-      InputError: any problem with the file (the message starts with `name`).
-    """
-    try:
-        q, trans, src_fps, _ = _convert(name, data, skeleton, fps)
-    except errors.InputError as e:
-        raise _named(name, e) from None
-    return Motion(rot=rotations_np.quat_to_matrix(q).astype(np.float32), fps=float(fps or src_fps),
-                  name=name, trans=trans.astype(np.float32), source_fps=src_fps)
-
-
-def read_motion(path, skeleton="auto", fps: float | None = None) -> Motion:
-    """`load_motion` for a file path (.bvh or .npz)."""
-    path = os.fspath(path)
-    return load_motion(path, fileio.read_bytes(path), skeleton, fps)
-
-
 def _work(args):
     name, data, skeleton, fps = args
     try:
-        q, trans, src_fps, skel = _convert(name, data, skeleton, fps)
+        q, trans, src_fps, skel = mocap.convert(name, data, skeleton, fps)
         q = q.astype(np.float32)
         return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q))
     except errors.InputError as e:
@@ -203,20 +155,6 @@ def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
     return h.hexdigest()
 
 
-def _check_skeleton(skeleton):
-    from imupose.io import retarget
-
-    if isinstance(skeleton, retarget.JointMap) or skeleton in (None, "auto"):
-        return skeleton
-    if skeleton in retarget.BUILTIN:
-        return skeleton
-    if isinstance(skeleton, (str, os.PathLike)) and os.path.isfile(skeleton):
-        return retarget.load_joint_map(skeleton)  # validate once, ship the parsed map to workers
-    raise errors.InputError(
-        f"--skeleton {skeleton!r}: expected auto, {', '.join(retarget.BUILTIN)} or a joint map JSON file"
-    )
-
-
 def _progress(total_hint: int | None, enabled: bool):
     if not enabled or not sys.stderr.isatty():
         return None
@@ -257,7 +195,7 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     paths = archives.list_sources(sources)
     if not paths:
         raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
-    skel = _check_skeleton(skeleton)
+    skel = mocap.check_skeleton(skeleton)
     key = _cache_key(paths, fps, skeleton, split, seed)
     meta_path = os.path.join(out, "meta.json")
     if os.path.isfile(meta_path):
@@ -420,8 +358,6 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
     np.save(os.path.join(tmp, "split.npy"), split_ids)
     ang = np.stack(maxang).astype(np.float32)
     np.save(os.path.join(tmp, "max_angle.npy"), ang)
-    from imupose.geometry import skeleton as smpl
-
     flagged = []
     for i in np.nonzero(ang[:, 1:].max(axis=1) > FLAG_ANGLE_DEG)[0]:
         j = 1 + int(np.argmax(ang[i, 1:]))

@@ -11,11 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose.simulation import augment, sensors, synth
+from imupose.simulation import augment, perturb as body_lib, sensors, synth
 from imupose.data import bank as bank_lib
 from imupose.core import configs
-from imupose.geometry import features, rate, skeleton
-from imupose.data.batch import Batch, RawBatch
+from imupose.geometry import features, rate, rotations, skeleton
+from imupose.data.batch import Batch, RawBatch, bucket_length
 from imupose.core.errors import InputError
 from imupose.io.motion import Motion
 
@@ -35,6 +35,7 @@ def sensor_readings(
     augment_sensors: bool,
     augment_motion: bool,
     perturb: str = "none",
+    body: body_lib.BodyPerturbation | None = None,
 ):
     """The motion (after motion augmentation) and its virtual sensors (after sensor noise / perturbation).
 
@@ -56,7 +57,10 @@ def sensor_readings(
         # fold_in keeps the other augmentations' keys what they were before warping existed
         rot, warped = augment.time_warp(jax.random.fold_in(key, 5), rot, fps, aug.time_warp, mask)
         mask = warped * mask
-    sd = jax.vmap(lambda r: sensors.synthesize(r, fps))(rot)
+    if body is None:
+        sd = jax.vmap(lambda r: sensors.synthesize(r, fps))(rot)
+    else:
+        sd = body_lib.synthesize_bodies(key, rot, fps, body)
     ori, acc = sd.ori, sd.acc
     if augment_sensors:
         ori = jax.vmap(lambda k, o: augment.apply_sensor_noise(k, o, fps, aug))(
@@ -86,6 +90,7 @@ def batch_from_motion(
     augment_sensors: bool,
     augment_motion: bool,
     perturb: str = "none",
+    body: body_lib.BodyPerturbation | None = None,
 ) -> Batch:
     """Turns motion windows into model inputs and targets (pure, jit-able).
 
@@ -97,13 +102,15 @@ def batch_from_motion(
       fps: frame rate of `rot` (Hz), for rates, accelerations and drift.
       augment_sensors: apply the sensor noise of `data_cfg.augment`.
       augment_motion: apply mirroring, random heading and time warping of `data_cfg.augment`.
-      perturb: "none" | "noise" | "magnetic": test-time perturbations (evaluation studies).
+      perturb: "none" | "noise" | "magnetic": test-time sensor perturbations (evaluation studies).
+      body: the perturbation hook for other bodies and sensor placements (`perturb.synthesize_bodies`, with
+        `key` itself); None = the SMPL neutral body with nominal sensor placements.
 
     Returns:
       `Batch` with padded frames zeroed in x, y and aux.
     """
     rot, mask, ori, acc = sensor_readings(key, rot, mask, data_cfg=data_cfg, fps=fps, augment_sensors=augment_sensors,
-                                          augment_motion=augment_motion, perturb=perturb)
+                                          augment_motion=augment_motion, perturb=perturb, body=body)
     x = features.model_inputs(ori, data_cfg, fps, acc=acc if data_cfg.use_acc else None)
     y = features.targets(rot, data_cfg.output_kind)
     if data_cfg.use_rate:
@@ -141,10 +148,7 @@ class DataSource:
             (aug.noise_deg, aug.impulse_prob, aug.drift_deg_per_s, aug.mounting_deg)
         )
         self._augment_motion = bool(aug.mirror_prob or aug.heading or aug.time_warp)
-        self._make = jax.jit(
-            functools.partial(batch_from_motion, data_cfg=cfg.data, fps=self.fps),
-            static_argnames=("augment_sensors", "augment_motion", "perturb"),
-        )
+        self._make = batch_fn(cfg.data, self.fps)
         self._val: list[Batch] | None = None
 
     def num_train_batches(self) -> int:
@@ -199,8 +203,6 @@ def sequence_batches(
       pad_multiple: pad each batch's length up to a multiple of this, so that a split compiles the
         model for a handful of shapes instead of one per batch.
     """
-    from imupose.geometry import rotations
-
     idx = list(bank.split(split))
     motions = []
     for i in idx:
@@ -226,18 +228,20 @@ def sequence_batches(
     return out
 
 
-@functools.lru_cache(maxsize=None)
-def _eval_batch_fn(data_cfg: configs.DataConfig, fps: float, perturb: str):
-    """One jitted clean-sensor batch builder per (data config, rate, perturbation), shared by splits."""
-    return jax.jit(functools.partial(batch_from_motion, data_cfg=data_cfg, fps=fps,
-                                     augment_sensors=False, augment_motion=False, perturb=perturb))
+_STATIC = ("augment_sensors", "augment_motion", "perturb")
 
 
-@functools.lru_cache(maxsize=None)
-def _eval_sensor_fn(data_cfg: configs.DataConfig, fps: float, perturb: str):
-    """`sensor_readings` jitted for clean (or perturbed) evaluation sensors at `fps`."""
-    return jax.jit(functools.partial(sensor_readings, data_cfg=data_cfg, fps=fps, augment_sensors=False,
-                                     augment_motion=False, perturb=perturb))
+@functools.cache
+def batch_fn(data_cfg: configs.DataConfig, fps: float):
+    """`batch_from_motion` jitted once per (data config, rate), for training, validation and evaluation batches:
+    fn(key, rot, mask, *, augment_sensors, augment_motion, perturb="none", body=None) (the flags static)."""
+    return jax.jit(functools.partial(batch_from_motion, data_cfg=data_cfg, fps=fps), static_argnames=_STATIC)
+
+
+@functools.cache
+def readings_fn(data_cfg: configs.DataConfig, fps: float):
+    """`sensor_readings` jitted once per (data config, rate), for evaluation at another rate than the model's."""
+    return jax.jit(functools.partial(sensor_readings, data_cfg=data_cfg, fps=fps), static_argnames=_STATIC)
 
 
 def converted_batch(data_cfg: configs.DataConfig, readings, fps: float, model_fps: float) -> Batch:
@@ -268,14 +272,23 @@ def converted_batch(data_cfg: configs.DataConfig, readings, fps: float, model_fp
 
 def make_eval_batches(
     cfg: configs.Config, bank, split: str = "test", *, fps: float | None = None,
-    perturb: str = "none", seed: int = 0, batch_size: int = 4, model_fps: float | None = None,
+    perturb: str = "none", body: body_lib.BodyPerturbation | None = None, seed: int = 0, batch_size: int = 4,
+    model_fps: float | None = None,
 ) -> Iterator[tuple[Batch, EvalBatch]]:
-    """Model-ready whole clips of a split (clean sensors unless `perturb`), with their motion.
+    """Model-ready whole clips of a split (clean sensors unless `perturb` or `body`), with their motion: the one
+    evaluation batch iterator.
 
     Rows are padded to `batch_size` (copies of the first row; `EvalBatch.names`/`indices` list only
-    the real rows) and frames to `infer.bucket_length` sizes, so a split of clips of many lengths
+    the real rows) and frames to `batch.bucket_length` sizes, so a split of clips of many lengths
     compiles sensor synthesis and the model for a handful of shapes instead of one per batch
-    (on bank-ds2, compiling took ~80% of an evaluation without this).
+    (on bank-ds2, compiling took ~80% of an evaluation without this). Batch i uses the key
+    fold_in(key(seed), i) for the perturbations.
+
+    Args:
+      perturb: "none" | "noise" | "magnetic" sensor perturbation (see `batch_from_motion`).
+      body: the perturbation hook for other bodies and sensor placements
+        (`perturb.BodyPerturbation.of(bone_std, placement)`, one random body per clip), or None; with zero
+        strengths the inputs equal the clean ones.
 
     The sensors are synthesised at `fps` (default the bank's rate). When `model_fps` (the rate the model was
     trained at) differs from it, the model inputs are converted to `model_fps` (`converted_batch`: Batch.x
@@ -286,18 +299,17 @@ def make_eval_batches(
     """
     rate_in = float(fps or bank.fps)
     convert = model_fps is not None and not rate.same_rate(rate_in, model_fps)
-    make = (_eval_sensor_fn if convert else _eval_batch_fn)(cfg.data, rate_in, perturb)
+    make = (readings_fn if convert else batch_fn)(cfg.data, rate_in)
     key = jax.random.key(seed)
     for i, ev in enumerate(bucketed_sequence_batches(bank, split, batch_size, fps=fps)):
-        out = make(jax.random.fold_in(key, i), ev.rot, ev.mask)
+        out = make(jax.random.fold_in(key, i), ev.rot, ev.mask, augment_sensors=False, augment_motion=False,
+                   perturb=perturb, body=body)
         yield (converted_batch(cfg.data, out, rate_in, float(model_fps)) if convert else out), ev
 
 
 def bucketed_sequence_batches(bank, split: str, batch_size: int, *, fps: float | None = None) -> Iterator[EvalBatch]:
     """`sequence_batches` with every batch padded to `batch_size` rows (copies of the first row) and
-    its length to an `infer.bucket_length` size, so that few shapes get compiled."""
-    from imupose.inference.mc_dropout import bucket_length
-
+    its length to a `batch.bucket_length` size, so that few shapes get compiled."""
     for ev in sequence_batches(bank, split, batch_size, fps=fps, pad_multiple=1):
         B, T = ev.mask.shape
         T2 = bucket_length(T, 64)

@@ -1,22 +1,28 @@
-"""`imupose evaluate`: accuracy and uncertainty metrics of a checkpoint on a bank split, with sigma-scaling."""
+"""The one evaluation pipeline (`evaluate_model`, behind `imupose evaluate`, the demo and the experiments): predictions
+over a bank split, accuracy and uncertainty metrics, sigma-scaling and the input-novelty calibration."""
 
 from __future__ import annotations
 
 import math
 import pathlib
 import sys
+import time
 import warnings
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
 import numpy as np
 
-from imupose.training import checkpoint
-from imupose.geometry import features, rate, rotations, skeleton
-from imupose.inference import mc_dropout as infer, novelty, rates, smoothing
-from imupose.evaluation import metrics
-from imupose.core import fileio
+from imupose.core import fileio, progress
 from imupose.core.errors import InputError
+from imupose.data import pipeline as data_lib
+from imupose.evaluation import metrics
+from imupose.evaluation import plots as viz
+from imupose.geometry import features, rate, rotations, skeleton
+from imupose.inference import loading, novelty, rates, smoothing, strided
+from imupose.inference import mc_dropout as infer
+from imupose.training import checkpoint as ckpt_lib
 
 # Joints shown in the sigma-band plot (paper, Figs. 7-10 show limbs and head).
 PLOT_JOINTS = ("left_shoulder", "right_elbow", "left_knee", "head")
@@ -36,11 +42,42 @@ class Sequences(NamedTuple):
     x: list  # (T, D) model inputs (for the input-novelty calibration, `imupose.inference.novelty`)
 
 
-def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int = 20,
-                  key: jax.Array, fps: float | None = None, stride: int | None = None, bar=None) -> Sequences:
-    """Offline or online MC-dropout prediction over (Batch, EvalBatch) pairs, unscaled sigma.
+# pairs_fn(config, bank, split) -> iterable of (Batch, pipeline.EvalBatch)
+PairsFn = Callable
 
-    Only the first len(ev.names) rows of each batch and the first mask.sum() frames of a row are kept.
+
+def default_pairs(*, fps: float | None = None, perturb: str = "none", seed: int = 0,
+                  convert: bool = True) -> PairsFn:
+    """Clean (or `perturb`ed) whole clips at `fps` via `pipeline.make_eval_batches`; with `convert`, the inputs
+    at the model's rate (`config.data.fps`) when it differs (`predict_split(fps=)` converts the outputs back)."""
+    return lambda cfg, bank, split: data_lib.make_eval_batches(cfg, bank, split, fps=fps, perturb=perturb, seed=seed,
+                                                               model_fps=cfg.data.fps if convert else None)
+
+
+def is_ensemble(model) -> bool:
+    """A list of models (a deep ensemble); a LoadedModel is a NamedTuple, a tuple, but one model."""
+    return isinstance(model, (list, tuple)) and not hasattr(model, "config")
+
+
+def _ensemble_prediction(models: Sequence, x, mask) -> infer.Prediction:
+    """Deep ensemble: each member deterministic (dropout off), combined like MC samples (`infer.combine_mc`:
+    eq. 7-8 with members in place of dropout masks; the epistemic part is the spread of the members' means,
+    Lakshminarayanan et al. 2017). (B, T, O) arrays, unscaled."""
+    preds = [infer.predict_offline(m, x, mask, num_samples=1, sigma_scale=1.0) for m in models]
+    means = np.stack([np.asarray(p.mean) for p in preds])
+    sigmas = np.stack([np.asarray(p.sigma) for p in preds])
+    mean, total, epi, ale = (np.asarray(a) for a in infer.combine_mc(means, sigmas))
+    return infer.Prediction(mean, total, epi, ale, total, 1.0)
+
+
+def predict_split(model, pairs, *, mode: str = "offline", window=(130, 30), mc_samples: int = 20,
+                  key: jax.Array | None = None, fps: float | None = None, stride: int | None = None,
+                  bar=None) -> Sequences:
+    """Predictions (unscaled sigma) over (Batch, EvalBatch) pairs: offline or online MC dropout of one model, or
+    a deep ensemble (a list of LoadedModels with equal data configs; offline, no key).
+
+    Batch i uses fold_in(key, i) (online: row b of it fold_in(fold_in(key, i), b)). Only the first
+    len(ev.names) rows of each batch and the first mask.sum() frames of a row are kept.
     With `fps` (the sensors' rate) other than the model's (`pipeline.make_eval_batches(model_fps=)` then gives
     x at the model's rate), each row's predictions are converted back to the truth's frames at `fps`
     (`rates.prediction_to_frames`); `Sequences.x` is then the model inputs interpolated linearly to those
@@ -50,34 +87,36 @@ def predict_split(loaded, pairs, *, mode: str, window=(130, 30), mc_samples: int
     predictor's scheme (`imupose.inference.strided`: one window of past + stride + future frames every `stride`
     frames, about 1/stride of the compute). `bar` (a `core.progress.bar`, or None) advances by one per sequence.
     """
-    from imupose.core import progress
-    from imupose.inference import strided
-
+    ensemble = is_ensemble(model)
+    if ensemble and mode != "offline":
+        raise ValueError("ensembles are evaluated offline only")
+    first = model[0] if ensemble else model
     out = Sequences([], [], [], [], [], [], [], [])
     past, future = window
-    kind, m_fps = loaded.config.data.output_kind, rates.model_fps(loaded)
+    kind, m_fps = first.config.data.output_kind, rates.model_fps(first)
     convert = fps is not None and not rate.same_rate(fps, m_fps)
     for i, (batch, ev) in enumerate(pairs):
-        k = jax.random.fold_in(key, i)
         x, y, mask = (np.asarray(a) for a in (batch.x, batch.y, batch.mask))
         lengths = mask.sum(axis=1).astype(int)[: len(ev.names)]
         truth = np.asarray(ev.mask).sum(axis=1).astype(int)[: len(ev.names)] if convert else lengths
-        if mode == "offline":
-            p = infer.predict_offline(loaded, x, mask, key=k, num_samples=mc_samples, sigma_scale=1.0)
+        if ensemble or mode == "offline":
+            p = (_ensemble_prediction(model, x, mask) if ensemble else
+                 infer.predict_offline(model, x, mask, key=jax.random.fold_in(key, i), num_samples=mc_samples,
+                                       sigma_scale=1.0))
             rows = [infer.Prediction(*(np.asarray(a)[b, :n] for a in p[:5]), 1.0) for b, n in enumerate(lengths)]
             progress.tick(bar, len(rows))
-        elif mode == "online" and stride is not None:
-            rows = []
-            for b, n in enumerate(lengths):
-                rows.append(strided.predict_online_strided(
-                    loaded, x[b, :n], key=jax.random.fold_in(k, b), num_samples=mc_samples, past=past,
-                    future=future, stride=stride, sigma_scale=1.0))
-                progress.tick(bar)
         elif mode == "online":
+            k = jax.random.fold_in(key, i)
             rows = []
             for b, n in enumerate(lengths):
-                rows.append(infer.predict_online(loaded, x[b, :n], key=jax.random.fold_in(k, b),
-                                                 num_samples=mc_samples, past=past, future=future, sigma_scale=1.0))
+                if stride is not None:
+                    rows.append(strided.predict_online_strided(
+                        model, x[b, :n], key=jax.random.fold_in(k, b), num_samples=mc_samples, past=past,
+                        future=future, stride=stride, sigma_scale=1.0))
+                else:
+                    rows.append(infer.predict_online(model, x[b, :n], key=jax.random.fold_in(k, b),
+                                                     num_samples=mc_samples, past=past, future=future,
+                                                     sigma_scale=1.0))
                 progress.tick(bar)
         else:
             raise InputError(f"--mode: expected offline|online, got {mode!r}")
@@ -329,8 +368,6 @@ def _pick_components(seqs: Sequences, output_kind: str, fps: float):
 
 def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: float, sigma_scale: float) -> list:
     """The evaluation PNGs: sigma bands, reliability, sigma vs error, per-joint error."""
-    from imupose.evaluation import plots as viz
-
     d = pathlib.Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     written = []
@@ -352,24 +389,150 @@ def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: f
 def _is_workdir(ckpt) -> bool:
     """A user's model directory (not a shipped model), where a fitted sigma scale may be stored."""
     try:
-        d = checkpoint.resolve(ckpt).resolve()
+        d = ckpt_lib.resolve(ckpt).resolve()
     except InputError:
         return False
-    return checkpoint.WEIGHTS_DIR.resolve() not in (d, *d.parents)
+    return ckpt_lib.WEIGHTS_DIR.resolve() not in (d, *d.parents)
+
+
+def _pipeline(model, bank, split: str = "test", *, val_bank=None, mode: str = "offline", window=None,
+              mc_samples: int = 20, fps: float | None = None, perturb: str = "none", seed: int = 0,
+              pairs_fn: PairsFn | None = None, sigma_scale: float | None = None, fit_scale: bool = True,
+              fallback: tuple[float, str] = (1.0, "none"), novelty: bool = False,
+              novelty_alpha: float | None = None, cross_alpha: float | None = None, plots=None,
+              stride: int | None = None, bar_label=None, smooth: bool = False):
+    """`evaluate_model`, plus the fitted input-novelty calibration (scale, InputNovelty) or None.
+
+    stride: online mode only, the streaming predictor's stride scheme (`predict_split`). bar_label(split) -> (total
+    clips or None, label) of the progress bar of each split's prediction (None: a bar without a total).
+    """
+    first = model[0] if is_ensemble(model) else model
+    cfg = first.config
+    # The default pairs convert to the model's rate (outputs converted back); ensembles and a given pairs_fn are
+    # fed at the sensors' rate as they are.
+    convert = pairs_fn is None and not is_ensemble(model)
+    pairs_fn = pairs_fn or default_pairs(fps=fps, perturb=perturb, seed=seed, convert=convert)
+    key = jax.random.key(seed)
+    if window is None:
+        window = rate.window_frames(rate.ONLINE_WINDOW_S, cfg.data.fps)
+    sensor_fps = float(fps or bank.fps)
+    settings = {"mode": mode, "window": tuple(window), "mc_samples": mc_samples,
+                "fps": sensor_fps if convert else None}
+    if stride is not None:
+        settings["stride"] = int(stride)
+
+    def predict(b, name, k):
+        total, label = bar_label(b, name) if bar_label else (None, f"{mode} prediction")
+        bar = progress.bar(total, label, unit="clip")  # a terminal only
+        try:
+            return predict_split(model, pairs_fn(cfg, b, name), key=k, bar=bar, **settings)
+        finally:
+            progress.close(bar)
+
+    source, val = "given", None
+    vb = val_bank if val_bank is not None else bank
+    reuse = split == "val" and vb is bank  # the evaluated split is the val split: predict it once
+    t0 = time.perf_counter()
+    seqs = predict(bank, split, jax.random.fold_in(key, 2))
+    seconds = time.perf_counter() - t0
+    seqs = smooth_sequences(seqs, model, sensor_fps) if smooth else seqs
+    if (sigma_scale is None and fit_scale or novelty) and vb.split("val"):
+        val = seqs if reuse else predict(vb, "val", jax.random.fold_in(key, 1))
+        if smooth and not reuse:
+            val = smooth_sequences(val, model, float(fps or vb.fps))
+    if sigma_scale is None:
+        if fit_scale and val is not None:
+            sigma_scale, source = metrics.fit_sigma_scale(*sequence_errors(val)), "fitted on val"
+        else:
+            sigma_scale, source = fallback
+    kind = cfg.data.output_kind
+    res = compute_metrics(seqs, output_kind=kind, fps=sensor_fps, sigma_scale=sigma_scale)
+    err, sigma = sequence_errors(seqs)
+    res["unscaled"] = metrics.uncertainty_metrics(err, sigma)
+    res["sigma_unscaled_mean_deg"] = float(np.degrees(sigma.mean()))
+    res.update(split=split, mode=mode, window=list(window) if mode == "online" else None,
+               mc_samples=int(mc_samples) if not is_ensemble(model) else None,
+               ensemble_size=len(model) if is_ensemble(model) else None,
+               fps=sensor_fps, perturb=perturb, seed=int(seed), config=cfg.name, sigma_scale=float(sigma_scale),
+               sigma_scale_source=source, predict_seconds=seconds, smooth=bool(smooth))
+    # The sigma `imupose predict` outputs (the model's stored calibration); ensembles have none.
+    res["stored"] = None if is_ensemble(model) else stored_metrics(seqs, model)
+    fit = None
+    if novelty and val is not None:
+        fit = fit_novelty(val, novelty_alpha)
+        res["novelty"] = novelty_metrics(*fit, seqs)
+        if cross_alpha is not None:
+            res["novelty_cross"] = novelty_metrics(*fit_novelty(val, cross_alpha), seqs)
+    if plots:
+        res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=sensor_fps,
+                                                    sigma_scale=sigma_scale)]
+    return res, seqs, fit
+
+
+def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str = "offline",
+                   window=None, mc_samples: int = 20, fps: float | None = None, perturb: str = "none",
+                   seed: int = 0, pairs_fn: PairsFn | None = None, sigma_scale: float | None = None,
+                   fit_scale: bool = True, novelty: bool = False, novelty_alpha: float | None = None,
+                   cross_alpha: float | None = None, plots=None, smooth: bool = False) -> tuple[dict, Sequences]:
+    """The one evaluation pipeline (`imupose evaluate`, the demo, experiments, notebooks): metrics of a model (or
+    an ensemble) on one split of a bank object.
+
+    Keys: the split is predicted with fold_in(key(seed), 2), the val split with fold_in(key(seed), 1) (when the
+    evaluated split is `bank`'s val split itself, its predictions serve as the val predictions). The sigma scale
+    is `sigma_scale` when given, else fitted (`metrics.fit_sigma_scale`) on the val split of `val_bank`
+    (default `bank`) with the same settings, else 1.0 (`fit_scale=False` or no val).
+
+    Args:
+      model: a `checkpoint.LoadedModel`, or a list of them (a deep ensemble, offline only).
+      bank: a `Bank`, `MemoryBank` or `subsets.BankView`.
+      split: the split to evaluate.
+      val_bank: where the val split for the sigma scale comes from.
+      mode: "offline" | "online"; window: (past, future) frames at the model's rate for online mode (None =
+        `rate.ONLINE_WINDOW_S`).
+      mc_samples: MC-dropout passes (1 = dropout off).
+      fps: the sensors' rate: the motion and truth are resampled to it and the sensors synthesised at it (None =
+        the bank's rate); with the default pairs, a model trained at another rate gets its inputs converted to
+        its rate and its predictions converted back, so the metrics are at `fps`.
+      perturb: "none" | "noise" | "magnetic" test-time sensor perturbation (seeded).
+      seed: dropout and perturbation seed.
+      pairs_fn: builds the (Batch, EvalBatch) pairs (default: `default_pairs(fps, perturb, seed)`), e.g.
+        `pipeline.make_eval_batches(..., body=perturb.BodyPerturbation.of(...))` for other bodies.
+      novelty: also fit the input-novelty calibration (`novelty.calibrate`: input statistics and the
+        joint (s, alpha) fit) on the same val predictions and report the test uncertainty under it in
+        result["novelty"] (accuracy is unchanged by it).
+      novelty_alpha: fix the novelty exponent (e.g. a cross-content `novelty.fit_transfer_alpha`) and fit
+        only the scale.
+      cross_alpha: with `novelty`, also report the calibration with this fixed exponent (scale fitted) in
+        result["novelty_cross"], from the same val and test predictions.
+      plots: write the evaluation PNGs into this folder.
+      smooth: score the predictions (val and this split) smoothed as `imupose predict --smooth` does
+        (`smooth_sequences`; one model, exp-map outputs).
+
+    Returns:
+      (result dict as `compute_metrics` plus "unscaled", sigma_scale, sigma_scale_source, predict_seconds and
+      the settings, the predicted `Sequences`).
+    """
+    res, seqs, _ = _pipeline(model, bank, split, val_bank=val_bank, mode=mode, window=window,
+                             mc_samples=mc_samples, fps=fps, perturb=perturb, seed=seed, pairs_fn=pairs_fn,
+                             sigma_scale=sigma_scale, fit_scale=fit_scale, novelty=novelty,
+                             novelty_alpha=novelty_alpha, cross_alpha=cross_alpha, plots=plots, smooth=smooth)
+    return res, seqs
 
 
 def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=None, mc_samples=20,
                  fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
                  store_scale: bool = True, quiet: bool = False, window_seconds=None, stride=None,
                  smooth: bool = False) -> dict:
-    """Evaluates a checkpoint on a bank split; prints a table, writes JSON and plots; returns the result.
+    """`imupose evaluate`: `evaluate_model` of a checkpoint on a bank split; prints a table, writes JSON and
+    plots, stores the calibration; returns the result.
 
     The sigma scale is fitted on the val split with the same mode, window, MC samples, fps and
     perturbation (`metrics.fit_sigma_scale`); uncertainty metrics are reported unscaled
     (`result["unscaled"]`), scaled (top level) and under the input-novelty calibration fitted on the same
     val predictions (`result["novelty"]`, `imupose.inference.novelty`). For a user's checkpoint directory evaluated
     with clean inputs at the bank's rate the novelty calibration (its scale and exponent, which inference
-    then applies) is stored with it (`checkpoint.save_sigma_scale`).
+    then applies) is stored with it (`checkpoint.save_sigma_scale`). Without a val split the stored sigma
+    scale is used.
 
     Args:
       checkpoint: checkpoint directory or shipped model name.
@@ -377,29 +540,18 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
       split: "train" | "val" | "test".
       mode: "offline" | "online"; window: (past, future) frames at the model's rate for online mode (None:
         `window_seconds`, default `rate.ONLINE_WINDOW_S`, converted at the model's rate).
-      mc_samples: MC-dropout passes (1 = dropout off).
-      fps: the sensors' rate: the motion and truth are resampled to it and the sensors synthesised at it (None =
-        the bank's rate); a model trained at another rate gets its inputs converted to its rate and its
-        predictions converted back, as `imupose predict` does, so the metrics are at `fps`.
-      perturb: "none" | "noise" | "magnetic" test-time sensor perturbation (seeded).
+      mc_samples, fps, perturb, seed, novelty_alpha: as in `evaluate_model`.
       json_out: write the result here; plots: write PNGs into this folder.
-      seed: dropout and perturbation seed.
-      novelty_alpha: fix the novelty exponent instead of fitting it on val (e.g. a cross-content estimate,
-        `novelty.fit_transfer_alpha`); the scale is still fitted.
       store_scale: allow storing the fitted scale; quiet: do not print the table.
       stride: online mode only: the streaming predictor's stride scheme (frames at the model's rate; see
         `predict_split`); None = one window per frame.
       smooth: smooth every predicted sequence as `imupose predict --smooth` does (`smooth_sequences`) before
         any metric (sigma-scaling, `stored`, jerk); offline exp-map models only; nothing is stored then.
     """
-    from imupose.training import checkpoint as ckpt_lib
-    from imupose.data import pipeline as data_lib
-
     ckpt_name = checkpoint
     if data is None:
         raise InputError("--data: a motion bank is required")
-    if mc_samples < 1:
-        raise InputError(f"--mc-samples: must be >= 1, got {mc_samples}")
+    infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
     if fps is not None and not (math.isfinite(fps) and fps > 0):
         raise InputError(f"--fps: must be a positive number, got {fps}")
     if mode not in ("offline", "online"):
@@ -409,87 +561,48 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         stride = None
     if stride is not None and not 1 <= stride <= 100_000:
         raise InputError(f"--stride: must be >= 1 and <= 100000, got {stride}")
-    loaded = ckpt_lib.load_model(ckpt_name)
+    loaded = loading.load_model(ckpt_name)
     cfg = loaded.config
     bank = data_lib.open_bank(data)
     if not bank.split(split):
         raise InputError(f"{data}: the {split} split is empty")
-    sensor_fps = float(fps or bank.fps)
+    if smooth and (mode != "offline" or cfg.data.output_kind != "expmap"):
+        raise InputError("--smooth: offline mode and an exp-map model only")
     m_fps = rates.model_fps(loaded)
     if window is None:
         window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds, m_fps)
-    key = jax.random.key(seed)
-    kind = cfg.data.output_kind
-    settings = dict(mode=mode, window=tuple(window), mc_samples=mc_samples, fps=sensor_fps)
-    if stride is not None:
-        settings["stride"] = int(stride)
-
-    def run(name, k):
-        from imupose.core import progress
-
-        pairs = data_lib.make_eval_batches(cfg, bank, name, fps=fps, perturb=perturb, seed=seed, model_fps=m_fps)
-        bar = progress.bar(len(bank.split(name)), f"{name} ({mode})", unit="clip")
-        try:
-            return predict_split(loaded, pairs, key=k, bar=bar, **settings)
-        finally:
-            progress.close(bar)
-
-    if smooth and (mode != "offline" or kind != "expmap"):
-        raise InputError("--smooth: offline mode and an exp-map model only")
-
-    def run_smoothed(name, k):
-        out = run(name, k)
-        return smooth_sequences(out, loaded, sensor_fps) if smooth else out
-
     stored = float(loaded.meta.get("sigma_scale", 1.0))
-    seqs = run_smoothed(split, jax.random.fold_in(key, 2))
-    if split == "val":
-        val = seqs
-    elif bank.split("val"):
-        val = run_smoothed("val", jax.random.fold_in(key, 1))
-    else:
-        val = None
-    nov = None
-    if val is not None:
-        scale = metrics.fit_sigma_scale(*sequence_errors(val))
-        scale_source = "fitted on val"
-        nov_scale, nov = fit_novelty(val, novelty_alpha)
-    else:
+    if not bank.split("val"):
         warnings.warn(f"{data}: no val split; the uncertainty metrics are those of the stored calibration "
                       "(sigma as `imupose predict` outputs it)")
-        scale, scale_source = stored, "stored"
+    res, seqs, fit = _pipeline(loaded, bank, split, mode=mode, window=window, mc_samples=mc_samples, fps=fps,
+                               perturb=perturb, seed=seed, fallback=(stored, "stored"), novelty=True,
+                               novelty_alpha=novelty_alpha, stride=stride,
+                               bar_label=lambda b, name: (len(b.split(name)), f"{name} ({mode})"), smooth=smooth)
+    scale = res["sigma_scale"]
     saved = None
     clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)
-    if store_scale and val is not None and clean and not smooth and _is_workdir(ckpt_name):
+    if store_scale and fit is not None and clean and not smooth and _is_workdir(ckpt_name):
         try:  # inference applies the stored calibration: the novelty term with its own jointly fitted scale
-            saved = str(ckpt_lib.save_sigma_scale(ckpt_name, nov_scale, novelty=nov))
+            saved = str(ckpt_lib.save_sigma_scale(ckpt_name, fit[0], novelty=fit[1]))
         except OSError as e:
             warnings.warn(f"{ckpt_name}: could not store the sigma scale ({e})")
-
-    res = compute_metrics(seqs, output_kind=kind, fps=sensor_fps, sigma_scale=scale)
-    if nov is not None:
-        res["novelty"] = novelty_metrics(nov_scale, nov, seqs)
-    err, sigma = sequence_errors(seqs)
-    res["unscaled"] = metrics.uncertainty_metrics(err, sigma)
-    res["stored"] = stored_metrics(seqs, loaded)  # as loaded, before this run stored anything
     headline = "fitted on val"
-    if val is None:  # the headline is the sigma users get
+    if fit is None:  # no val split: the headline is the sigma users get (`stored`, as loaded before any saving)
         res.update({k: res["stored"][k] for k in (*_UNC_KEYS, "sigma_mean_deg")})
         headline = "stored calibration (no val split): sigma as `imupose predict` outputs it"
     res["uncertainty_headline"] = headline
     res.update(
-        checkpoint=str(ckpt_name), data=str(data), split=split, mode=mode, window=list(window),
-        **({"stride": int(stride)} if stride is not None else {}),
-        mc_samples=int(mc_samples), fps=sensor_fps, bank_fps=float(bank.fps), model_fps=m_fps,
-        window_seconds=[w / m_fps for w in window], perturb=perturb, seed=int(seed), smooth=bool(smooth),
-        config=cfg.name, output_kind=kind, sigma_scale=float(scale), sigma_scale_source=scale_source,
-        sigma_scale_previous=stored, sigma_scale_saved_to=saved,
+        checkpoint=str(ckpt_name), data=str(data), window=list(window),
+        **({"stride": int(stride)} if stride is not None else {}), mc_samples=int(mc_samples),
+        bank_fps=float(bank.fps), model_fps=m_fps, window_seconds=[w / m_fps for w in window],
+        output_kind=cfg.data.output_kind, sigma_scale_previous=stored, sigma_scale_saved_to=saved,
         units={"mpjae": "deg", "jerk": "deg/s^3 (exp-map components)", "nll": "nats per component (radians)",
                "ause": "deg", "sigma": "deg"},
     )
     if plots:
-        res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=sensor_fps,
-                                                    sigma_scale=scale)]
+        res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=cfg.data.output_kind,
+                                                    fps=res["fps"], sigma_scale=scale)]
     nulls = null_reasons(res)
     if nulls:
         res["nulls"] = nulls

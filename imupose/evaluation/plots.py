@@ -8,6 +8,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from imupose.geometry import features, skeleton
+
 _MAX_SCATTER = 20000
 
 
@@ -136,14 +138,12 @@ def animate_prediction(true_rot, mean, sigma, path, *, fps: float, output_kind: 
     from matplotlib import cm, colors
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    from imupose.geometry import features, skeleton
-
     true_rot = np.asarray(true_rot, np.float32)
     T = true_rot.shape[0]
     step = max(1, int(round(fps / gif_fps)))
     frames = np.arange(0, min(T, int(seconds * fps)), step)
-    pred15 = np.asarray(features.targets_to_rotations(np.asarray(mean, np.float32)[frames], output_kind))
-    pred = np.asarray(features.full_pose(pred15, root=true_rot[frames, 0]))
+    pred = np.asarray(features.assemble_pose(np.asarray(mean, np.float32)[frames], output_kind,
+                                             root=true_rot[frames, 0]))
     _, p_true = skeleton.forward_kinematics(true_rot[frames])
     _, p_pred = skeleton.forward_kinematics(pred)
     p_true = np.asarray(p_true) - np.asarray(p_true)[:, :1]

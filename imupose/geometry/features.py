@@ -213,3 +213,18 @@ def full_pose(r15: Array, root: Array | None = None) -> Array:
     if root is not None:
         out = out.at[..., 0, :, :].set(jnp.asarray(root, r15.dtype))
     return out
+
+
+def assemble_pose(y: Array, output_kind: str, root: Array | None = None) -> Array:
+    """The pose assembler: SMPL-24 local rotations from model targets (`full_pose` of the decoded 15 joints).
+
+    Args:
+      y: (..., O) model targets (`targets`), O = 15 * k for `output_kind`.
+      output_kind: the model's output encoding.
+      root: optional (..., 3, 3) pelvis orientation R_world_pelvis (identity if None).
+
+    Returns:
+      (..., 24, 3, 3); the 9 joints the model does not predict are identity (the root `root` when given).
+      `rotations.so3_log` of it gives the axis-angle pose (radians; zero at unpredicted joints).
+    """
+    return full_pose(targets_to_rotations(y, output_kind), root)

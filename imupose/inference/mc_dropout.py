@@ -11,7 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from imupose.core import configs
+from imupose.core.errors import InputError
+from imupose.data.batch import bucket_length
 from imupose.inference import novelty
+from imupose.network import model as model_lib
 
 # apply_fn(params, x (B, T, D), *, deterministic, key=None, mask=None) -> object with .mean, .sigma
 ApplyFn = Callable[..., Any]
@@ -77,10 +80,7 @@ def mc_dropout_sample(
     References:
       Gal & Ghahramani 2016; Butt et al. 2021, sec. "Uncertainty", eq. 7-8.
     """
-    if num_samples < 1:
-        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
-    if num_samples > 1 and key is None:
-        raise ValueError("mc_dropout_sample: num_samples > 1 needs a dropout `key`")
+    check_mc_samples(num_samples, key)
     return _sample(apply_fn, params, x, key, num_samples, mask)
 
 
@@ -115,12 +115,23 @@ def combine_mc(means: jax.Array, sigmas: jax.Array):
     return mc_mean(means), jnp.sqrt(var_e + var_a), jnp.sqrt(var_e), jnp.sqrt(var_a)
 
 
+def check_mc_samples(num_samples: int, key=None, *, what: str = "num_samples", keyed: bool = True) -> None:
+    """The one check of an MC-sample count and its dropout key.
+
+    Raises:
+      InputError: num_samples < 1 (the message starts with `what`, e.g. "--mc-samples" for the CLI).
+      ValueError: `keyed` and num_samples > 1 without a dropout `key`.
+    """
+    if num_samples < 1:
+        raise InputError(f"{what}: must be >= 1, got {num_samples}")
+    if keyed and num_samples > 1 and key is None:
+        raise ValueError(f"MC dropout with {what} > 1 needs a dropout `key`")
+
+
 @functools.lru_cache(maxsize=None)
 def model_apply_fn(config: configs.ModelConfig) -> ApplyFn:
     """`model.apply` with the config bound; cached so equal configs give the same (static) object."""
-    from imupose.network import model
-
-    return functools.partial(model.apply, config=config)
+    return functools.partial(model_lib.apply, config=config)
 
 
 class SigmaCalibration(NamedTuple):
@@ -136,40 +147,52 @@ def calibration_of(model) -> SigmaCalibration:
     return SigmaCalibration(float(meta.get("sigma_scale") or 1.0), meta.get("novelty"))
 
 
-def _resolve(model) -> tuple[ApplyFn, int | None, Any, SigmaCalibration]:
-    """(apply_fn, input dim or None, params, stored calibration) of a model argument.
+class ResolvedModel(NamedTuple):
+    """What inference needs of a model argument (`resolve`)."""
 
-    Accepts a LoadedModel, a (Config or ModelConfig, params) pair, or an (apply_fn, params)
-    pair (tests, custom models; no input-size check).
+    apply_fn: ApplyFn
+    input_dim: int | None  # None for an (apply_fn, params) pair: no input-size check
+    params: Any
+    calibration: SigmaCalibration
+    config: Any  # the config as given (a `configs.Config` carries the data section), None with an apply_fn
+
+
+def resolve(model, sigma_scale: float | None = None) -> ResolvedModel:
+    """The one resolve-and-calibrate step of offline, online and streaming inference.
+
+    Args:
+      model: a LoadedModel (its stored calibration: meta["sigma_scale"], meta["novelty"]), a (Config or
+        ModelConfig, params) pair, or an (apply_fn, params) pair (tests, custom models).
+      sigma_scale: when given, replaces the stored calibration (scale and novelty term; 1.0 = unscaled).
     """
     if hasattr(model, "params") and hasattr(model, "config"):
         cfg, params = model.config, model.params
     else:
         cfg, params = model
-    cal = calibration_of(model)
+    cal = calibration_of(model) if sigma_scale is None else SigmaCalibration(float(sigma_scale), None)
     if callable(cfg) and not hasattr(cfg, "input_dim") and not hasattr(cfg, "model"):
-        return cfg, None, params, cal
-    cfg = getattr(cfg, "model", cfg)
-    return model_apply_fn(cfg), cfg.input_dim, params, cal
+        return ResolvedModel(cfg, None, params, cal, None)
+    mcfg = getattr(cfg, "model", cfg)
+    return ResolvedModel(model_apply_fn(mcfg), mcfg.input_dim, params, cal, cfg)
 
 
-def _prediction(means, sigmas, cal: SigmaCalibration, sigma_scale: float | None, x) -> Prediction:
-    """Eq. 7-8 and the calibration: `sigma_scale` (when given) replaces the stored one and drops novelty."""
+def sigma_factor(cal: SigmaCalibration, x) -> tuple[jax.Array, jax.Array | None]:
+    """(factor, input distance) of a calibration: calibrated sigma = factor * sigma.
+
+    factor is cal.scale, or with a novelty term cal.scale * max(d, 1) ** alpha of shape (..., 1) for (..., D)
+    inputs x; the distance d is (...) or None without a novelty term. Works under jit (traced scale/novelty).
+    """
+    if cal.novelty is None:
+        return cal.scale, None
+    dist = novelty.distance(cal.novelty, x)
+    return cal.scale * novelty.factor_from_distance(dist, cal.novelty.alpha)[..., None], dist
+
+
+def calibrated_prediction(means, sigmas, cal: SigmaCalibration, x) -> Prediction:
+    """Eq. 7-8 and the calibration (`sigma_factor`)."""
     mean, total, epi, ale = combine_mc(means, sigmas)
-    if sigma_scale is not None:
-        cal = SigmaCalibration(float(sigma_scale), None)
-    dist, f = None, cal.scale
-    if cal.novelty is not None:
-        dist = novelty.distance(cal.novelty, x)
-        f = cal.scale * novelty.factor_from_distance(dist, cal.novelty.alpha)[..., None]
+    f, dist = sigma_factor(cal, x)
     return Prediction(mean, f * total, f * epi, f * ale, total, cal.scale, dist)
-
-
-def _check_key(key, num_samples: int) -> None:
-    if num_samples < 1:
-        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
-    if num_samples > 1 and key is None:
-        raise ValueError("MC dropout with num_samples > 1 needs a `key`")
 
 
 def predict_offline(
@@ -190,29 +213,15 @@ def predict_offline(
     Returns:
       `Prediction` of (B, T, O) arrays.
     """
-    apply_fn, dim, params, cal = _resolve(model)
-    _check_key(key, num_samples)
+    apply_fn, dim, params, cal, _ = resolve(model, sigma_scale)
+    check_mc_samples(num_samples, key)
     x = jnp.asarray(x, jnp.float32)
     if x.ndim != 3 or x.shape[-1] != (dim or x.shape[-1]):
         raise ValueError(f"expected inputs of shape (batch, time, {dim or 'D'}), got {x.shape}")
     if mask is not None:
         mask = jnp.asarray(mask, jnp.float32)
     means, sigmas = mc_dropout_sample(apply_fn, params, x, key, num_samples=num_samples, mask=mask)
-    return _prediction(means, sigmas, cal, sigma_scale, x)
-
-
-def bucket_length(n: int, minimum: int = 16) -> int:
-    """The smallest of minimum * 2^(k/2) (rounded up to a multiple of 8) that is >= n.
-
-    Padding sequence lengths to these buckets bounds the number of compiled shapes (one per
-    bucket) at under 42% extra work.
-    """
-    k = 0
-    while True:
-        b = int(np.ceil(minimum * 2.0 ** (k / 2) / 8.0)) * 8
-        if b >= n:
-            return b
-        k += 1
+    return calibrated_prediction(means, sigmas, cal, x)
 
 
 def window_indices(num_frames: int, past: int, future: int, length: int | None = None):
@@ -266,8 +275,8 @@ def predict_online(
     Returns:
       `Prediction` of (T, O) arrays.
     """
-    apply_fn, dim, params, cal = _resolve(model)
-    _check_key(key, num_samples)
+    apply_fn, dim, params, cal, _ = resolve(model, sigma_scale)
+    check_mc_samples(num_samples, key)
     x = np.asarray(x, np.float32)
     if x.ndim != 2 or x.shape[-1] != (dim or x.shape[-1]) or x.shape[0] == 0:
         raise ValueError(f"expected inputs of shape (time, {dim or 'D'}), got {x.shape}")
@@ -292,4 +301,4 @@ def predict_online(
             progress(min(C, T - s))
     means = jnp.concatenate(means, axis=1)[:, :T]
     sigmas = jnp.concatenate(sigmas, axis=1)[:, :T]
-    return _prediction(means, sigmas, cal, sigma_scale, x)
+    return calibrated_prediction(means, sigmas, cal, x)

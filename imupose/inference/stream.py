@@ -14,9 +14,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from imupose.core import configs, fileio, limits
-from imupose.geometry import features, rate, rotations, skeleton
-from imupose.inference import mc_dropout as infer, novelty
 from imupose.core.errors import InputError
+from imupose.geometry import features, rate, rotations, skeleton
+from imupose.inference import mc_dropout as infer
+from imupose.inference.confidence import confidence
+from imupose.io import recording
+from imupose.io import sensor_calibration as cal_lib
+from imupose.simulation import sensors, synth
 
 # Stride scheme (real-sensors issue): every `stride` frames one window of past + stride + future frames runs
 # through the model (MC dropout, M passes vmapped) and the `stride` poses in its middle are emitted, so each has
@@ -45,7 +49,7 @@ class StreamResult(NamedTuple):
     sigma: (15, d) float32 calibrated std of the predicted joints (`skeleton.PREDICTED_JOINTS` order) in the
       model's output space: exp-map radians, d = 3, for the paper models.
     confidence: float in (0, 1]: exp(-rms(sigma) / 10 deg), the same definition as `imupose predict`
-      (`predict.confidence`): 1 = no uncertainty, 0.37 at an rms sigma of 10 degrees.
+      (`confidence.confidence`): 1 = no uncertainty, 0.37 at an rms sigma of 10 degrees.
     latency_frames: frames pushed after this one before it was emitted (<= stride + future - 1 while streaming).
     window: (start, end) frame range [start, end) of the window that produced the pose.
     """
@@ -59,15 +63,13 @@ class StreamResult(NamedTuple):
 
 
 def _resolve(model) -> tuple[configs.Config, Any, infer.SigmaCalibration]:
-    """(full config, params, stored calibration) of a LoadedModel or a (Config, params) pair."""
-    if hasattr(model, "params") and hasattr(model, "config"):
-        cfg, params = model.config, model.params
-    else:
-        cfg, params = model
-    if not isinstance(cfg, configs.Config):
+    """(full config, params, stored calibration) of a LoadedModel or a (Config, params) pair (`infer.resolve`)."""
+    r = infer.resolve(model)
+    if not isinstance(r.config, configs.Config):
+        given = model.config if hasattr(model, "config") else model[0]
         raise TypeError("streaming needs the full configs.Config (its data section builds the inputs), "
-                        f"got {type(cfg).__name__}")
-    return cfg, params, infer.calibration_of(model)
+                        f"got {type(given).__name__}")
+    return r.config, r.params, r.calibration
 
 
 @functools.cache
@@ -81,7 +83,6 @@ def _window_fn(cfg: configs.Config, length: int, stride: int, num_samples: int):
     data, apply_fn = cfg.data, infer.model_apply_fn(cfg.model)
     rates = features.rate_slice(data)
     counter = {"traces": 0}
-    predicted = jnp.asarray(skeleton.PREDICTED_JOINTS)
 
     def fn(params, ori, acc, n_valid, offset, key, scale, nov):
         counter["traces"] += 1  # runs at trace time only
@@ -96,12 +97,10 @@ def _window_fn(cfg: configs.Config, length: int, stride: int, num_samples: int):
         mask = (t < n_valid).astype(jnp.float32)[None]
         means, sigmas = infer.mc_dropout_sample(apply_fn, params, x[None], key, num_samples=num_samples, mask=mask)
         mean, sigma, _, _ = infer.combine_mc(means, sigmas)  # (1, L, O), eq. 7-8
+        f, _ = infer.sigma_factor(infer.SigmaCalibration(scale, nov), x)  # scale or (L, 1)
         mean = jax.lax.dynamic_slice_in_dim(mean[0], offset, stride, axis=0)
-        sigma = jax.lax.dynamic_slice_in_dim(sigma[0], offset, stride, axis=0) * scale
-        if nov is not None:
-            sigma = sigma * jax.lax.dynamic_slice_in_dim(novelty.factor(nov, x), offset, stride)[:, None]
-        r15 = features.targets_to_rotations(mean, data.output_kind)  # (S, 15, 3, 3)
-        pose = jnp.zeros((stride, skeleton.NUM_JOINTS, 3), jnp.float32).at[:, predicted].set(rotations.so3_log(r15))
+        sigma = jax.lax.dynamic_slice_in_dim(sigma[0] * f, offset, stride, axis=0)
+        pose = rotations.so3_log(features.assemble_pose(mean, data.output_kind))  # (S, 24, 3)
         return pose, sigma
 
     return jax.jit(fn), counter
@@ -134,10 +133,7 @@ class StreamingPredictor:
         past, future, stride = stream_sizes(self.config.data.fps, past, future, stride)
         if past < 0 or future < 0 or stride < 1:
             raise ValueError(f"need past >= 0, future >= 0, stride >= 1; got {past}, {future}, {stride}")
-        if mc_samples < 1:
-            raise ValueError(f"mc_samples must be >= 1, got {mc_samples}")
-        if mc_samples > 1 and key is None:
-            raise ValueError("MC dropout (mc_samples > 1) needs a `key`")
+        infer.check_mc_samples(mc_samples, key, what="mc_samples")
         self.past, self.future, self.stride, self.mc_samples = int(past), int(future), stride, int(mc_samples)
         self.window_length = self.past + self.stride + self.future
         self.use_acc = self.config.data.use_acc
@@ -234,7 +230,7 @@ class StreamingPredictor:
         self._windows += 1
         count = min(self.stride, end - first)
         sigma = sigma[:count].reshape(count, skeleton.NUM_PREDICTED, -1)
-        conf = _confidence(sigma)
+        conf = confidence(sigma)
         out = [StreamResult(first + j, pose[j], sigma[j], float(conf[j]), self._received - 1 - (first + j),
                             (start, end)) for j in range(count)]
         self._next = first + count
@@ -247,12 +243,6 @@ def stream_sizes(model_fps: float, past=None, future=None, stride=None) -> tuple
     p, f = rate.window_frames(rate.ONLINE_WINDOW_S, model_fps)
     return (p if past is None else int(past), f if future is None else int(future),
             max(rate.seconds_to_frames(DEFAULT_STRIDE_S, model_fps), 1) if stride is None else int(stride))
-
-
-def _confidence(sigma: np.ndarray) -> np.ndarray:
-    from imupose.apps import predict  # one definition for files and streams
-
-    return predict.confidence(sigma)
 
 
 # ----------------------------------------------------------------------------------------------- line streams
@@ -292,8 +282,6 @@ def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.
     for name, a in (("ori", ori), ("acc", acc)):
         if a is not None and not np.all(np.isfinite(a)):
             raise InputError(f"{where}: {name} has NaN or inf values")
-    from imupose.io import recording
-
     ori = recording.validate_rotations(ori, where)
     if need_acc and acc is None:
         raise InputError(f"{where}: this model needs accelerations; add \"acc\" (six 3-vectors, m/s^2)")
@@ -400,15 +388,11 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
 def _load_calibration(calibration):
     if calibration is None:
         return None
-    from imupose.io import sensor_calibration as cal_lib
-
     return calibration if isinstance(calibration, cal_lib.SensorCalibration) else cal_lib.load(calibration)
 
 
 def _apply_calibration(cal, ori, acc, lineno: int, need_acc: bool):
     """Eq. 2 for one frame: R_T_B = R_T_I R_I_S R_B_S^T; acc f (sensor axes) -> R_T_S f - g (as calibration.apply)."""
-    from imupose.io import sensor_calibration as cal_lib
-
     R_T_S = np.einsum("sij,sjk->sik", cal.R_T_I, ori)
     seg = np.einsum("sij,skj->sik", R_T_S, cal.R_B_S)
     if need_acc:
@@ -433,8 +417,6 @@ def measure(model, *, seconds: float = 10.0, fps: float = 60.0, past: int = 130,
       dict(poses_per_s, latency_ms_mean, latency_ms_max, stride, compute_ms_per_window, windows, mc_samples,
       window=[past, future]).
     """
-    from imupose.simulation import sensors, synth
-
     cfg, params, cal = _resolve(model)
     n = max(round(seconds * fps), 1)
     motion = synth.generate(seed, "mixed", n / fps + 1.0, fps)

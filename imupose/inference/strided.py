@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from imupose.data.batch import bucket_length
 from imupose.inference import mc_dropout as mc
 
 
@@ -37,7 +38,7 @@ def strided_windows(num_frames: int, past: int, future: int, stride: int):
     """
     if past < 0 or future < 0 or stride < 1:
         raise ValueError(f"need past >= 0, future >= 0, stride >= 1; got {past}, {future}, {stride}")
-    L = min(past + stride + future, mc.bucket_length(max(num_frames, stride)))
+    L = min(past + stride + future, bucket_length(max(num_frames, stride)))
     first = np.arange(0, num_frames, stride)
     start = np.maximum(first - past, 0)
     end = np.minimum(first + stride + future, num_frames)  # exclusive
@@ -63,8 +64,8 @@ def predict_online_strided(model, x, *, key: jax.Array | None = None, num_sample
     Returns:
       `mc_dropout.Prediction` of (T, O) arrays.
     """
-    apply_fn, dim, params, cal = mc._resolve(model)
-    mc._check_key(key, num_samples)
+    apply_fn, dim, params, cal, _ = mc.resolve(model, sigma_scale)
+    mc.check_mc_samples(num_samples, key)
     x = np.asarray(x, np.float32)
     if x.ndim != 2 or x.shape[-1] != (dim or x.shape[-1]) or x.shape[0] == 0:
         raise ValueError(f"expected inputs of shape (time, {dim or 'D'}), got {x.shape}")
@@ -89,4 +90,4 @@ def predict_online_strided(model, x, *, key: jax.Array | None = None, num_sample
     M = means[0].shape[0]
     means = jnp.concatenate(means, axis=1).reshape(M, -1, means[0].shape[-1])[:, :T]
     sigmas = jnp.concatenate(sigmas, axis=1).reshape(M, -1, sigmas[0].shape[-1])[:, :T]
-    return mc._prediction(means, sigmas, cal, sigma_scale, x)
+    return mc.calibrated_prediction(means, sigmas, cal, x)

@@ -9,7 +9,7 @@ import re
 import numpy as np
 
 from imupose.core import errors, fileio
-from imupose.geometry import rotations_np
+from imupose.geometry import rotations_np, skeleton
 
 _AXES = rotations_np.AXES
 _ROT_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -289,18 +289,6 @@ def read_bvh(path: str | os.PathLike) -> BVHData:
     return parse_bvh(fileio.read_bytes(path), name=path)
 
 
-def read_motion(path: str | os.PathLike, skeleton="auto", fps: float | None = None):
-    """Reads a BVH file as an SMPL-24 `Motion` (retargeted, see `imupose.io.retarget`), resampled
-    to `fps` by slerp when given.
-
-    Raises:
-      InputError: unreadable/malformed file, unknown skeleton.
-    """
-    from imupose.data import bank
-
-    return bank.read_motion(path, skeleton=skeleton, fps=fps)
-
-
 # --- SMPL-24 writer ---------------------------------------------------------------------------
 
 _SMPL_END_SITES = {  # leaf joint -> End Site offset (m), pointing along the segment
@@ -320,8 +308,6 @@ def write_smpl_bvh(motion, path: str | os.PathLike, *, order: str = "ZXY") -> No
     channels Xposition Yposition Zposition + rotations, its OFFSET is zero and its position
     channels hold the absolute pelvis position (offsets[0] + trans), as Blender expects.
     """
-    from imupose.geometry import skeleton
-
     rot = np.asarray(motion.rot, np.float64)
     T = rot.shape[0]
     offsets = np.asarray(skeleton.OFFSETS, np.float64) * 100.0

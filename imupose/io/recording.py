@@ -1,7 +1,7 @@
 """The in-memory sensor recording type, its validation, and the plain CSV/npz layouts.
 
-Every device reader (`io.transpose`, `io.dip`, `io.mvnx`, `io.xsens_mt`) returns a `Recording`; `read_recording`
-dispatches on the format name or the file extension.
+Every device reader (`io.transpose`, `io.dip`, `io.mvnx`, `io.xsens_mt`) returns a `Recording`;
+`imupose.io.formats.read_recording` dispatches on the format name or the file extension.
 
 Plain layouts (for anyone writing their own exporter)
 -----------------------------------------------------
@@ -61,7 +61,6 @@ ORTHO_MAX = 5e-2  # ~3 degrees of shear: beyond this the data is not a rotation
 QUAT_NORM_WARN = 1e-3
 QUAT_NORM_MAX = 5e-2
 
-FORMATS = ("auto", "transpose", "dip", "totalcapture", "mvnx", "xsens", "npz", "csv")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -457,80 +456,3 @@ def write_csv(path, rec: Recording) -> None:
         f.write(f"# fps={rec.fps:g}, calibrated={str(rec.calibrated).lower()}, acc_frame={rec.acc_frame}\n")
         f.write(",".join(header) + "\n")
         np.savetxt(f, table, delimiter=",", fmt="%.9g")
-
-
-# ---------------------------------------------------------------------------------------------- dispatch
-
-
-def detect_format(path) -> str:
-    """The reader for `path` from its extension (a directory means Xsens MT text exports)."""
-    p = pathlib.Path(path)
-    if p.is_dir():
-        return "xsens"
-    ext = p.suffix.lower()
-    table = {".pt": "transpose", ".pkl": "dip", ".mvnx": "mvnx", ".txt": "xsens", ".npz": "npz", ".csv": "csv"}
-    if ext not in table:
-        raise InputError(f"{path}: cannot tell the format from the extension {ext or '(none)'!r}; pass --format "
-                         f"({'|'.join(FORMATS[1:])})")
-    return table[ext]
-
-
-def read_recording(path, format: str = "auto", *, sensor_map=None, fps: float | None = None,
-                   source: str = "segments", fusion: str = "auto") -> Recording:
-    """Reads any supported recording into a `Recording`.
-
-    Args:
-      path: file (or, for Xsens MT text exports, a directory or comma-separated list of files).
-      format: auto | transpose | dip | totalcapture | mvnx | xsens | npz | csv ("auto" uses the extension;
-        .pkl files are told apart as DIP-IMU or TotalCapture by their keys).
-      sensor_map: device label -> body position (`sensormap.parse_sensor_map` input) for mvnx and xsens.
-      fps: overrides the file's frame rate where the format has one, required where it has none.
-      source: mvnx only: "segments" (MVN's calibrated segment orientations, model-ready) or "sensors" (raw
-        sensor orientations, for `imupose calibrate`).
-      fusion: xsens only, for files without orientation columns: "auto" | "9d" | "6d" (see `imupose.io.fusion`).
-
-    Raises:
-      InputError: unknown format, missing/unreadable file, or invalid content.
-    """
-    from imupose.io import sensormap as _sensormap
-
-    fmt = (format or "auto").lower()
-    if fmt not in FORMATS:
-        raise InputError(f"--format: unknown format {format!r}; choose from {'|'.join(FORMATS)}")
-    text = str(path)
-    if fmt in ("auto", "xsens") and "," in text and not os.path.exists(text):
-        paths = [s.strip() for s in text.split(",") if s.strip()]
-    else:
-        paths = [text]
-    for p in paths:
-        if not os.path.exists(p):
-            raise InputError(f"{p}: file not found")
-        if os.path.isfile(p) and os.path.getsize(p) == 0:
-            raise InputError(f"{p}: empty file")
-    if fmt == "auto":
-        fmt = detect_format(paths[0])
-    mapping = _sensormap.parse_sensor_map(sensor_map) if sensor_map is not None else None
-    if mapping is not None and fmt not in ("mvnx", "xsens"):
-        warnings.warn(f"--sensor-map ignored: {fmt} recordings place their sensors by position (the order of "
-                      f"{', '.join(SENSOR_NAMES)}); only mvnx and xsens files name devices", stacklevel=2)
-    try:
-        if fmt == "transpose":
-            from imupose.io import transpose
-            return transpose.read_transpose(paths[0], fps=fps)
-        if fmt in ("dip", "totalcapture"):
-            from imupose.io import dip
-            reader = {"dip": dip.read_pkl, "totalcapture": dip.read_totalcapture}[fmt]
-            return reader(paths[0], fps=fps)
-        if fmt == "mvnx":
-            from imupose.io import mvnx
-            return mvnx.read_mvnx(paths[0], sensor_map=mapping, fps=fps, source=source)
-        if fmt == "xsens":
-            from imupose.io import xsens_mt
-            return xsens_mt.read_xsens_recording(paths, sensor_map=mapping, fps=fps, fusion=fusion)
-        if fmt == "npz":
-            return read_npz(paths[0], fps=fps)
-        return read_csv(paths[0], fps=fps)
-    except IsADirectoryError:
-        raise InputError(f"{paths[0]}: is a directory, expected a {fmt} file") from None
-    except PermissionError:
-        raise InputError(f"{paths[0]}: permission denied") from None

@@ -45,6 +45,7 @@ from imupose.geometry import rotations
 from imupose.core import fileio
 from imupose.core.smpl import GRAVITY, SENSOR_NAMES
 from imupose.core.errors import InputError
+from imupose.io import formats
 from imupose.io import recording as _recording
 
 ROOT = SENSOR_NAMES.index("pelvis")
@@ -429,8 +430,8 @@ def run_calibrate(input, format="auto", out=None, pose="ipose", seconds=1.0, sen
         raise InputError(f"--out: folder {folder} does not exist")
     fmt = (format or "auto").lower()
     if fmt == "auto" and os.path.exists(str(input)):
-        fmt = _recording.detect_format(input)
-    rec = _recording.read_recording(input, fmt, sensor_map=sensor_map, source="sensors")
+        fmt = formats.detect_format(input)
+    rec = formats.read_recording(input, fmt, sensor_map=sensor_map, source="sensors")
     calib = calibrate(rec, pose=pose, seconds=seconds)
     calib.save(out)
     print(format_report(calib))

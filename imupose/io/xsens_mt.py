@@ -22,6 +22,7 @@ import numpy as np
 
 from imupose.io import sensormap
 from imupose.core.errors import InputError
+from imupose.io import fusion as _fusion
 from imupose.io import recording
 
 
@@ -228,8 +229,6 @@ def read_xsens_recording(paths, sensor_map: dict | None = None, fps: float | Non
                               source_ids=tuple(labels[s] if s is not None else "" for s in slots),
                               acc_frame="sensor")
     if need_fusion:
-        from imupose.io import fusion as _fusion
-
         fused = _fusion.fuse_recording(rec, mode=fusion)
         ori = np.array(rec.ori)
         ori[:, need_fusion] = fused.ori[:, need_fusion]

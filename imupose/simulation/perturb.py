@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Iterator
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 
-from imupose.core import configs
-from imupose.geometry import features, skeleton
+from imupose.geometry import skeleton
 from imupose.simulation import sensors
-from imupose.data.batch import Batch
 
 # Sensors 0-3 sit on a line from their joint to the child joint (forearm: elbow -> wrist, lower leg:
 # knee -> ankle) at these fractions of the bone (`sensors.SENSOR_OFFSETS`); head and pelvis are offset.
@@ -66,41 +63,32 @@ def synthesize_with_geometry(local_rot: jax.Array, fps: float, offsets: jax.Arra
     return sensors.SensorData(ori=ori, acc=sensors.sensor_accelerations(pos, fps, axis=-3))
 
 
-def batch_with_geometry(key: jax.Array, rot: jax.Array, mask: jax.Array, *, data_cfg: configs.DataConfig,
-                        fps: float, bone_std: float, placement: float) -> Batch:
-    """Clean model inputs and targets of (B, T, 24, 3, 3) motion windows, each row with its own random body
-    and sensor placement (`random_geometry`); targets are the unchanged local rotations."""
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class BodyPerturbation:
+    """Other bodies at test time (`random_geometry`): bone_std, the relative std of the bone lengths (0 = SMPL
+    neutral), and placement, the sensor placement jitter (0 = the nominal `sensors.SENSOR_OFFSETS`).
+
+    A pytree of two traced float32 scalars, so one compiled batch builder serves every strength.
+    """
+
+    bone_std: jax.Array
+    placement: jax.Array
+
+    @classmethod
+    def of(cls, bone_std: float = 0.0, placement: float = 0.0) -> BodyPerturbation:
+        return cls(jnp.float32(bone_std), jnp.float32(placement))
+
+
+def synthesize_bodies(key: jax.Array, rot: jax.Array, fps: float, body: BodyPerturbation) -> sensors.SensorData:
+    """Virtual sensors of (B, T, 24, 3, 3) motion windows, each row on its own random body and sensor placement
+    (`random_geometry` with key split(key, B)[row]); the perturbation hook of `data.pipeline.batch_from_motion`.
+
+    Returns:
+      `sensors.SensorData` with ori (B, T, 6, 3, 3) and acc (B, T, 6, 3) in m/s^2.
+    """
     def one(k, r):
-        off, soff = random_geometry(k, bone_std, placement)
+        off, soff = random_geometry(k, body.bone_std, body.placement)
         return synthesize_with_geometry(r, fps, off, soff)
 
-    sd = jax.vmap(one)(jax.random.split(key, rot.shape[0]), rot)
-    x = features.model_inputs(sd.ori, data_cfg, fps, acc=sd.acc if data_cfg.use_acc else None)
-    y = features.targets(rot, data_cfg.output_kind)
-    aux = features.aux_targets(x, data_cfg) if data_cfg.use_rate else jnp.zeros(x.shape[:-1] + (0,), x.dtype)
-    m = mask.astype(x.dtype)[..., None]
-    return Batch(x=x * m, y=y * m, mask=mask.astype(x.dtype), aux=aux * m)
-
-
-@functools.cache
-def _batch_fn(data_cfg: configs.DataConfig, fps: float):
-    # bone_std and placement stay traced: one compile serves every perturbation strength.
-    return jax.jit(functools.partial(batch_with_geometry, data_cfg=data_cfg, fps=fps))
-
-
-def make_eval_batches(cfg: configs.Config, bank, split: str = "test", *, bone_std: float = 0.0,
-                      placement: float = 0.0, seed: int = 0, batch_size: int = 4) -> Iterator[tuple]:
-    """`data.make_eval_batches` with a random body and sensor placement per clip (seeded).
-
-    With bone_std = placement = 0 the inputs equal the clean ones of `data.make_eval_batches`.
-
-    Yields:
-      (Batch, data.EvalBatch) pairs, rows padded to `batch_size` and frames to `infer.bucket_length`.
-    """
-    from imupose.data import pipeline as data
-
-    make = _batch_fn(cfg.data, float(bank.fps))
-    strength = {"bone_std": jnp.float32(bone_std), "placement": jnp.float32(placement)}
-    key = jax.random.key(seed)
-    for i, ev in enumerate(data.bucketed_sequence_batches(bank, split, batch_size)):
-        yield make(jax.random.fold_in(key, i), ev.rot, ev.mask, **strength), ev
+    return jax.vmap(one)(jax.random.split(key, rot.shape[0]), rot)

@@ -1,4 +1,7 @@
-"""Checkpoint layout, Orbax manager, trained-model loading and the shipped-weights format."""
+"""Checkpoint layout, Orbax manager, loading trained weights and the shipped-weights format.
+
+A model for inference, with its stored calibration, is loaded by `imupose.inference.loading.load_model`.
+"""
 
 from __future__ import annotations
 
@@ -18,6 +21,9 @@ import orbax.checkpoint as ocp
 
 from imupose.core import configs, fileio, limits, manifest, npz
 from imupose.core.errors import InputError
+from imupose.core.version import __version__
+from imupose.network import model
+from imupose.training import state as state_lib
 
 # Layout of a training workdir:
 #   WORKDIR/config.json          the run's config (configs.to_json), also copied into ckpt/
@@ -43,8 +49,10 @@ SHIPPED_FORMAT = "imupose-weights-v1"
 class LoadedModel(NamedTuple):
     """A trained model ready for `model.apply(params, x, config=config.model, ...)`.
 
-    meta: dict with at least sigma_scale (float, 1.0 unless calibrated), novelty (`novelty.InputNovelty` or
-      None), step, format ("orbax" | "npz"), path (the model directory), input_kind and output_kind.
+    meta: dict with at least sigma_scale (float, 1.0 unless calibrated), calibration_file (the
+      calibration.json it came from, or None), step, format ("orbax" | "npz"), path (the model directory),
+      input_kind and output_kind; `imupose.inference.loading.load_model` adds novelty (an
+      `imupose.inference.novelty.InputNovelty`, or None).
     """
 
     config: configs.Config
@@ -300,36 +308,42 @@ def _read_config(*candidates: pathlib.Path) -> configs.Config:
     raise InputError(f"{candidates[0].parent}: no config.json (is this an imupose checkpoint directory?)")
 
 
-def _calibration(*dirs: pathlib.Path) -> dict:
-    """{"sigma_scale": s, "novelty": InputNovelty | None} from the first calibration.json among `dirs`."""
-    from imupose.inference import novelty
-
+def calibration_file(*dirs: pathlib.Path) -> pathlib.Path | None:
+    """The first calibration.json among `dirs`, or None."""
     for d in dirs:
         f = d / "calibration.json"
         if f.is_file():
-            data = fileio.read_json(f, "a calibration JSON file", expect=dict)
-            try:
-                nov = novelty.InputNovelty.from_dict(data["novelty"]) if data.get("novelty") else None
-            except (KeyError, TypeError, ValueError) as e:
-                raise InputError(f"{f}: unreadable novelty calibration ({type(e).__name__}: {e})") from None
-            try:
-                scale = float(data.get("sigma_scale", 1.0))
-            except (TypeError, ValueError):
-                raise InputError(f"{f}: sigma_scale is not a number ({data.get('sigma_scale')!r:.40})") from None
-            std = data.get("joint_angle_std")
-            if std is not None:
-                try:
-                    std = np.asarray(std, np.float64)
-                except (TypeError, ValueError):
-                    std = np.full(1, np.nan)
-                if std.ndim != 2 or std.shape[0] != 15 or not np.all(np.isfinite(std)) or np.any(std < 0):
-                    raise InputError(f"{f}: joint_angle_std must be (15, k) finite non-negative radians")
-            return {"sigma_scale": scale, "novelty": nov, "joint_angle_std": std}
-    return {"sigma_scale": 1.0, "novelty": None, "joint_angle_std": None}
+            return f
+    return None
 
 
-def load_model(path_or_name) -> LoadedModel:
-    """Loads a trained model for inference.
+def read_calibration(f: pathlib.Path | None) -> dict:
+    """The contents of calibration.json `f` ({} when None); `InputError` when unreadable."""
+    return {} if f is None else fileio.read_json(f, "a calibration JSON file", expect=dict)
+
+
+def _calibration(*dirs: pathlib.Path) -> dict:
+    """{"sigma_scale": s, "joint_angle_std": (15, k) | None, "calibration_file": path | None} from the first
+    calibration.json among `dirs`."""
+    f = calibration_file(*dirs)
+    data = read_calibration(f)
+    try:
+        scale = float(data.get("sigma_scale", 1.0))
+    except (TypeError, ValueError):
+        raise InputError(f"{f}: sigma_scale is not a number ({data.get('sigma_scale')!r:.40})") from None
+    std = data.get("joint_angle_std")
+    if std is not None:
+        try:
+            std = np.asarray(std, np.float64)
+        except (TypeError, ValueError):
+            std = np.full(1, np.nan)
+        if std.ndim != 2 or std.shape[0] != 15 or not np.all(np.isfinite(std)) or np.any(std < 0):
+            raise InputError(f"{f}: joint_angle_std must be (15, k) finite non-negative radians")
+    return {"sigma_scale": scale, "joint_angle_std": std, "calibration_file": None if f is None else str(f)}
+
+
+def load_weights(path_or_name) -> LoadedModel:
+    """Loads a trained model's config and parameters (for fine-tuning, export; inference: `loading.load_model`).
 
     Args:
       path_or_name: a training workdir (its best checkpoint is loaded), its ckpt/ directory, one step
@@ -338,7 +352,7 @@ def load_model(path_or_name) -> LoadedModel:
 
     Returns:
       LoadedModel(config, params (float32), meta) with meta["sigma_scale"] from calibration.json (1.0 if
-      absent) and meta["novelty"] (an `imupose.inference.novelty.InputNovelty`, or None when not calibrated).
+      absent) and meta["calibration_file"] (that file, or None).
 
     Raises:
       InputError: unknown name (the message lists shipped models), missing config, no readable checkpoint.
@@ -360,7 +374,8 @@ def load_model(path_or_name) -> LoadedModel:
 
 
 def _checked_values(loaded: LoadedModel) -> LoadedModel:
-    """Refuses NaN/inf weights and a calibration that would give NaN or negative sigmas."""
+    """Refuses NaN/inf weights and a sigma scale that would give NaN or negative sigmas (the novelty term:
+    `loading.load_model`)."""
     where = loaded.meta.get("path")
     for path, leaf in jax.tree_util.tree_leaves_with_path(loaded.params):
         if not bool(jnp.all(jnp.isfinite(leaf))):
@@ -369,13 +384,6 @@ def _checked_values(loaded: LoadedModel) -> LoadedModel:
     s = loaded.meta.get("sigma_scale")
     if not (isinstance(s, float) and math.isfinite(s) and s > 0):
         raise InputError(f"{where}: calibration sigma_scale must be a positive finite number, got {s}")
-    nov = loaded.meta.get("novelty")
-    if nov is not None:
-        arrays = (nov.mean, nov.precision, nov.median, nov.alpha)
-        if not all(np.all(np.isfinite(np.asarray(a, np.float64))) for a in arrays) or not (
-                float(nov.median) > 0 and 0 <= float(nov.alpha) <= 10):
-            raise InputError(f"{where}: calibration novelty term is invalid (NaN/inf values, median <= 0 or "
-                             f"alpha outside [0, 10])")
     return loaded
 
 
@@ -395,9 +403,7 @@ def _verify_metrics(d: pathlib.Path) -> None:
 
 
 def _abstract_state(cfg: configs.Config):
-    from imupose.training import train  # circular at import time: train uses this module
-
-    return jax.eval_shape(lambda k: train.create_train_state(k, cfg), jax.random.key(0))
+    return jax.eval_shape(lambda k: state_lib.create_train_state(k, cfg), jax.random.key(0))
 
 
 def _load_orbax(d: pathlib.Path, *, root: pathlib.Path, step: int | None = None) -> LoadedModel:
@@ -458,8 +464,6 @@ def _load_npz(d: pathlib.Path) -> LoadedModel:
     except OSError as e:
         raise InputError(f"{d / 'params.npz'}: cannot read the weights ({type(e).__name__}: {e})") from None
     params = _unflatten({k: jnp.asarray(v, jnp.float32) for k, v in flat.items()})
-    from imupose.network import model
-
     expected = jax.eval_shape(lambda k: model.init(k, cfg.model, impl=_impl_of(params)), jax.random.key(0))
     got = jax.tree.map(lambda a: a.shape, params)
     if jax.tree.map(lambda a: a.shape, expected) != got:
@@ -474,8 +478,6 @@ def _load_npz(d: pathlib.Path) -> LoadedModel:
 
 
 def _impl_of(params) -> str:
-    from imupose.network import model
-
     return model.detect_impl(params)
 
 
@@ -522,8 +524,9 @@ def save_joint_angle_std(path_or_name, std) -> pathlib.Path:
 def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     """Stores a fitted sigma scale in the model directory's calibration.json; returns that file.
 
-    `novelty` (an `imupose.inference.novelty.InputNovelty` fitted jointly with `s`) is stored with it; without it a
-    previously stored one is removed, since its exponent belongs to the scale it was fitted with.
+    `novelty` (an `imupose.inference.novelty.InputNovelty` fitted jointly with `s`; only its `to_dict()` is used)
+    is stored with it; without it a previously stored one is removed, since its exponent belongs to the scale
+    it was fitted with.
     """
     s = float(s)
     if not (math.isfinite(s) and s > 0):
@@ -532,7 +535,7 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     if d.name.isdigit() and (d.parent / "config.json").is_file():  # a step dir: WORKDIR/ckpt/<step>
         d = d.parent
     if d.name == CKPT_SUBDIR and not (d / CKPT_SUBDIR).is_dir() and not (d / "params.npz").is_file():
-        d = d.parent  # the workdir, where load_model looks first
+        d = d.parent  # the workdir, where load_weights looks first
     f = d / "calibration.json"
     data = fileio.read_json(f, "a calibration JSON file", expect=dict) if f.is_file() else {}
     data["sigma_scale"] = s
@@ -567,7 +570,7 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
     """Writes a small self-contained shipped-weights directory from a trained model.
 
     Args:
-      workdir: anything `load_model` accepts (its best checkpoint is exported).
+      workdir: anything `load_weights` accepts (its best checkpoint is exported).
       out_dir: directory to write (created; existing files are replaced): params.npz (params cast to
         `dtype`), config.json, meta.json, README.md (model card stub) and calibration.json if calibrated.
       dtype: storage dtype, "float16" (default, half the size) or "float32" (npz cannot hold bfloat16).
@@ -577,7 +580,7 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
     """
     if dtype not in ("float16", "float32"):
         raise ValueError(f"export dtype must be float16 or float32, got {dtype!r}")
-    loaded = load_model(workdir)
+    loaded = load_weights(workdir)
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     flat = {k: np.asarray(v).astype(dtype) for k, v in _flatten(jax.device_get(loaded.params)).items()}
@@ -585,8 +588,6 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
     np.savez_compressed(tmp, **flat)
     tmp.replace(out / "params.npz")
     fileio.write_text_atomic(out / "config.json", configs.to_json(loaded.config))
-    from imupose.core.version import __version__
-    from imupose.network import model
 
     meta = {
         "format": SHIPPED_FORMAT, "dtype": dtype, "step": loaded.meta.get("step"),

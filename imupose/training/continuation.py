@@ -83,7 +83,7 @@ def continue_state(state_like, source) -> Continued:
             state, step, meta = got
             return Continued(state, "state", step, str(root), int(meta.get("epoch", 0)),
                              int(meta.get("batch_in_epoch", 0)))
-    loaded = checkpoint.load_model(source)
+    loaded = checkpoint.load_weights(source)
     want = jax.tree.map(jnp.shape, state_like.params)
     have = jax.tree.map(jnp.shape, loaded.params)
     if jax.tree.structure(want) != jax.tree.structure(have) or want != have:

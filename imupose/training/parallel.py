@@ -9,7 +9,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from imupose.training import train
+from imupose.training import step as step_lib
 
 log = logging.getLogger(__name__)
 
@@ -87,14 +87,14 @@ def replicate(tree, mesh: Mesh):
 
 
 def sharded_train_step(mesh: Mesh, *, donate: bool = True):
-    """`train.train_step` (unchanged, pure) jitted for `mesh`: state and key replicated, batch split by rows.
+    """`step.train_step` (unchanged, pure) jitted for `mesh`: state and key replicated, batch split by rows.
 
     XLA inserts the all-reduce of the gradients (the loss is a mean over the batch). With partitionable
     threefry (JAX's default) the dropout masks do not depend on the sharding, so one step gives the same
     result as on one device (tests/test_parallel.py).
     """
     rep, rows = replicated(mesh), batch_sharded(mesh)
-    return jax.jit(train.train_step, in_shardings=(rep, rows, rep), out_shardings=(rep, rep),
+    return jax.jit(step_lib.train_step, in_shardings=(rep, rows, rep), out_shardings=(rep, rep),
                    donate_argnums=0 if donate else ())
 
 

@@ -1,10 +1,9 @@
-"""Training: Gaussian NLL (eq. 6), the jitted train/eval steps and the resumable training loop."""
+"""The resumable training loop: early stopping, evaluation, checkpointing, Ctrl-C handling (`imupose train`)."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
 import json
 import logging
 import math
@@ -15,217 +14,22 @@ import sys
 import threading
 import time
 import warnings
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-from flax.training import train_state
 from tqdm import tqdm
 
-from imupose.training import checkpoint, workdir_lock
 from imupose.core import configs, limits
-from imupose.geometry import features, rotations
-from imupose.network import model
-from imupose.data.batch import Batch
 from imupose.core.errors import InputError
+from imupose.data import pipeline as data_lib
+from imupose.training import checkpoint, continuation, parallel, workdir_lock
+from imupose.training import state as state_lib
+from imupose.training import step as step_lib
 
 log = logging.getLogger(__name__)
 
-TrainState = train_state.TrainState
 LOG_EVERY = 100  # steps between "train" lines in metrics.jsonl (evaluations always log)
-
-
-# ----------------------------------------------------------------------------- losses
-
-
-def _masked_sum(per_component: jax.Array, mask: jax.Array) -> jax.Array:
-    """(B,) sum over valid frames and components of a (B, T, C) array."""
-    return jnp.sum(jnp.sum(per_component, axis=-1) * mask, axis=-1)
-
-
-def nll_per_sequence(mean, sigma, y, mask) -> jax.Array:
-    """(B,) eq. 6 for each subsequence: sum over valid frames t and components j of
-    (y - mu)^2 / sigma^2 + ln sigma^2."""
-    z = (y - mean) / sigma
-    return _masked_sum(z * z + 2.0 * jnp.log(sigma), mask)
-
-
-def gaussian_nll(mean: jax.Array, sigma: jax.Array, y: jax.Array, mask: jax.Array) -> jax.Array:
-    """Gaussian negative log-likelihood with diagonal covariance, as the training loss.
-
-    Per subsequence the sum over its valid frames and all components of (y - mu)^2 / sigma^2 + ln sigma^2
-    (the constant ln 2 pi and the factor 1/2 are dropped, as in the paper), then the mean over the batch.
-    The scale (sum over frames, not mean) is the paper's; it matters because gradients are clipped to
-    global norm 1.
-
-    Args:
-      mean, sigma, y: (B, T, O) float32; sigma > 0.
-      mask: (B, T) float32, 1 for valid frames.
-
-    Returns:
-      () float32 loss.
-
-    References:
-      Butt et al. 2021, eq. 6.
-    """
-    return jnp.mean(nll_per_sequence(mean, sigma, y, mask))
-
-
-def aux_loss(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
-    """Auxiliary rate reconstruction: squared error summed over valid frames and components, mean over
-    the batch (the same scale as `gaussian_nll`)."""
-    d = pred - target
-    return jnp.mean(_masked_sum(d * d, mask))
-
-
-# ----------------------------------------------------------------------------- state and steps
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelFn:
-    """`TrainState.apply_fn`: model.apply bound to the model config, plus the loss settings.
-
-    A frozen dataclass (hashable, equal by value) rather than a closure, so the static part of the state
-    compares equal across restores and runs and the jitted step is traced once; the step reads the aux
-    weight from it, which keeps `train_step(state, batch, key)` a pure function of its arguments.
-    """
-
-    model: configs.ModelConfig
-    aux_weight: float = 1.0
-
-    def __call__(self, params, x, **kwargs) -> model.ModelOutput:
-        return model.apply(params, x, config=self.model, **kwargs)
-
-
-def make_optimizer(tc: configs.TrainConfig) -> optax.GradientTransformation:
-    """clip_by_global_norm(clip_norm) then Adam with a staircase exponential learning-rate decay."""
-    return _optimizer(tc.learning_rate, tc.decay_rate, tc.decay_steps, tc.clip_norm)
-
-
-@functools.cache
-def _optimizer(lr: float, decay_rate: float, decay_steps: int, clip_norm: float) -> optax.GradientTransformation:
-    # One object per setting: `tx` is static in the TrainState, so runs with equal optimizer settings
-    # (a resumed run, tests) share the jitted step instead of recompiling it.
-    tc = configs.TrainConfig(learning_rate=lr, decay_rate=decay_rate, decay_steps=decay_steps, clip_norm=clip_norm)
-    return optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate_schedule(tc)))
-
-
-def learning_rate_schedule(tc: configs.TrainConfig) -> optax.Schedule:
-    """lr * decay_rate ** floor(step / decay_steps) (paper: 1e-3, 0.9 every 5000 steps)."""
-    base = optax.exponential_decay(
-        init_value=tc.learning_rate, transition_steps=tc.decay_steps, decay_rate=tc.decay_rate, staircase=True
-    )
-    # optax mixes the int32 count with Python floats, which strict dtype promotion rejects.
-    return lambda count: base(jnp.asarray(count, jnp.float32))
-
-
-def create_train_state(key: jax.Array, cfg: configs.Config) -> TrainState:
-    """Fresh parameters (`model.init`) and optimizer state for `cfg`."""
-    params = model.init(key, cfg.model)
-    fn = ModelFn(cfg.model, float(cfg.train.aux_weight))
-    return TrainState.create(apply_fn=fn, params=params, tx=make_optimizer(cfg.train))
-
-
-def _loss(params, apply_fn: ModelFn, batch: Batch, key: jax.Array):
-    out = apply_fn(params, batch.x, deterministic=False, key=key, mask=batch.mask)
-    nll = gaussian_nll(out.mean, out.sigma, batch.y, batch.mask)
-    loss = nll
-    metrics = {"nll": nll}
-    if out.aux is not None:
-        a = aux_loss(out.aux, batch.aux, batch.mask)
-        loss = loss + apply_fn.aux_weight * a
-        metrics["aux_loss"] = a
-    err = (out.mean - batch.y) ** 2
-    frames = jnp.maximum(jnp.sum(batch.mask), 1.0)
-    metrics["mse"] = jnp.sum(_masked_sum(err, batch.mask)) / (frames * err.shape[-1])
-    metrics["loss"] = loss
-    return loss, metrics
-
-
-def train_step(state: TrainState, batch: Batch, key: jax.Array) -> tuple[TrainState, dict]:
-    """One optimizer step; pure, so the caller jits it once (`donate_argnums=0`) and may shard the batch.
-
-    Args:
-      state: from `create_train_state` (its apply_fn carries the config).
-      batch: a training `Batch`.
-      key: the run's dropout key; the per-step key is fold_in(key, state.step), so a resumed run
-        reproduces the dropout masks of an uninterrupted one.
-
-    Returns:
-      (new state, metrics: loss, nll, mse, grad_norm[, aux_loss], scalars on device).
-    """
-    step_key = jax.random.fold_in(key, state.step)
-    grads, metrics = jax.grad(_loss, has_aux=True)(state.params, state.apply_fn, batch, step_key)
-    metrics["grad_norm"] = optax.tree.norm(grads)
-    # optax (adam's bias correction, schedules) mixes int32 step counts with Python floats, which the
-    # tests' strict promotion rejects; the update itself is all float32, so allow standard promotion here.
-    with jax.numpy_dtype_promotion("standard"):
-        state = state.apply_gradients(grads=grads)
-    return state, metrics
-
-
-def eval_step(params, batch: Batch, config: configs.Config) -> dict:
-    """Sums over one validation batch, so that batches aggregate exactly (see `summarize_eval`).
-
-    Args:
-      params: model parameters.
-      batch: a `Batch` (rows with an all-zero mask are ignored).
-      config: the run config (static under jit).
-
-    Returns:
-      dict of () float32 sums: nll_sum (eq. 6 per sequence, summed), aux_sum, se_sum (squared error),
-      angle_sum_deg (geodesic angle between decoded predicted and true joint rotations, degrees), sequences,
-      frames, components (frames x O), joint_frames.
-    """
-    out = model.apply(params, batch.x, config=config.model, deterministic=True, mask=batch.mask)
-    mask = batch.mask
-    rows = (jnp.sum(mask, axis=-1) > 0).astype(jnp.float32)
-    frames = jnp.sum(mask)
-    sums = {
-        "nll_sum": jnp.sum(nll_per_sequence(out.mean, out.sigma, batch.y, mask) * rows),
-        "se_sum": jnp.sum(_masked_sum((out.mean - batch.y) ** 2, mask)),
-        "sequences": jnp.sum(rows),
-        "frames": frames,
-        "components": frames * out.mean.shape[-1],
-    }
-    if out.aux is not None:
-        sums["aux_sum"] = jnp.sum(_masked_sum((out.aux - batch.aux) ** 2, mask) * rows)
-    kind = config.data.output_kind
-    ang = rotations.geodesic_angle(features.targets_to_rotations(out.mean, kind),
-                                   features.targets_to_rotations(batch.y, kind))  # (B, T, J)
-    sums["angle_sum_deg"] = jnp.sum(_masked_sum(jnp.degrees(ang), mask))
-    sums["joint_frames"] = frames * ang.shape[-1]
-    return sums
-
-
-def summarize_eval(sums: dict, config: configs.Config) -> dict:
-    """Aggregated sums -> val_loss (NLL per sequence + aux weight x aux, the training scale), nll, mse
-    (per component), mpjae_deg (mean geodesic joint angle, degrees)."""
-    n = max(float(sums["sequences"]), 1.0)
-    out = {"nll": float(sums["nll_sum"]) / n, "mse": float(sums["se_sum"]) / max(float(sums["components"]), 1.0)}
-    loss = out["nll"]
-    if "aux_sum" in sums:
-        out["aux_loss"] = float(sums["aux_sum"]) / n
-        loss += config.train.aux_weight * out["aux_loss"]
-    out["val_loss"] = loss
-    out["mpjae_deg"] = float(sums["angle_sum_deg"]) / max(float(sums["joint_frames"]), 1.0)
-    return out
-
-
-def evaluate(eval_fn, params, batches, config: configs.Config) -> dict:
-    """Runs the jitted `eval_step` over batches and aggregates exactly."""
-    total: dict[str, Any] = {}
-    for b in batches:
-        s = eval_fn(params, b, config)
-        total = s if not total else jax.tree.map(jnp.add, total, s)
-    if not total:
-        raise InputError("no validation data: the source's val split is empty")
-    return summarize_eval(jax.device_get(total), config)
-
-
-# ----------------------------------------------------------------------------- the loop
 
 
 @dataclasses.dataclass
@@ -260,8 +64,8 @@ def _progress_from_meta(meta: dict) -> _Progress:
     )
 
 
-def _init_params_from(state: TrainState, init_from) -> TrainState:
-    loaded = checkpoint.load_model(init_from)
+def _init_params_from(state: state_lib.TrainState, init_from) -> state_lib.TrainState:
+    loaded = checkpoint.load_weights(init_from)
     want = jax.tree.map(jnp.shape, state.params)
     got = jax.tree.map(jnp.shape, loaded.params)
     if jax.tree.structure(want) != jax.tree.structure(got) or want != got:
@@ -356,7 +160,7 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
       workdir: output directory (see `imupose.training.checkpoint` for the layout).
       source: data source with train_epoch(epoch, start), num_train_batches(), make_batch(key, raw, augment),
         val_batches().
-      init_from: a checkpoint (anything `checkpoint.load_model` accepts) whose params start a fresh run
+      init_from: a checkpoint (anything `checkpoint.load_weights` accepts) whose params start a fresh run
         (fine-tuning: fresh Adam state, step 0, the learning rate from its start); ignored with a warning when
         WORKDIR already has checkpoints to resume from.
       continue_from: a training workdir or exported weights this run continues (`continuation.continue_state`:
@@ -374,16 +178,14 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
     key = jax.random.key(tc.seed)
     init_key, data_key, dropout_key = jax.random.split(key, 3)
     del key
-    state = create_train_state(init_key, cfg)
+    state = state_lib.create_train_state(init_key, cfg)
     # Data-parallel over all devices when there are several and the batch divides evenly (imupose.training.parallel;
     # IMUPOSE_DATA_PARALLEL=0 turns it off); the step function itself is the same pure `train_step`.
-    from imupose.training import parallel  # lazy: parallel imports this module
-
-    step_fn = parallel.train_step_for(tc.batch_size) or _TRAIN_STEP
+    step_fn = parallel.train_step_for(tc.batch_size) or step_lib.TRAIN_STEP
     # Evaluation does not depend on the training settings: normalise them so that runs differing only
     # in limits share one compiled eval step.
     eval_cfg = dataclasses.replace(cfg, train=configs.TrainConfig())
-    schedule = learning_rate_schedule(tc)
+    schedule = state_lib.learning_rate_schedule(tc)
     num_batches = source.num_train_batches()
     if num_batches <= 0:
         raise InputError("no training batches: the source's train split is empty")
@@ -405,8 +207,6 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
                               f"{init_from or continue_from} ignored", stacklevel=2)
             log.info("resuming from %s at step %d (epoch %d, batch %d)", workdir, latest, p.epoch, p.batch_in_epoch)
         elif continue_from is not None:
-            from imupose.training import continuation
-
             c = continuation.continue_state(state, continue_from)
             state = c.state
             p.epoch, p.batch_in_epoch = c.epoch, c.batch_in_epoch
@@ -425,7 +225,7 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
         def do_eval() -> bool:
             """Evaluates, logs, checkpoints; True when early stopping triggers."""
             nonlocal last, last_saved, t_last, step_last
-            last = evaluate(_eval_fn(eval_cfg), state.params, val_batches, cfg)
+            last = step_lib.evaluate(step_lib.eval_fn(eval_cfg), state.params, val_batches, cfg)
             p.evals += 1
             if last["val_loss"] < p.best_val_loss:
                 p.best_val_loss, p.best_step, p.bad_evals = last["val_loss"], step, 0
@@ -514,14 +314,6 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
     }
 
 
-_TRAIN_STEP = jax.jit(train_step, donate_argnums=0)
-_EVAL_STEP = jax.jit(eval_step, static_argnames="config")
-
-
-def _eval_fn(eval_cfg: configs.Config):
-    return lambda params, batch, _config: _EVAL_STEP(params, batch, eval_cfg)
-
-
 def _mean_metrics(ms: list[dict]) -> dict:
     if not ms:
         return {}
@@ -531,10 +323,6 @@ def _mean_metrics(ms: list[dict]) -> dict:
 
 def run_training(cfg: configs.Config, workdir, data=None, init_from=None, continue_from=None) -> dict:
     """`imupose train`: builds the data source (a bank path, or None = procedural motion) and trains."""
-    # Lazy: the data pipeline pulls in the synthesis modules.
-    from imupose.data import pipeline as data_lib
-    from imupose.training import parallel
-
     parallel.maybe_initialize_distributed()  # multi-host runs (IMUPOSE_DISTRIBUTED=1), before any computation
     if init_from is not None and continue_from is not None:
         raise InputError("--init-from and --continue-from: give one (fine-tune from weights, or continue a run)")

@@ -7,6 +7,7 @@ import numpy as np
 
 from imupose.core import configs
 from imupose.network import model
+from imupose.inference import loading
 from imupose.training import checkpoint
 
 
@@ -18,5 +19,5 @@ def write_untrained_model(out, cfg: configs.Config, seed: int = 0) -> pathlib.Pa
     flat = checkpoint._flatten(jax.device_get(params))
     np.savez(out / "params.npz", **{k: np.asarray(v) for k, v in flat.items()})
     (out / "config.json").write_text(configs.to_json(cfg))
-    checkpoint.load_model(out)
+    loading.load_model(out)
     return out
