@@ -7,6 +7,7 @@ import numpy as np
 
 from imupose.geometry import rate, rotations
 from imupose.inference import rates, stream
+from imupose.inference.confidence import confidence
 
 
 def _slerp_frames(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
@@ -100,7 +101,7 @@ class ResampledStream:
             pose = a.pose if u == 0.0 else np.asarray(rotations.so3_log(_slerp_frames(
                 np.asarray(rotations.so3_exp(a.pose)), np.asarray(rotations.so3_exp(b.pose)), u)), np.float32)
             sigma = ((1 - u) * a.sigma + u * b.sigma).astype(np.float32)
-            conf = float(stream._confidence(sigma[None])[0])
+            conf = float(confidence(sigma[None])[0])
             out.append(stream.StreamResult(self._next, pose, sigma, conf, self._received - 1 - self._next,
                                            a.window))
             self._next += 1
