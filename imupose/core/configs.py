@@ -9,7 +9,7 @@ from typing import Any
 
 import jax
 
-from imupose.core import smpl
+from imupose.core import limits, smpl
 
 
 def _static_dataclass(cls):
@@ -357,8 +357,6 @@ def check_memory(cfg: Config, where: str, *, frames: float | None = None, sequen
     Raises:
       InputError: naming the estimate, the budget and IMUPOSE_MEMORY_BUDGET.
     """
-    from imupose.core import limits
-
     m = cfg.model
     limits.check_bytes(4.0 * 4 * param_count(m), where, f"a model of {param_count(m):,} parameters (dense "
                                                         f"{m.dense}, hidden {m.hidden}, {m.num_layers} layers)")
