@@ -12,7 +12,6 @@ import pytest
 from imupose.core.version import __version__
 from imupose.data import bank as bank_lib
 from imupose.inference import loading
-from imupose.training import checkpoint
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TINY = ["--set", "model.dense=16", "--set", "model.hidden=8", "--set", "data.window=40", "--set", "data.fps=30",

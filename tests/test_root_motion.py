@@ -5,7 +5,7 @@ import pytest
 
 from imupose.apps import predict
 from imupose.geometry import rotations, root_motion, skeleton
-from imupose.io import amass, bvh, mocap
+from imupose.io import amass, mocap
 from imupose.simulation import synth
 
 
