@@ -14,6 +14,7 @@ import hashlib
 import json
 import pathlib
 
+from imupose.core import fileio
 from imupose.core.errors import InputError
 
 MODEL_MANIFEST = "imupose_model_files.json"
@@ -33,8 +34,6 @@ def sha256(path: pathlib.Path) -> str:
 
 def write_model_manifest(root) -> pathlib.Path:
     """Records size and sha256 of the `MODEL_FILES` present in `root`; returns the record's path."""
-    from imupose.core import fileio
-
     root = pathlib.Path(root)
     files = {rel: {"size": (root / rel).stat().st_size, "sha256": sha256(root / rel)}
              for rel in MODEL_FILES if (root / rel).is_file()}
@@ -49,8 +48,6 @@ def verify_model_files(root) -> None:
       InputError: a recorded file is missing, has another size or checksum, a prediction-changing file was
         added after the record, or the record is unreadable; the message names the file.
     """
-    from imupose.core import fileio
-
     root = pathlib.Path(root)
     m = root / MODEL_MANIFEST
     if not m.is_file():

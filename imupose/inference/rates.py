@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from imupose.core import limits
 from imupose.geometry import features, rate
 from imupose.inference.mc_dropout import Prediction
 
@@ -25,8 +26,6 @@ def sensors_to_model_rate(ori, acc, fps: float, to_fps: float):
     rates are equal."""
     if rate.same_rate(fps, to_fps):
         return np.asarray(ori, np.float32), acc
-    from imupose.core import limits
-
     limits.check_resample(int(np.shape(ori)[0]), fps, to_fps, 6 * 9 * 8, "the recording")
     ori_m = np.asarray(rate.to_rate(np.asarray(ori, np.float32), fps, to_fps), np.float32)
     acc_m = None if acc is None else rate.linear_to_rate(np.asarray(acc, np.float32), fps, to_fps)
