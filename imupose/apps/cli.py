@@ -160,7 +160,7 @@ def _cmd_predict(a):
 
 
 def _cmd_view(a):
-    from imupose.apps import view
+    from imupose.apps import view  # lazy: CLI start-up imports no JAX
 
     view.run_view(a.prediction, truth=a.truth, truth_clip=a.truth_clip, port=a.port)
 
