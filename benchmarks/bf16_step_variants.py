@@ -53,13 +53,13 @@ import sys, time, jax, jax.numpy as jnp, numpy as np
 from imupose.apps import bench
 from imupose.core import configs
 from imupose.network import model
-from imupose.training import train
+from imupose.training import step as step_lib
 BATCH, DTYPE = 16, "bfloat16"
 {prelude}
 cfg = configs.get_config(bench.PAPER["config"], [*bench.PAPER["overrides"], f"model.matmul_dtype={DTYPE}"])
 batch = bench._batch(cfg, BATCH, 300)
 box = {"state": bench._state(cfg)}
-step = jax.jit(train.train_step, donate_argnums=0)
+step = jax.jit(step_lib.train_step, donate_argnums=0)
 key = jax.random.key(1)
 wall, cpu = [], []
 for i in range(5):

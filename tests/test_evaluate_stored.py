@@ -11,7 +11,8 @@ import pytest
 from imupose.apps import cli
 from imupose.core import configs
 from imupose.data import bank as bank_lib, pipeline as data
-from imupose.evaluation import evaluate, metrics, studies
+from imupose.evaluation import evaluate, metrics
+from imupose.inference import loading
 from imupose.inference import mc_dropout as infer
 from imupose.training import checkpoint
 
@@ -36,7 +37,7 @@ def calibrated(tmp_path_factory):
     """An untrained tiny model with a stored calibration: scale 1.7 and an input-novelty term (alpha 0.5)."""
     d = write_untrained_model(tmp_path_factory.mktemp("model"), TINY)
     bank = data.synthetic_bank(TINY, seed=3, n=10)
-    seqs = evaluate.predict_split(checkpoint.load_model(d), data.make_eval_batches(TINY, bank, "val"),
+    seqs = evaluate.predict_split(loading.load_model(d), data.make_eval_batches(TINY, bank, "val"),
                                   mode="offline", mc_samples=1, key=jax.random.key(0))
     _, nov = evaluate.fit_novelty(seqs, 0.5)
     checkpoint.save_sigma_scale(d, 1.7, novelty=nov)
@@ -53,7 +54,7 @@ def bank(monkeypatch):
 def test_stored_block_is_the_sigma_predict_outputs(calibrated, bank):
     """stored_metrics == the metrics of `predict_offline` with the model's stored calibration (what
     `imupose predict` calls), on the same inputs."""
-    loaded = checkpoint.load_model(calibrated)
+    loaded = loading.load_model(calibrated)
     pairs = list(data.make_eval_batches(TINY, bank, "test"))
     seqs = evaluate.predict_split(loaded, pairs, mode="offline", mc_samples=1, key=jax.random.key(0))
     errs, sigs = [], []
@@ -103,7 +104,7 @@ def test_without_a_val_split_the_headline_is_the_stored_one(calibrated, monkeypa
 
 
 def test_studies_evaluate_model_reports_stored(calibrated, bank):
-    res, _ = studies.evaluate_model(checkpoint.load_model(calibrated), bank, "test", mc_samples=1, fit_scale=False)
+    res, _ = evaluate.evaluate_model(loading.load_model(calibrated), bank, "test", mc_samples=1, fit_scale=False)
     assert STORED_KEYS <= set(res["stored"]) and res["stored"]["scale"] == pytest.approx(1.7)
     null = evaluate.null_reasons({"a": {"spearman_sigma_error": float("nan"), "x": float("inf"), "ok": 1.0}})
     assert set(null) == {"a.spearman_sigma_error", "a.x"} and "constant" in null["a.spearman_sigma_error"]

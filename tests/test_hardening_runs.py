@@ -124,10 +124,10 @@ SHARED = pathlib.Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def _floor_holds(pred_npz, model="paper6"):
-    from imupose.training import checkpoint
+    from imupose.inference import loading
 
     d = np.load(pred_npz)
-    std = np.asarray(checkpoint.load_model(model).meta["joint_angle_std"], np.float32)
+    std = np.asarray(loading.load_model(model).meta["joint_angle_std"], np.float32)
     unobserved = ~d["joint_observed"]
     assert unobserved.any()
     assert np.all(d["sigma"][:, unobserved] >= std[unobserved] - 1e-6)
