@@ -46,7 +46,7 @@ def test_continued_run_equals_the_uninterrupted_one(cfg, tmp_path):
     assert _equal(second["state"].opt_state, full["state"].opt_state)  # Adam moments and schedule went on
     rec = [json.loads(line) for line in (tmp_path / "phase2" / "metrics.jsonl").read_text().splitlines()]
     assert rec[0] == {"type": "continued", "from": str(tmp_path / "phase1"), "kind": "state", "step": 6}
-    lr = train.learning_rate_schedule(cfg.train)
+    lr = state_lib.learning_rate_schedule(cfg.train)
     evals = [r for r in rec if r["type"] == "eval"]
     assert evals[-1]["step"] == 12 and evals[-1]["lr"] == pytest.approx(float(lr(12)))  # 1e-3 * 0.9**3
 
