@@ -7,7 +7,7 @@ import pytest
 from helpers.models import write_untrained_model
 from imupose.core import configs
 from imupose.inference import mc_dropout, strided
-from imupose.training import checkpoint
+from imupose.inference import loading
 
 
 @pytest.mark.parametrize("T, past, future, stride", [(1, 5, 3, 4), (37, 10, 4, 5), (200, 130, 30, 20), (9, 0, 0, 1)])
@@ -24,7 +24,7 @@ def test_every_frame_kept_once_with_its_context(T, past, future, stride):
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiny")
-    return checkpoint.load_model(write_untrained_model(d, configs.get_config("tiny")))
+    return loading.load_model(write_untrained_model(d, configs.get_config("tiny")))
 
 
 def test_stride_one_is_the_per_frame_window(tiny):
