@@ -18,8 +18,8 @@ import pathlib
 import numpy as np
 
 from imupose.data import pipeline, subsets
-from imupose.evaluation import evaluate, metrics, studies
-from imupose.training import checkpoint
+from imupose.evaluation import evaluate, metrics
+from imupose.inference import loading
 
 
 def _jerk30(seqs: evaluate.Sequences, fps: float) -> tuple[float, float]:
@@ -55,9 +55,9 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    model = checkpoint.load_model(a.checkpoint)
+    model = loading.load_model(a.checkpoint)
     bank = subsets.limit(pipeline.open_bank(a.bank), a.clips, splits=("test",))
-    _, seqs = studies.evaluate_model(model, bank, "test", mc_samples=a.mc, fit_scale=False, seed=a.seed)
+    _, seqs = evaluate.evaluate_model(model, bank, "test", mc_samples=a.mc, fit_scale=False, seed=a.seed)
     fps = float(bank.fps)
     out = {"checkpoint": str(a.checkpoint), "bank": a.bank, "clips": a.clips, "mc_samples": a.mc, "fps": fps,
            "raw": score(seqs, model, fps), "smoothed": {}}
