@@ -34,10 +34,9 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
-from imupose.core import errors, fileio, limits
+from imupose.core import errors, fileio, limits, smpl
 from imupose.data.batch import RawBatch
 from imupose.geometry import rotations_np
-from imupose.geometry import skeleton as smpl
 from imupose.io import archives, mocap
 from imupose.io.motion import Motion
 

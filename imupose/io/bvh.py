@@ -8,8 +8,8 @@ import re
 
 import numpy as np
 
-from imupose.core import errors, fileio
-from imupose.geometry import rotations_np, skeleton
+from imupose.core import errors, fileio, smpl
+from imupose.geometry import rotations_np
 
 _AXES = rotations_np.AXES
 _ROT_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -303,16 +303,16 @@ _SMPL_END_SITES = {  # leaf joint -> End Site offset (m), pointing along the seg
 def write_smpl_bvh(motion, path: str | os.PathLike, *, order: str = "ZXY") -> None:
     """Writes a `Motion` as a BVH of the SMPL-24 skeleton (neutral offsets, centimetres).
 
-    The rest pose is the SMPL T-pose (Y up, facing +Z); joint names are `skeleton.JOINT_NAMES`,
+    The rest pose is the SMPL T-pose (Y up, facing +Z); joint names are `smpl.JOINT_NAMES`,
     so `retarget` reads it back with skeleton `smpl` (or `auto`). The root carries the six
     channels Xposition Yposition Zposition + rotations, its OFFSET is zero and its position
     channels hold the absolute pelvis position (offsets[0] + trans), as Blender expects.
     """
     rot = np.asarray(motion.rot, np.float64)
     T = rot.shape[0]
-    offsets = np.asarray(skeleton.OFFSETS, np.float64) * 100.0
-    parents = skeleton.PARENTS
-    names = skeleton.JOINT_NAMES
+    offsets = np.asarray(smpl.OFFSETS, np.float64) * 100.0
+    parents = smpl.PARENTS
+    names = smpl.JOINT_NAMES
     trans = np.zeros((T, 3)) if motion.trans is None else np.asarray(motion.trans, np.float64)
     root_pos = (offsets[0] + trans * 100.0)
     rot_names = " ".join(f"{a}rotation" for a in order)
