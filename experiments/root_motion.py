@@ -40,9 +40,12 @@ def actor_leg_lengths(names: list[str]) -> dict[str, float]:
     wanted = set(names)
     tars = sorted({n.split(":", 1)[0] for n in names if ":" in n})
     out = {}
-    for m in archives.iter_members(tars):
+    files = [n for n in names if ":" not in n]  # clips prepared from loose BVH files
+    for m in archives.iter_members(tars + files):
         if getattr(m, "name", None) in wanted:
             sk = bvh.parse_bvh(m.data, m.name).skeleton
+            if not all(j in sk.names for j in ("LowerLeg_L", "Foot_L")):
+                continue  # not a Bandai skeleton: no leg-length ratio (scaled rows are NaN)
             leg = sum(float(np.linalg.norm(sk.offsets[sk.index(j)])) for j in ("LowerLeg_L", "Foot_L"))
             out[m.name] = leg / 100.0  # cm -> m
     return out

@@ -90,3 +90,33 @@ def test_json_output_has_the_amass_keys(tmp_path):
     obj = json.loads(predict.write_prediction(pred, tmp_path / "x.json").read_text())
     assert np.asarray(obj["poses"]).shape == (30, 72) and obj["gender"] == "neutral"
     assert np.asarray(obj["trans"]).shape == (30, 3) and obj["mocap_framerate"] == 60.0
+
+
+def test_root_motion_experiment_on_a_small_bank(content_bank, tmp_path):
+    import importlib.util
+    import json
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "root_motion.py"
+    spec = importlib.util.spec_from_file_location("experiments_root_motion", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main(["--bank", str(content_bank), "--workdir", str(tmp_path), "--checkpoint", ""])
+    res = json.loads((tmp_path / "results.json").read_text())
+    alls = res["truth_pose"]["all"]  # the test split's walk and run clips
+    assert alls["clips"] >= 1 and 0 <= alls["raw_drift_per_10m"] < 10 and 0.3 < alls["raw_path_ratio"] < 2
+    assert "predicted_pose" not in res and "| truth pose | all |" in (tmp_path / "table.md").read_text()
+
+
+def test_view_truth_from_a_bank_clip(content_bank):
+    from imupose.apps import view
+    from imupose.core.errors import InputError
+
+    by_index = view.load_truth(content_bank, "0")
+    assert by_index.sigma_deg is None and by_index.pos.shape[1:] == (24, 3)
+    by_name = view.load_truth(content_bank, "run_x")
+    assert "run_x" in by_name.name
+    with pytest.raises(InputError):
+        view.load_truth(content_bank, "no-such-clip")
+    with pytest.raises(InputError):
+        view.load_truth(content_bank, "999")
