@@ -152,7 +152,9 @@ class Served:
         t0 = time.time()
         while self.url is None and time.time() - t0 < 180 and self.p.poll() is None:
             time.sleep(0.1)
-        assert self.url, "no URL printed:\n" + "".join(self.lines)
+        if self.url is None:
+            self.stop()  # leave no server behind
+            pytest.fail("no URL printed:\n" + "".join(self.lines))
 
     def _read(self):
         for line in self.p.stdout:
