@@ -326,9 +326,11 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None, contin
     parallel.maybe_initialize_distributed()  # multi-host runs (IMUPOSE_DISTRIBUTED=1), before any computation
     if init_from is not None and continue_from is not None:
         raise InputError("--init-from and --continue-from: give one (fine-tune from weights, or continue a run)")
-    for given in (init_from, continue_from):
-        if given is not None and not checkpoint.ckpt_dir(workdir).is_dir():
-            checkpoint.resolve(given)  # a bad source fails before anything is written to WORKDIR
+    if not checkpoint.ckpt_dir(workdir).is_dir():  # a bad source fails before anything is written to WORKDIR
+        if init_from is not None:
+            checkpoint.load_model(init_from)
+        if continue_from is not None:
+            checkpoint.resolve(continue_from)
     source = data_lib.make_source(cfg, data)
     workdir = pathlib.Path(workdir)
     created = not workdir.exists()
