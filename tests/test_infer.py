@@ -129,6 +129,7 @@ def test_real_model_online_matches_window():
     np.testing.assert_allclose(full.mean, off.mean[0], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_no_retrace_for_same_config(fake):
     cfg = dataclasses.replace(configs.get_config("tiny").model, dense=8, hidden=4)
     params = pytest.importorskip("imupose.network.model").init(jax.random.key(0), cfg)

@@ -41,6 +41,7 @@ def test_follows_confident_measurements_closely():
         smoothing.rts_smooth(truth, truth[:, :1], 60.0)
 
 
+@pytest.mark.slow
 def test_predict_and_evaluate_smooth(tmp_path, monkeypatch):
     """`imupose predict --smooth`: same frames, less jerk, the posterior sigma as sigma; `evaluate --smooth`
     scores the smoothed predictions (jerk lower than unsmoothed, stored block present)."""

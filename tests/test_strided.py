@@ -27,6 +27,7 @@ def tiny(tmp_path_factory):
     return loading.load_model(write_untrained_model(d, configs.get_config("tiny")))
 
 
+@pytest.mark.slow
 def test_stride_one_is_the_per_frame_window(tiny):
     x = np.random.default_rng(0).normal(0, 0.5, (45, tiny.config.model.input_dim)).astype(np.float32)
     a = mc_dropout.predict_online(tiny, x, key=None, num_samples=1, past=12, future=5)

@@ -85,6 +85,7 @@ def test_eval_step_aggregates_exactly(cfg):
     assert 1.0 < a["mpjae_deg"] < 180.0  # an untrained model is far from the targets
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_end_to_end(cfg, tmp_path):
     src = FakeSource(cfg, n_train=7)
     res = train.train_and_evaluate(cfg, tmp_path, src)
@@ -108,6 +109,7 @@ def test_train_and_evaluate_end_to_end(cfg, tmp_path):
     assert (meta["epoch"], meta["batch_in_epoch"]) == (1, 5)
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted(cfg, tmp_path):
     full_cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_epochs=10))
     src = FakeSource(full_cfg)
