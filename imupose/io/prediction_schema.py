@@ -42,10 +42,10 @@ FIELDS: dict[str, Field] = {
     "input_distance": Field(("T",), "float32", "1", "distance of the frame's input from the calibration inputs "
                             "(1 = typical, > 2 rare in-domain); NaN when the model has no novelty calibration",
                             nullable=True),
-    "sensor_present": Field((6,), "bool", "-", "per sensor position (left/right forearm, left/right lower leg, "
-                            "head, pelvis): False where the recording had no sensor"),
-    "joint_observed": Field((15,), "bool", "-", "per predicted joint: False where no present sensor constrains it; "
-                            "there `sigma` is at least the joint's angle std over the training data"),
+    "sensor_present": Field((6,), "bool", "-", "False where the recording had no sensor (a stand-in input), "
+                            "`skeleton.SENSOR_NAMES` order"),
+    "joint_observed": Field((15,), "bool", "-", "False where no present sensor constrains the joint (its sigma is "
+                            "then at least the joint's angle std over the training data)"),
     "fps": Field((), "float64", "Hz", "frame rate of every T axis: the recording's (the model's own rate may "
                  "differ, `info.model_fps`)"),
     "poses": Field(("T", 72), "float32", "rad", "AMASS layout: root orientation (Z-up world) then the 23 body "
@@ -55,10 +55,6 @@ FIELDS: dict[str, Field] = {
     "betas": Field((10,), "float32", "-", "SMPL shape: zeros (neutral)"),
     "gender": Field((), "str", "-", "\"neutral\""),
     "mocap_framerate": Field((), "float64", "Hz", "AMASS name for `fps`"),
-    "sensor_present": Field((6,), "bool", "-", "False where the recording had no sensor (a stand-in input), "
-                            "`skeleton.SENSOR_NAMES` order"),
-    "joint_observed": Field((15,), "bool", "-", "False where no present sensor constrains the joint (its sigma is "
-                            "then at least the joint's angle std over the training data)"),
     "joint_names": Field((24,), "str", "-", "SMPL-24 joint names, `pose` order"),
     "predicted_joints": Field((15,), "int32", "-", "indices into the 24 joints of the 15 `sigma` rows"),
     "info": Field((), "object", "-", "settings: checkpoint, input, mode, window (frames at the model's rate), "
