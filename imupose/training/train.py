@@ -328,7 +328,7 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None, contin
         raise InputError("--init-from and --continue-from: give one (fine-tune from weights, or continue a run)")
     if not checkpoint.ckpt_dir(workdir).is_dir():  # a bad source fails before anything is written to WORKDIR
         if init_from is not None:
-            checkpoint.load_model(init_from)
+            checkpoint.load_weights(init_from)
         if continue_from is not None:
             checkpoint.resolve(continue_from)
     source = data_lib.make_source(cfg, data)
