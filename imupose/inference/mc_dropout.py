@@ -224,6 +224,19 @@ def predict_offline(
     return calibrated_prediction(means, sigmas, cal, x)
 
 
+def pad_windows(chunk: int, idx: np.ndarray, valid: np.ndarray, pos: np.ndarray):
+    """Pads the window rows to a multiple of `chunk` by repeating the first window (its outputs are dropped).
+
+    Args: idx (W, L) frame indices, valid (W, L) mask, pos (W,) the output frame's position in its window.
+    Returns: (idx, valid float32, pos int32), each with W rounded up to a multiple of `chunk` rows.
+    """
+    pad = -idx.shape[0] % chunk
+    idx = np.concatenate([idx, np.repeat(idx[:1], pad, axis=0)])
+    valid = np.concatenate([valid, np.repeat(valid[:1], pad, axis=0)]).astype(np.float32)
+    pos = np.concatenate([pos, np.repeat(pos[:1], pad)]).astype(np.int32)
+    return idx, valid, pos
+
+
 def window_indices(num_frames: int, past: int, future: int, length: int | None = None):
     """Left-aligned sliding windows [t - past, t + future], clipped to the sequence.
 
@@ -284,12 +297,9 @@ def predict_online(
     L = min(past + future + 1, bucket_length(min(past + future + 1, T)))
     idx, valid, pos = window_indices(T, past, future, length=L)
     C = max(1, min(chunk, bucket_length(T)))
-    pad = -T % C
-    idx = np.concatenate([idx, np.repeat(idx[:1], pad, axis=0)])
-    valid = np.concatenate([valid, np.repeat(valid[:1], pad, axis=0)]).astype(np.float32)
-    pos = np.concatenate([pos, np.repeat(pos[:1], pad)]).astype(np.int32)
+    idx, valid, pos = pad_windows(C, idx, valid, pos)
     means, sigmas = [], []
-    for i, s in enumerate(range(0, T + pad, C)):
+    for i, s in enumerate(range(0, idx.shape[0], C)):
         k = None if key is None else jax.random.fold_in(key, i)
         m, sg = _online_chunk(
             apply_fn, params, x[idx[s : s + C]], valid[s : s + C], pos[s : s + C], k,

@@ -74,12 +74,9 @@ def predict_online_strided(model, x, *, key: jax.Array | None = None, num_sample
     idx, valid, off, _ = strided_windows(T, past, future, stride)
     W = idx.shape[0]
     C = max(1, min(chunk, 1 << (W - 1).bit_length()))  # a power of two up to `chunk`: few compiled shapes
-    pad = -W % C
-    idx = np.concatenate([idx, np.repeat(idx[:1], pad, axis=0)])
-    valid = np.concatenate([valid, np.repeat(valid[:1], pad, axis=0)]).astype(np.float32)
-    off = np.concatenate([off, np.repeat(off[:1], pad)]).astype(np.int32)
+    idx, valid, off = mc.pad_windows(C, idx, valid, off)
     means, sigmas = [], []
-    for i, s in enumerate(range(0, W + pad, C)):
+    for i, s in enumerate(range(0, idx.shape[0], C)):
         k = None if key is None else jax.random.fold_in(key, i)
         m, sg = _strided_chunk(apply_fn, params, x[idx[s : s + C]], valid[s : s + C], off[s : s + C], k,
                                num_samples=num_samples, stride=stride)
