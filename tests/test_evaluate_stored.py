@@ -125,3 +125,43 @@ def test_posture_split_separates_a_constant_offset():
     seqs2 = seqs._replace(mean=[y + wiggle for y in ys])
     split2 = evaluate.posture_split(seqs2, "expmap")
     assert split2["offset_deg"]["all"] == pytest.approx(0.0, abs=1e-4) and split2["residual_deg"]["all"] > 0.3
+
+
+def test_sigma_calibration_stored_skips_the_val_pass(calibrated, bank, monkeypatch, tmp_path):
+    """`--sigma-calibration stored`: only the evaluated split is predicted, the headline is the stored block,
+    and nothing is written into the model folder."""
+    model_dir = shutil.copytree(calibrated, tmp_path / "m")
+    before = {p.name: p.read_bytes() for p in model_dir.iterdir() if p.is_file()}
+    splits = []
+    real = data.make_eval_batches
+    monkeypatch.setattr(data, "make_eval_batches", lambda cfg, b, split, **kw: splits.append(split) or
+                        real(cfg, b, split, **kw))
+    out = tmp_path / "res.json"
+    assert cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mc-samples", "2",
+                     "--mode", "online", "--window", "5,2", "--stride", "3", "--sigma-calibration", "stored",
+                     "--json", str(out)]) == 0
+    assert splits == ["test"]  # no val pass
+    res = _no_nan(out.read_text())
+    assert res["uncertainty_headline"].startswith("stored calibration (--sigma-calibration stored)")
+    assert res["sigma_calibration"] == "stored" and res["sigma_scale_source"] == "stored"
+    for k in ("coverage_1sigma", "nll", "ece"):
+        assert res[k] == pytest.approx(res["stored"][k])
+    assert {p.name: p.read_bytes() for p in model_dir.iterdir() if p.is_file()} == before
+
+
+def test_precision_bfloat16_is_close_to_float32(calibrated, bank, tmp_path):
+    """`--precision bfloat16` runs the bf16 matmuls (recorded in the JSON) and stays within bf16 rounding of
+    float32; an unknown precision is one line, exit 2."""
+    res = {}
+    for prec in ("float32", "bfloat16"):
+        out = tmp_path / f"{prec}.json"
+        assert cli.main(["evaluate", "--checkpoint", str(calibrated), "--data", "BANK", "--mc-samples", "1",
+                         "--sigma-calibration", "stored", "--precision", prec, "--json", str(out)]) == 0
+        res[prec] = _no_nan(out.read_text())
+    assert res["bfloat16"]["precision"] == "bfloat16" and res["float32"]["precision"] == "float32"
+    a, b = res["float32"]["mpjae_deg"]["all"], res["bfloat16"]["mpjae_deg"]["all"]
+    assert a != b and b == pytest.approx(a, rel=2e-2)
+    assert loading.load_model(calibrated, precision="bfloat16").config.model.matmul_dtype == "bfloat16"
+    with pytest.raises(SystemExit) as e:
+        cli.main(["evaluate", "--checkpoint", str(calibrated), "--data", "BANK", "--precision", "float16"])
+    assert e.value.code == 2

@@ -34,6 +34,9 @@ def _window_seconds(text: str) -> tuple[float, float]:
 _WINDOW_HELP = ("online window PAST,FUTURE in frames at the model's rate (default: 2.17 s and 0.5 s, "
                 "i.e. 130,30 for a 60 Hz model, 65,15 for a 30 Hz one)")
 _WINDOW_S_HELP = "online window PAST,FUTURE in seconds (instead of --window; default: 2.17,0.5)"
+_PRECISION_HELP = ("matmul precision of inference: bfloat16 = bf16 matmul inputs with float32 accumulation, ~1.6x "
+                   "faster on CPUs with bf16 matrix units (AMX), results within ~0.02 deg (default: the model's "
+                   "own, float32 for the shipped models)")
 
 
 def _fps_or_source(text: str):
@@ -144,6 +147,7 @@ def _cmd_evaluate(a):
         checkpoint=a.checkpoint, data=a.data, split=a.split, mode=a.mode, window=a.window,
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
         seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride, smooth=a.smooth,
+        sigma_calibration=a.sigma_calibration, precision=a.precision,
     )
 
 
@@ -154,8 +158,7 @@ def _cmd_predict(a):
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
         sensor_map=a.sensor_map, seed=a.seed, stride=a.stride, window_seconds=a.window_seconds, fps=a.fps,
-        smooth=a.smooth,
-        view=a.view, port=a.port,
+        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision,
     )
 
 
@@ -270,6 +273,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--novelty-alpha", type=float, default=None, metavar="A",
                    help="fix the input-novelty exponent (e.g. from cross-content calibration) instead of "
                         "fitting it on val; the scale is still fitted (default: fitted on val)")
+    s.add_argument("--sigma-calibration", default="val", choices=["val", "stored"],
+                   help="val: fit the sigma scale and input-novelty term on the bank's val split (predicts it "
+                        "too); stored: no val pass (about 1/3 of the time), uncertainty as `imupose predict` "
+                        "outputs it")
+    s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording", description="pose + sigma from a sensor recording", formatter_class=_Formatter)
@@ -299,6 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--view", action="store_true",
                    help="--stream: also show the poses live in the browser viewer (needs the [view] extra)")
     s.add_argument("--port", type=int, default=0, help="--view: viewer port on 127.0.0.1 (default 0: a free port)")
+    s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_predict)
 
     s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH", description="the pose in 3D in the browser: a prediction, AMASS npz or BVH", formatter_class=_Formatter)

@@ -293,7 +293,7 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
 def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=None,
                 mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
                 stride=None, *, window_seconds=None, fps=None, view=False, port=0,
-                smooth=False) -> PosePrediction | dict:
+                smooth=False, precision=None) -> PosePrediction | dict:
     """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
 
     The output has one pose per input frame, at the recording's rate: a model trained at another rate gets the
@@ -302,7 +302,8 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     instead (default `rate.ONLINE_WINDOW_S`, 2.17 s and 0.5 s). With `stream`, frames are read line by line from
     `input` (default stdin) at `fps` (default: the model's rate) and one JSON line per input frame is written to
     stdout as soon as it is available (`stream.run_stream`); `mc_samples` defaults to 4 there and to 20 otherwise.
-    With `smooth` (files only), the offline result is smoothed (`smooth_prediction`). With `view` (stream only),
+    `precision` overrides the model's matmul precision (`loading.load_model`; "bfloat16" is faster on CPUs with bf16
+    matrix units). With `smooth` (files only), the offline result is smoothed (`smooth_prediction`). With `view` (stream only),
     the poses are also drawn live in the browser viewer (`imupose.apps.view`, on
     127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM.
     """
@@ -312,7 +313,7 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         raise InputError("--view: only with --stream (for a file, run `imupose view OUT.npz` on the output)")
     if stream:
         return _run_stream(checkpoint, input, window, 4 if mc_samples is None else mc_samples, seed,
-                           calibration, stride, window_seconds, fps, view=view, port=port)
+                           calibration, stride, window_seconds, fps, view=view, port=port, precision=precision)
     mc_samples = 20 if mc_samples is None else mc_samples
     if input is None or input == "-":
         raise InputError("--input: a recording file is required")
@@ -329,7 +330,7 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         warnings.warn(f"--fps {fps:g} ignored: a recording file carries its own rate (--fps is for --stream)")
     # The recording first: its errors need no model, and they are the likelier ones.
     rec = _calibrate(_read_input(input, format, sensor_map), calibration, str(input))
-    loaded = loading.load_model(checkpoint)
+    loaded = loading.load_model(checkpoint, precision=precision)
     model_fps = rates.model_fps(loaded)
     window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds, model_fps) \
         if window is None else tuple(window)
@@ -378,7 +379,7 @@ def novelty_summary(input_distance) -> str:
 
 
 def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride, window_seconds=None,
-                fps=None, view=False, port=0) -> dict:
+                fps=None, view=False, port=0, precision=None) -> dict:
     import sys
 
     infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
@@ -390,7 +391,7 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
 
         viewer = view_lib.Viewer(port, title="imupose live")
     try:
-        loaded = loading.load_model(checkpoint)
+        loaded = loading.load_model(checkpoint, precision=precision)
         if window is None:
             window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds,
                                         rates.model_fps(loaded))

@@ -309,8 +309,9 @@ def compute_metrics(seqs: Sequences, *, output_kind: str, fps: float, sigma_scal
 _UNC_KEYS = ("coverage_1sigma", "coverage_2sigma", "nll", "ece", "spearman_sigma_error", "ause")
 
 
-def _num(v) -> float:
-    return float("nan") if v is None else float(v)
+def _cell(v) -> str:
+    """A 10-wide table cell: the number, or '-' where there is none (e.g. no novelty term was fitted)."""
+    return f"{'-':>10}" if v is None or not np.isfinite(v) else f"{float(v):>10.4f}"
 
 
 def format_table(res: dict) -> str:
@@ -321,7 +322,9 @@ def format_table(res: dict) -> str:
         f"imupose evaluate: {res['checkpoint']} on {res['split']} ({res['sequences']} sequences, "
         f"{res['frames']} frames @ {res['fps']:g} Hz), mode {res['mode']}"
         + (f" window {res['window'][0]},{res['window'][1]}" if res["mode"] == "online" else "")
-        + f", MC samples {res['mc_samples']}, perturb {res['perturb']}",
+        + f", MC samples {res['mc_samples']}, perturb {res['perturb']}"
+        + (f", {res['precision']} matmuls" if res.get("precision", "float32") != "float32" else "")
+        + (f", predicted in {res['predict_seconds']:.0f} s" if res.get("predict_seconds") else ""),
         "",
         f"{'MPJAE (deg)':<28}{'distal':>9}{'tracking':>10}{'other':>9}{'all':>9}",
         f"{'  geodesic':<28}{m['distal']:>9.2f}{m['tracking']:>10.2f}{m['other']:>9.2f}{m['all']:>9.2f}",
@@ -336,10 +339,10 @@ def format_table(res: dict) -> str:
     ]
     st = res.get("stored") or {}
     for k in _UNC_KEYS:
-        b, n, v = (_num(d.get(k)) for d in (before, nov or {}, st))
-        lines.append(f"{'  ' + k:<28}{b:>10.4f}{_num(res[k]):>10.4f}{n:>10.4f}{v:>10.4f}")
+        cells = "".join(_cell(d.get(k)) for d in (before, res, nov or {}, st))
+        lines.append(f"{'  ' + k:<28}{cells}")
     if res.get("uncertainty_headline", "").startswith("stored"):
-        lines.append(f"  (no val split: 'scaled' is the stored calibration, {res['uncertainty_headline']})")
+        lines.append(f"  ('scaled' is the {res['uncertainty_headline']})")
     if nov:
         lines.append(f"{'  input distance':<28}median {nov['distance_median']:.2f}, p90 {nov['distance_p90']:.2f} "
                      "(1 = a typical val frame)")
@@ -519,10 +522,13 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
     return res, seqs
 
 
+SIGMA_CALIBRATIONS = ("val", "stored")
+
+
 def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=None, mc_samples=20,
                  fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
                  store_scale: bool = True, quiet: bool = False, window_seconds=None, stride=None,
-                 smooth: bool = False) -> dict:
+                 smooth: bool = False, sigma_calibration: str = "val", precision: str | None = None) -> dict:
     """`imupose evaluate`: `evaluate_model` of a checkpoint on a bank split; prints a table, writes JSON and
     plots, stores the calibration; returns the result.
 
@@ -547,6 +553,11 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         `predict_split`); None = one window per frame.
       smooth: smooth every predicted sequence as `imupose predict --smooth` does (`smooth_sequences`) before
         any metric (sigma-scaling, `stored`, jerk); offline exp-map models only; nothing is stored then.
+      sigma_calibration: "val" (fit the sigma scale and the input-novelty term on the bank's val split, which is
+        predicted too with the same settings) or "stored" (no val pass, about 1/3 of the time on a 70/20/10
+        bank: the headline uncertainty is the model's stored calibration, sigma as `imupose predict` outputs
+        it; nothing is stored).
+      precision: inference matmul precision (`loading.load_model`); None = the model's own.
     """
     ckpt_name = checkpoint
     if data is None:
@@ -554,6 +565,9 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
     if fps is not None and not (math.isfinite(fps) and fps > 0):
         raise InputError(f"--fps: must be a positive number, got {fps}")
+    if sigma_calibration not in SIGMA_CALIBRATIONS:
+        raise InputError(f"--sigma-calibration: expected one of {', '.join(SIGMA_CALIBRATIONS)}, "
+                         f"got {sigma_calibration!r}")
     if mode not in ("offline", "online"):
         raise InputError(f"--mode: expected offline|online, got {mode!r}")
     if stride is not None and mode != "online":
@@ -561,7 +575,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         stride = None
     if stride is not None and not 1 <= stride <= 100_000:
         raise InputError(f"--stride: must be >= 1 and <= 100000, got {stride}")
-    loaded = loading.load_model(ckpt_name)
+    loaded = loading.load_model(ckpt_name, precision=precision)
     cfg = loaded.config
     bank = data_lib.open_bank(data)
     if not bank.split(split):
@@ -572,11 +586,13 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     if window is None:
         window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds, m_fps)
     stored = float(loaded.meta.get("sigma_scale", 1.0))
-    if not bank.split("val"):
+    use_val = sigma_calibration == "val" and bool(bank.split("val"))
+    if sigma_calibration == "val" and not use_val:
         warnings.warn(f"{data}: no val split; the uncertainty metrics are those of the stored calibration "
                       "(sigma as `imupose predict` outputs it)")
     res, seqs, fit = _pipeline(loaded, bank, split, mode=mode, window=window, mc_samples=mc_samples, fps=fps,
-                               perturb=perturb, seed=seed, fallback=(stored, "stored"), novelty=True,
+                               perturb=perturb, seed=seed, fallback=(stored, "stored"), novelty=use_val,
+                               fit_scale=use_val,
                                novelty_alpha=novelty_alpha, stride=stride,
                                bar_label=lambda b, name: (len(b.split(name)), f"{name} ({mode})"), smooth=smooth)
     scale = res["sigma_scale"]
@@ -588,15 +604,17 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         except OSError as e:
             warnings.warn(f"{ckpt_name}: could not store the sigma scale ({e})")
     headline = "fitted on val"
-    if fit is None:  # no val split: the headline is the sigma users get (`stored`, as loaded before any saving)
+    if fit is None:  # no val pass: the headline is the sigma users get (`stored`, as loaded before any saving)
         res.update({k: res["stored"][k] for k in (*_UNC_KEYS, "sigma_mean_deg")})
-        headline = "stored calibration (no val split): sigma as `imupose predict` outputs it"
+        why = "--sigma-calibration stored" if sigma_calibration == "stored" else "no val split"
+        headline = f"stored calibration ({why}): sigma as `imupose predict` outputs it"
     res["uncertainty_headline"] = headline
     res.update(
         checkpoint=str(ckpt_name), data=str(data), window=list(window),
         **({"stride": int(stride)} if stride is not None else {}), mc_samples=int(mc_samples),
         bank_fps=float(bank.fps), model_fps=m_fps, window_seconds=[w / m_fps for w in window],
         output_kind=cfg.data.output_kind, sigma_scale_previous=stored, sigma_scale_saved_to=saved,
+        sigma_calibration=sigma_calibration, precision=cfg.model.matmul_dtype,
         units={"mpjae": "deg", "jerk": "deg/s^3 (exp-map components)", "nll": "nats per component (radians)",
                "ause": "deg", "sigma": "deg"},
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 import numpy as np
@@ -12,13 +13,19 @@ from imupose.training import checkpoint
 from imupose.training.checkpoint import LoadedModel
 
 
-def load_model(path_or_name) -> LoadedModel:
+PRECISIONS = ("float32", "bfloat16")
+
+
+def load_model(path_or_name, *, precision: str | None = None) -> LoadedModel:
     """Loads a trained model for inference.
 
     Args:
       path_or_name: a training workdir (its best checkpoint is loaded), its ckpt/ directory, one step
         directory inside it, a shipped-weights directory (from `checkpoint.export_weights`), or the name of
         a shipped model under imupose/weights/.
+      precision: the matmul precision of inference (`model.matmul_dtype`): "float32", or "bfloat16" (bf16
+        matmul inputs, float32 accumulation and everything else float32; faster on CPUs with bf16 matrix
+        units, e.g. AMX); None = the model's own (its training config's).
 
     Returns:
       LoadedModel(config, params (float32), meta) with meta["sigma_scale"] from calibration.json (1.0 if
@@ -28,7 +35,13 @@ def load_model(path_or_name) -> LoadedModel:
       InputError: unknown name (the message lists shipped models), missing config, no readable checkpoint,
         NaN/inf weights, an unreadable or invalid calibration.
     """
+    if precision is not None and precision not in PRECISIONS:
+        raise InputError(f"--precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
     loaded = checkpoint.load_weights(path_or_name)
+    if precision is not None:
+        cfg = loaded.config
+        loaded = loaded._replace(config=dataclasses.replace(
+            cfg, model=dataclasses.replace(cfg.model, matmul_dtype=precision)))
     f = loaded.meta["calibration_file"]
     data = checkpoint.read_calibration(None if f is None else pathlib.Path(f))
     try:
