@@ -81,3 +81,66 @@ def test_json_matches_the_schema(predicted):
 
 def test_docs_hold_the_schema_table():
     assert schema.markdown_table() in DOC.read_text(), "regenerate: python -m imupose.io.prediction_schema"
+
+
+def _stream_lines(model_dir, tmp_path, lines, capsys):
+    src = tmp_path / "in.jsonl"
+    src.write_text("\n".join(lines) + "\n")
+    assert cli.main(["predict", "--checkpoint", str(model_dir), "--stream", "--input", str(src),
+                     "--mc-samples", "2", "--window", "4,2", "--stride", "3"]) == 0
+    return [json.loads(x, parse_constant=lambda c: pytest.fail(f"{c} in a stream line"))
+            for x in capsys.readouterr().out.splitlines()]
+
+
+@pytest.mark.slow
+def test_stream_lines_match_the_schema_and_carry_the_presence_mask(tmp_path, capsys):
+    """Every stream line has exactly `STREAM_FIELDS`; a null forearm sensor on some lines marks them (sensor and
+    the joints it drives), raises those joints' sigma to the floor, and leaves the other lines all-present."""
+    from imupose.geometry import skeleton
+    from imupose.inference import loading, missing
+
+    cfg = configs.get_config("tiny")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dense=8, hidden=4))
+    model_dir = write_untrained_model(tmp_path, cfg)
+    m = synth.generate(2, "walk", 1.0, cfg.data.fps)
+    ori = np.asarray(sensors.synthesize(m.rot, m.fps).ori, np.float64)
+    arm = skeleton.SENSOR_NAMES.index("left_forearm")
+    gap = set(range(10, 20))
+    lines = [json.dumps({"ori": [None if (t in gap and s == arm) else ori[t, s].tolist() for s in range(6)]})
+             for t in range(ori.shape[0])]
+    out = _stream_lines(model_dir, tmp_path, lines, capsys)
+    assert [r["frame"] for r in out] == list(range(ori.shape[0]))
+    for r in out:
+        assert set(r) == set(schema.STREAM_FIELDS), "a key was added or removed: update STREAM_FIELDS"
+        for k, f in schema.STREAM_FIELDS.items():
+            assert _json_shape(r[k])[0] == f.shape, k
+    present = np.ones(6, bool)
+    present[arm] = False
+    observed = skeleton.observed_joints(present)
+    assert not observed.all()
+    floor = missing.missing_sensor_floor(loading.load_model(model_dir))
+    for r in out:
+        if r["frame"] in gap:
+            assert r["sensor_present"] == present.tolist() and r["joint_observed"] == observed.tolist()
+            sig = np.asarray(r["sigma"])
+            assert np.all(sig[~observed] >= floor[~observed] - 1e-6)
+        else:
+            assert all(r["sensor_present"]) and all(r["joint_observed"])
+
+
+def test_stream_without_the_pelvis_is_one_line(tmp_path, capsys):
+    cfg = configs.get_config("tiny")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dense=8, hidden=4))
+    model_dir = write_untrained_model(tmp_path, cfg)
+    src = tmp_path / "in.jsonl"
+    from imupose.geometry import skeleton
+    ori = [np.eye(3).tolist()] * 6
+    ori[skeleton.ROOT_SENSOR] = None
+    src.write_text(json.dumps({"ori": ori}) + "\n")
+    assert cli.main(["predict", "--checkpoint", str(model_dir), "--stream", "--input", str(src)]) == 2
+    err = capsys.readouterr().err
+    assert "pelvis" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_docs_hold_the_stream_table():
+    assert schema.markdown_table(schema.STREAM_FIELDS) in DOC.read_text()

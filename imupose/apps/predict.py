@@ -13,7 +13,7 @@ import numpy as np
 from imupose.core import configs, fileio, progress
 from imupose.core.errors import InputError
 from imupose.geometry import features, rate, root_motion, rotations, skeleton
-from imupose.inference import loading, rates, smoothing, stream_rates
+from imupose.inference import loading, missing, rates, smoothing, stream_rates
 from imupose.inference import mc_dropout as infer
 from imupose.inference import stream as stream_lib
 from imupose.inference.confidence import confidence
@@ -41,7 +41,7 @@ class PosePrediction(NamedTuple):
       input was a stand-in, see `recording.fill_missing`).
     joint_observed: (15,) bool over the predicted joints (`skeleton.observed_joints`): False where no present
       sensor constrains the joint. There `sigma` is at least the joint's angle standard deviation over the
-      training data (`MISSING_SENSOR_SIGMA`), so sigma^2 >= sigma_epistemic^2 + sigma_aleatoric^2 for them.
+      training data (`missing.MISSING_SENSOR_SIGMA`), so sigma^2 >= sigma_epistemic^2 + sigma_aleatoric^2 for them.
     """
 
     pose: np.ndarray
@@ -55,21 +55,6 @@ class PosePrediction(NamedTuple):
     trans: np.ndarray | None = None
     sensor_present: np.ndarray | None = None
     joint_observed: np.ndarray | None = None
-
-
-# Sigma floor (radians, per exp-map component) of joints without a sensor when the model stores no
-# "joint_angle_std" in its calibration.json: about the largest per-component angle std of any joint over the
-# Bandai ds2 training split (39 deg, the shoulders), so a missing sensor never looks confident.
-MISSING_SENSOR_SIGMA = float(np.radians(40.0))
-
-
-def missing_sensor_floor(loaded) -> np.ndarray:
-    """(15, 3) sigma floor (radians) for unobserved joints: the model's stored joint-angle std, else
-    `MISSING_SENSOR_SIGMA` everywhere."""
-    std = (getattr(loaded, "meta", None) or {}).get("joint_angle_std")
-    if std is None:
-        return np.full((skeleton.NUM_PREDICTED, 3), MISSING_SENSOR_SIGMA, np.float32)
-    return np.asarray(std, np.float32).reshape(skeleton.NUM_PREDICTED, -1)
 
 
 def _read_input(path, format: str, sensor_map):
@@ -136,7 +121,7 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
       acc: (T, 6, 3) accelerations (m/s^2) for models with acceleration inputs, else None.
       mode, mc_samples, seed: as for `imupose predict`.
       present: (6,) bool, False for positions without a sensor (default: all present); the joints they leave
-        unobserved get the `missing_sensor_floor` sigma.
+        unobserved get the `missing.missing_sensor_floor` sigma.
       window: online (past, future) in frames at the model's rate; None = `rate.ONLINE_WINDOW_S` (2.17 s, 0.5 s).
       smooth: apply the uncertainty-aware RTS smoother (`smooth_prediction`) to the result.
 
@@ -191,13 +176,7 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
         pred = smooth_prediction(pred)
         sig = pred.sigma
     present = np.ones(len(skeleton.SENSOR_NAMES), bool) if present is None else np.asarray(present, bool)
-    observed = skeleton.observed_joints(present)
-    if not observed.all():
-        floor = missing_sensor_floor(loaded)
-        if floor.shape[-1] != sig.shape[-1]:  # other output encodings: the largest component std per joint
-            floor = np.broadcast_to(floor.max(axis=-1, keepdims=True), sig.shape[1:])
-        sig = sig.copy()
-        sig[:, ~observed] = np.maximum(sig[:, ~observed], floor[~observed])
+    sig, observed = missing.floor_unobserved(sig, present, missing.missing_sensor_floor(loaded))
     pred = pred._replace(sigma=sig, confidence=confidence(sig).astype(np.float32), sensor_present=present,
                          joint_observed=observed)
     return pred._replace(trans=root_motion.root_translation(global_pose(pred), fps))

@@ -17,6 +17,7 @@ from imupose.core import configs, fileio, limits
 from imupose.core.errors import InputError
 from imupose.geometry import features, rate, rotations, skeleton
 from imupose.inference import mc_dropout as infer
+from imupose.inference import missing
 from imupose.inference.confidence import confidence
 from imupose.io import recording
 from imupose.io import sensor_calibration as cal_lib
@@ -248,9 +249,18 @@ def stream_sizes(model_fps: float, past=None, future=None, stride=None) -> tuple
 # ----------------------------------------------------------------------------------------------- line streams
 
 
-def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """(ori (6, 3, 3), acc (6, 3) | None) of one input line (JSON object or CSV numbers)."""
+NUM_SENSORS = len(skeleton.SENSOR_NAMES)
+
+
+def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """(ori (6, 3, 3), acc (6, 3) | None, present (6,) bool) of one input line (JSON object or CSV numbers).
+
+    In a JSON line a sensor that gave nothing this frame is `null` in "ori" (and in "acc"): it is marked absent
+    in `present` and its rows are identity placeholders (`run_stream` fills them with the pelvis orientation,
+    as `recording.fill_missing` does for files). The pelvis sensor is required; CSV lines carry all six.
+    """
     where = f"line {lineno}"
+    present = np.ones(NUM_SENSORS, bool)
     if text.startswith("{"):
         depth, cap = limits.json_depth(text), limits.json_max_depth()
         if depth > cap:
@@ -264,8 +274,17 @@ def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.
             raise InputError(f"{where}: JSON nested too deeply") from None
         if not isinstance(obj, dict) or "ori" not in obj:
             raise InputError(f'{where}: expected a JSON object with "ori" (six 3x3 matrices)')
-        ori = _numbers(obj["ori"], (6, 3, 3), where, "ori")
-        acc = _numbers(obj["acc"], (6, 3), where, "acc") if obj.get("acc") is not None else None
+        raw_ori, raw_acc = obj["ori"], obj.get("acc")
+        if isinstance(raw_ori, list) and len(raw_ori) == NUM_SENSORS and any(o is None for o in raw_ori):
+            present = np.array([o is not None for o in raw_ori])
+            if not present[skeleton.ROOT_SENSOR]:
+                raise InputError(f"{where}: the pelvis sensor is null; every input is relative to it, so it is "
+                                 f"required in every frame (other sensors may be null when they gave nothing)")
+            raw_ori = [np.eye(3).tolist() if o is None else o for o in raw_ori]
+            if isinstance(raw_acc, list) and len(raw_acc) == NUM_SENSORS:
+                raw_acc = [[0.0, 0.0, 0.0] if a is None and not p else a for a, p in zip(raw_acc, present)]
+        ori = _numbers(raw_ori, (6, 3, 3), where, "ori")
+        acc = _numbers(raw_acc, (6, 3), where, "acc") if raw_acc is not None else None
     else:
         parts = [p for p in text.replace(";", ",").split(",")]
         if len(parts) not in (CSV_VALUES, CSV_VALUES_ACC):
@@ -285,7 +304,7 @@ def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.
     ori = recording.validate_rotations(ori, where)
     if need_acc and acc is None:
         raise InputError(f"{where}: this model needs accelerations; add \"acc\" (six 3-vectors, m/s^2)")
-    return ori, acc
+    return ori, acc, present
 
 
 def _is_float(s: str) -> bool:
@@ -308,10 +327,13 @@ def _numbers(value, shape: tuple[int, ...], where: str, name: str) -> np.ndarray
     return a
 
 
-def _result_json(r: StreamResult) -> str:
+def _result_json(r: StreamResult, present: np.ndarray, observed: np.ndarray) -> str:
+    """One output line (keys: `prediction_schema.STREAM_FIELDS`)."""
     return fileio.dumps_json({"frame": r.frame_index, "pose": np.round(r.pose.astype(np.float64), 6).tolist(),
-                       "sigma": np.round(r.sigma.astype(np.float64), 6).tolist(),
-                       "confidence": round(r.confidence, 6)})
+                              "sigma": np.round(r.sigma.astype(np.float64), 6).tolist(),
+                              "confidence": round(r.confidence, 6),
+                              "sensor_present": [bool(v) for v in present],
+                              "joint_observed": [bool(v) for v in observed]})
 
 
 def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = None, future: int | None = None,
@@ -326,10 +348,15 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
             ("acc" optional, m/s^2; flat lists of 54 / 18 numbers are accepted too), or
       CSV:  54 numbers, the six row-major 3x3 matrices, optionally followed by 18 acceleration values.
     Orientations are calibrated R_world_segment in the SMPL frame, unless `calibration` is given: then they are
-    raw R_inertial_sensor and acc (if any) is the accelerometer's specific force in sensor axes.
+    raw R_inertial_sensor and acc (if any) is the accelerometer's specific force in sensor axes. In JSON a sensor
+    that gave nothing this frame may be `null` (not the pelvis): its input is the pelvis orientation (a neutral
+    limb) and the joints it drives get at least the model's joint-angle std as sigma
+    (`missing.floor_unobserved`), as `imupose predict` does for files.
 
-    Output (fmt "json"): one line per pose, written and flushed as soon as it is available:
-      {"frame": i, "pose": 24 x [x, y, z] axis-angle rad, "sigma": 15 x [..] rad, "confidence": c}
+    Output (fmt "json"): one line per pose, written and flushed as soon as it is available (keys, shapes and
+    units: `imupose.io.prediction_schema.STREAM_FIELDS`):
+      {"frame": i, "pose": 24 x [x, y, z] axis-angle rad, "sigma": 15 x [..] rad, "confidence": c,
+       "sensor_present": 6 bools, "joint_observed": 15 bools}
 
     Args:
       model: `checkpoint.LoadedModel` or (Config, params).
@@ -358,11 +385,17 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
     cal = _load_calibration(calibration)
     written = 0
     pending: dict[int, tuple[np.ndarray, float]] = {}  # frame -> (pelvis orientation, time read), for on_result
+    absent: dict[int, np.ndarray] = {}  # frame -> present mask, for frames with a null sensor
+    all_present, floor = np.ones(NUM_SENSORS, bool), missing.missing_sensor_floor(model)
 
     def emit(results):
         nonlocal written
         for r in results:
-            outfile.write(_result_json(r) + "\n")
+            present = absent.pop(r.frame_index, all_present)
+            sigma, observed = missing.floor_unobserved(r.sigma, present, floor)
+            if sigma is not r.sigma:
+                r = r._replace(sigma=sigma, confidence=float(confidence(sigma[None])[0]))
+            outfile.write(_result_json(r, present, observed) + "\n")
             outfile.flush()
             written += 1
             if on_result is not None:
@@ -373,9 +406,12 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
         text = line.strip()
         if not text or text.startswith("#"):
             continue
-        ori, acc = _parse_line(text, lineno, pred.use_acc and cal is None)
+        ori, acc, present = _parse_line(text, lineno, pred.use_acc and cal is None)
         if cal is not None:
             ori, acc = _apply_calibration(cal, ori, acc, lineno, pred.use_acc)
+        if not present.all():  # stand-ins after calibration: the (calibrated) pelvis orientation
+            ori = recording.fill_missing(ori[None], present)[0]
+            absent[pred.frames_received] = present
         if on_result is not None:
             pending[pred.frames_received] = (np.array(ori[skeleton.ROOT_SENSOR], np.float32), time.perf_counter())
         emit(pred.push(ori, acc))

@@ -65,6 +65,23 @@ FIELDS: dict[str, Field] = {
 }
 
 
+# One JSON line of `imupose predict --stream` per pose (`imupose.inference.stream.run_stream`); shapes are of
+# that one frame.
+STREAM_FIELDS: dict[str, Field] = {
+    "frame": Field((), "int", "-", "0-based index of the input line (frame) this pose belongs to", formats=("stream",)),
+    "pose": Field((24, 3), "float", "rad", "SMPL local axis-angle of the 24 joints; the 9 the model does not "
+                  "predict (the root included) are zero", formats=("stream",)),
+    "sigma": Field((15, 3), "float", "rad", "calibrated std per exp-map component of the 15 predicted joints "
+                   "(`PREDICTED_JOINTS` order); at least the joint's angle std where no present sensor drives it",
+                   formats=("stream",)),
+    "confidence": Field((), "float", "1", "exp(-rms(sigma) / 10 deg), in (0, 1]", formats=("stream",)),
+    "sensor_present": Field((6,), "bool", "-", "False where that sensor was null on the input line (its input was "
+                            "the pelvis orientation)", formats=("stream",)),
+    "joint_observed": Field((15,), "bool", "-", "False where no present sensor constrains the joint "
+                            "(`skeleton.observed_joints`)", formats=("stream",)),
+}
+
+
 def keys(fmt: str) -> set[str]:
     """The keys a prediction file of format "npz" or "json" has."""
     return {k for k, f in FIELDS.items() if fmt in f.formats}
@@ -75,10 +92,10 @@ def shape_of(field: Field, num_frames: int) -> tuple[int, ...]:
     return tuple(num_frames if d == "T" else int(d) for d in field.shape)
 
 
-def markdown_table() -> str:
-    """The schema as the Markdown table of docs/prediction_schema.md."""
+def markdown_table(fields: dict[str, Field] | None = None) -> str:
+    """The schema (`FIELDS`, or e.g. `STREAM_FIELDS`) as a Markdown table of docs/prediction_schema.md."""
     rows = ["| key | shape | dtype (npz) | unit | files | meaning |", "|---|---|---|---|---|---|"]
-    for k, f in FIELDS.items():
+    for k, f in (FIELDS if fields is None else fields).items():
         shape = "(" + ", ".join(str(d) for d in f.shape) + ("," if len(f.shape) == 1 else "") + ")"
         rows.append(f"| `{k}` | {shape} | {f.dtype} | {f.unit} | {', '.join(f.formats)} | {f.meaning} |")
     return "\n".join(rows)
@@ -86,3 +103,5 @@ def markdown_table() -> str:
 
 if __name__ == "__main__":
     print(markdown_table())
+    print("\n### Stream lines (`imupose predict --stream`)\n")
+    print(markdown_table(STREAM_FIELDS))
