@@ -160,3 +160,41 @@ def test_time_warp():
     assert a.shape == batch.shape and am.shape == (2, len(rot))
     assert float(am[1].sum()) <= 40 / 0.8 + 1
     assert float(jnp.max(jnp.abs(a[0] - rot))) > 1e-3
+
+
+def test_posture_offsets_are_constant_per_joint_and_seen_by_the_sensors():
+    m = synth.generate(3, "walk", 1.0, FPS)
+    rot = jnp.asarray(m.rot)  # (T, 24, 3, 3)
+    np.testing.assert_allclose(augment.posture_offsets(KEY, rot, 0.0), rot, atol=1e-6)
+    out = augment.posture_offsets(KEY, rot, 8.0)
+    _assert_rotations(out)
+    np.testing.assert_array_equal(out[:, 0], rot[:, 0])  # the root (heading) is untouched
+    # The offset out R^T of every joint is one constant rotation over time, of about the asked size.
+    d = np.asarray(jnp.einsum("tjab,tjcb->tjac", out[:, 1:], rot[:, 1:]))
+    np.testing.assert_allclose(d, np.broadcast_to(d[:1], d.shape), atol=1e-5)
+    ang = _angles(out[0, 1:], rot[0, 1:])
+    assert 3.0 < float(np.median(ang)) < 25.0 and float(ang.max()) < 60.0
+    np.testing.assert_array_equal(augment.posture_offsets(KEY, rot, 8.0), out)  # seeded
+    # Applied before synthesis, the virtual sensors below a moved joint see it.
+    moved = np.asarray(sensors.synthesize(out[None], FPS).ori)[0]
+    base = np.asarray(sensors.synthesize(rot[None], FPS).ori)[0]
+    assert float(_angles(moved, base).mean()) > 1.0
+    with pytest.raises(ValueError, match="posture_offsets"):
+        augment.posture_offsets(KEY, rot[0], 8.0)
+
+
+def test_posture_augmentation_in_the_batch_pipeline():
+    """data.augment.posture_deg is a motion augmentation: it changes targets and inputs of training batches only,
+    and its range is checked."""
+    from imupose.data import pipeline
+
+    cfg = configs.get_config("tiny", ["data.augment.posture_deg=10"])
+    m = synth.generate(4, "walk", 1.0, cfg.data.fps)
+    rot = jnp.asarray(m.rot)[None]
+    mask = jnp.ones(rot.shape[:2])
+    kw = dict(data_cfg=cfg.data, fps=cfg.data.fps, augment_sensors=False)
+    plain = pipeline.batch_from_motion(KEY, rot, mask, augment_motion=False, **kw)
+    aug = pipeline.batch_from_motion(KEY, rot, mask, augment_motion=True, **kw)
+    assert float(jnp.abs(aug.y - plain.y).max()) > 1e-2 and float(jnp.abs(aug.x - plain.x).max()) > 1e-2
+    with pytest.raises(ValueError, match="posture_deg"):
+        configs.get_config("tiny", ["data.augment.posture_deg=90"])

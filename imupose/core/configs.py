@@ -49,6 +49,7 @@ class AugmentConfig:
     mirror_prob: float = 0.0  # left-right mirroring of whole motions
     heading: bool = False  # random whole-body heading
     time_warp: float = 0.0  # max relative speed change, e.g. 0.2 = 0.8x..1.2x
+    posture_deg: float = 0.0  # std per axis of a constant random rotation per sequence on every non-root joint
 
 
 @_static_dataclass
@@ -212,6 +213,7 @@ _RANGES = {
     "max_steps": (0, None, True), "max_minutes": (0.0, None, True), "patience": (1, None, True),
     "eval_every": (0, None, True), "aux_weight": (0.0, None, True), "seed": (0, INT_MAX, True),
     "impulse_prob": (0.0, 1.0, True), "mirror_prob": (0.0, 1.0, True), "time_warp": (0.0, 0.9, True),
+    "posture_deg": (0.0, 45.0, True),
 }
 _CHOICES = {"input_kind": ("paper6", "zhou6", "pitchroll3", "rotmat9"),
             "output_kind": ("expmap", "zhou6", "rotmat9"), "matmul_dtype": ("float32", "bfloat16")}

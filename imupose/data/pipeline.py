@@ -53,6 +53,10 @@ def sensor_readings(
         rot = jnp.where(flip[:, None, None, None, None], skeleton.mirror_local_rotations(rot), rot)
     if augment_motion and aug.heading:
         rot = jax.vmap(augment.random_heading)(jax.random.split(k_heading, rot.shape[0]), rot)
+    if augment_motion and aug.posture_deg > 0:
+        k_posture = jax.random.fold_in(key, 6)  # fold_in: the other augmentations' keys stay what they were
+        rot = jax.vmap(lambda k, r: augment.posture_offsets(k, r, aug.posture_deg))(
+            jax.random.split(k_posture, rot.shape[0]), rot)
     if augment_motion and aug.time_warp > 0:
         # fold_in keeps the other augmentations' keys what they were before warping existed
         rot, warped = augment.time_warp(jax.random.fold_in(key, 5), rot, fps, aug.time_warp, mask)
@@ -101,7 +105,7 @@ def batch_from_motion(
       data_cfg: encodings and augmentation settings.
       fps: frame rate of `rot` (Hz), for rates, accelerations and drift.
       augment_sensors: apply the sensor noise of `data_cfg.augment`.
-      augment_motion: apply mirroring, random heading and time warping of `data_cfg.augment`.
+      augment_motion: apply mirroring, random heading, posture offsets and time warping of `data_cfg.augment`.
       perturb: "none" | "noise" | "magnetic": test-time sensor perturbations (evaluation studies).
       body: the perturbation hook for other bodies and sensor placements (`perturb.synthesize_bodies`, with
         `key` itself); None = the SMPL neutral body with nominal sensor placements.
@@ -147,7 +151,7 @@ class DataSource:
         self._augment_sensors = any(
             (aug.noise_deg, aug.impulse_prob, aug.drift_deg_per_s, aug.mounting_deg)
         )
-        self._augment_motion = bool(aug.mirror_prob or aug.heading or aug.time_warp)
+        self._augment_motion = bool(aug.mirror_prob or aug.heading or aug.time_warp or aug.posture_deg)
         self._make = batch_fn(cfg.data, self.fps)
         self._val: list[Batch] | None = None
 

@@ -252,6 +252,30 @@ def random_heading(key: Array, local_rot: Array, trans: Array | None = None):
     return out, new_trans
 
 
+def posture_offsets(key: Array, local_rot: Array, std_deg: float) -> Array:
+    """Another resting posture: every non-root joint's local rotation gets a constant random offset.
+
+    R_j'(t) = exp(w_j) R_j(t) for joints j = 1..23, w_j ~ N(0, std^2) per axis, one draw per sequence and
+    joint shared by all its frames (the root, and so the heading, is unchanged). Applied to the motion before
+    the virtual sensors are synthesised, the sensors see the offset and the targets carry it, so the model has
+    to read the posture from the sensors instead of assuming the training actors' own (issue 18, lever 6).
+
+    Args:
+      key: PRNG key.
+      local_rot: (T, 24, 3, 3) local rotations of one sequence (vmap over sequences).
+      std_deg: offset std per axis, degrees.
+
+    Returns:
+      (T, 24, 3, 3) local rotations.
+    """
+    local_rot = jnp.asarray(local_rot)
+    if local_rot.ndim != 4 or local_rot.shape[-3:] != (24, 3, 3):
+        raise ValueError(f"posture_offsets: local_rot must be (T, 24, 3, 3), got {local_rot.shape}")
+    offs = _random_rotation(key, (23,), math.radians(std_deg), local_rot.dtype)  # (23, 3, 3)
+    moved = jnp.einsum("jab,tjbc->tjac", offs, local_rot[:, 1:])
+    return local_rot.at[:, 1:].set(moved)
+
+
 def _is_key(x) -> bool:
     x = jnp.asarray(x) if not isinstance(x, jax.Array) else x
     if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
