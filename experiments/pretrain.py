@@ -132,6 +132,9 @@ def main(argv=None):
     p.add_argument("--clean-minutes", type=float, default=60.0)
     p.add_argument("--finetune-minutes", type=float, default=25.0)
     p.add_argument("--eval-every", type=int, default=250, help="steps between validation passes")
+    p.add_argument("--window-seconds", type=float, default=5.0, metavar="S",
+                   help="training window in seconds (data.window_s; 5 s = the paper's 300 frames at 60 Hz, 150 at "
+                        "the 30 fps capture rate)")
     p.add_argument("--set", action="append", default=[], help="extra config overrides (both phases)")
     p.add_argument("--precision", default=None, choices=sorted(model.MATMUL_DTYPES),
                    help="matmul precision, model.matmul_dtype (default: the config's, float32)")
@@ -161,7 +164,8 @@ def main(argv=None):
 
     bank = data.open_bank(a.bank)
     # The model records the bank's rate as its own (a `--fps source` bank trains a capture-rate model).
-    common = [f"data.fps={float(bank.fps)}", f"train.eval_every={a.eval_every}", *a.set]
+    common = [f"data.fps={float(bank.fps)}", f"data.window_s={a.window_seconds}", f"train.eval_every={a.eval_every}",
+              *a.set]
     clean = _with_recipe(a, [*common, *CLEAN_AUGMENT, f"train.max_minutes={a.clean_minutes}"])
     r1 = _phase("clean", clean, a.workdir, bank, continue_from=a.continue_from)
     fine = _with_recipe(
