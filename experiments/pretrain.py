@@ -38,7 +38,7 @@ from imupose.core import configs
 from imupose.data import pipeline as data, subsets
 from imupose.network import model
 from imupose.inference import novelty
-from imupose.evaluation import evaluate
+from imupose.evaluation import evaluate, metrics
 
 # Sensor and motion augmentation of the fine-tuning phase (paper: Gaussian noise, impulses, yaw drift;
 # plus mounting offsets and mirroring to widen the training distribution).
@@ -219,6 +219,66 @@ def _row(res: dict) -> str:
             f"{res['unscaled']['coverage_1sigma']:.3f} | {res['ece']:.3f} |")
 
 
+# What each Bandai set holds, for the model card (names as `subsets.dataset_of` gives them).
+SET_TEXT = {
+    "dataset-2": ("ds2", "**Bandai Namco Research Motiondataset-2** (2,902 optical motion-capture clips of three "
+                  "professional actors: walk, walk-turn-left/right, run, wave-*-hand(s), raise-up-*-hand, 7 styles "
+                  "each)"),
+    "dataset-1": ("ds1", "**Bandai Namco Research Motiondataset-1** (165 clips from the same lab and skeleton: bow, "
+                  "bye, byebye, guide, dash, walk-back/left/right, walk, run; 15 styles)"),
+}
+
+
+def bank_sets(bank) -> list[str]:
+    """The Bandai sets (`subsets.dataset_of`) the bank's sequences come from, ds2 first; [] for other data."""
+    found = {subsets.dataset_of(n) for n in bank.names} - {""}
+    return sorted(found, key=lambda d: (d != "dataset-2", d))
+
+
+def _prepare_command(bank, bank_path) -> str:
+    """The `imupose prepare` command of a bank, from its recorded settings (paths under ../shared as such)."""
+    settings = getattr(bank, "meta", {}).get("settings", {}) if hasattr(bank, "meta") else {}
+    sources = [("../shared/data/" + src.split("/data/", 1)[1]) if "/data/" in src else src
+               for src in settings.get("sources", [])]
+    fps = " --fps source" if abs(float(bank.fps) - 30.0) < 1e-6 else ""
+    return f"imupose prepare {' '.join(sources) or '...'} --out {bank_path}{fps}"
+
+
+def per_set_metrics(seqs, shipped, kind: str, fps: float, scale: float) -> dict:
+    """{set: metrics} of the test predictions of each Bandai set in `seqs`, with the stored calibration
+    (`evaluate.stored_metrics`) beside the val-scaled ones."""
+    out = {}
+    for ds in sorted({subsets.dataset_of(n) for n in seqs.names} - {""}):
+        keep = [i for i, n in enumerate(seqs.names) if subsets.dataset_of(n) == ds]
+        sub = evaluate.Sequences(*([lst[i] for i in keep] for lst in seqs))
+        res = evaluate.compute_metrics(sub, output_kind=kind, fps=fps, sigma_scale=scale)
+        res["unscaled"] = metrics.uncertainty_metrics(*evaluate.sequence_errors(sub))
+        res["stored"] = evaluate.stored_metrics(sub, shipped)
+        out[ds] = res
+    return out
+
+
+SET_SECTION = """Each Bandai set's test clips on their own, with the stored calibration below (sigma as `imupose predict`
+outputs it); jerk of the prediction / of the truth in deg/s^3 (exp-map components):
+
+| test clips | distal (geo) | tracking (geo) | other (geo) | distal (comp) | tracking (comp) | other (comp) | 1σ coverage, stored | jerk pred / truth |
+|---|---|---|---|---|---|---|---|---|
+{rows}
+
+"""
+
+
+def _set_rows(per_set: dict) -> str:
+    rows = []
+    for ds, r in per_set.items():
+        g, c, st = r["mpjae_deg"], r["mpjae_component_deg"], r["stored"]
+        label = SET_TEXT.get(ds, (ds, ""))[0]
+        rows.append(f"| {label} test ({r['sequences']} clips) | {g['distal']:.2f} | {g['tracking']:.2f} | "
+                    f"{g['other']:.2f} | {c['distal']:.2f} | {c['tracking']:.2f} | {c['other']:.2f} | "
+                    f"{st['coverage_1sigma']:.3f} | {r['jerk']:.4g} / {r['jerk_truth']:.4g} |")
+    return "\n".join(rows)
+
+
 def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases: dict,
                       history: list[dict] | None = None) -> dict:
     """Measures the shipped weights on the test split and writes test_metrics.json and the model card.
@@ -228,10 +288,12 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     shipped = loading.load_model(out)
     val_bank = subsets.limit(bank, a.val_clips, splits=("val",))
     print(f"[eval] test split, offline, MC M={a.mc}; sigma scale from {a.val_clips} val clips", flush=True)
-    res, _ = evaluate.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc, novelty=True,
-                                    novelty_alpha=a.novelty_alpha)
+    res, seqs = evaluate.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc, novelty=True,
+                                       novelty_alpha=a.novelty_alpha)
     nov = res["novelty"]
     checkpoint.save_sigma_scale(out, nov["scale"], novelty=novelty.InputNovelty.from_dict(nov.pop("model")))
+    shipped = loading.load_model(out)  # with the calibration just stored: what `imupose predict` applies
+    per_set = per_set_metrics(seqs, shipped, shipped.config.data.output_kind, float(bank.fps), res["sigma_scale"])
     print("[eval] fp16 weights vs fp32 checkpoint, dropout off", flush=True)
     det16, _ = evaluate.evaluate_model(shipped, bank, "test", mc_samples=1, fit_scale=False)
     det32, _ = evaluate.evaluate_model(loading.load_model(workdir / "finetune"), bank, "test", mc_samples=1,
@@ -243,7 +305,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     steps = {k: p.get("steps") for k, p in phases.items()}
     minutes = ", ".join(f"{k} {phase_min[k]:.0f}" + (f" (in {p['runs']} runs)" if p.get("runs", 1) > 1 else "")
                         for k, p in phases.items())
-    report = {"test_offline_mc": res, "fp16_minus_fp32_dropout_off_deg": delta,
+    report = {"test_offline_mc": res, "test_offline_mc_per_set": per_set, "fp16_minus_fp32_dropout_off_deg": delta,
               "fp32_dropout_off": det32["mpjae_deg"], "fp16_dropout_off": det16["mpjae_deg"],
               "training": {"phases": phases, "history": history, "wall_minutes": train_min,
                            "machine": bench.machine_info()},
@@ -254,7 +316,13 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     (out / "test_metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=str))
     cfg = shipped.config
     m = report["training"]["machine"]
+    sets = bank_sets(bank) or ["dataset-2"]
+    set_names = " and ".join(SET_TEXT.get(d, (d, d))[1] for d in sets)
+    unseen = [SET_TEXT[d][0] for d in SET_TEXT if d not in sets]
     card = MODEL_CARD.format(
+        sets=set_names, prepare=_prepare_command(bank, a.bank),
+        also=("" if not unseen else f" It has not seen {', '.join(unseen)}."),
+        set_section=SET_SECTION.format(rows=_set_rows(per_set)) if per_set else "",
         name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
         layers=cfg.model.num_layers, fps=bank.fps, window=configs.window_frames(cfg.data),
         fps_note="the 30 fps capture rate, `--fps source`" if abs(bank.fps - 30.0) < 1e-6 else
@@ -290,26 +358,23 @@ Load it by name: `imupose predict --checkpoint {name} ...`, `imupose.inference.l
 
 ## Licence and training data (read this first)
 
-Trained on the **Bandai Namco Research Motiondataset-2** (2,902 optical motion-capture clips of three
-professional actors: walk, walk-turn-left/right, run, wave-*-hand(s), raise-up-*-hand, 7 styles each),
-which is licensed **CC BY-NC 4.0**. These weights are derived from it and are therefore for
+Trained on the {sets}, licensed **CC BY-NC 4.0**. These weights are derived from it and are therefore for
 **non-commercial use only**, under the same licence. Attribution: "Bandai Namco Research Motiondataset,
 (c) 2022 Bandai Namco Research Inc., Kobayashi et al. 2023, arXiv:2306.08861".
 
 The model has only seen this motion vocabulary (no sitting, lying, jumping, crawling, sports): expect
 larger errors, and larger sigma, on anything else (experiment 6 in `experiments/README.md` measures how
-much on a held-out motion type).
+much on a held-out motion type).{also}
 
 ## Architecture and training
 
 - Dense {dense}, {layers}-layer bidirectional LSTM, hidden **{hidden}** per direction{width_note},
   {num_params} parameters, stored as float16 (loaded as float32).
-- Data: `imupose prepare ../shared/data/bandai-namco-ds2/ds2_bvh.tar.xz --out runs/bank-ds2` (default
-  settings: {fps:g} Hz, {fps_note}; the fixed train/val/test split of that
+- Data: `{prepare}` ({fps:g} Hz, {fps_note}; the fixed train/val/test split of that
   command), virtual IMUs synthesised on the fly, training windows of {window} frames.
 - Clean phase (mirroring, random heading, time warping +-20%), then fine-tuning with sensor noise
   (learning rate 5e-4: {augment}). Wall-clock minutes per phase: {minutes}; steps per phase: {steps};
-  {train_min:.0f} minutes of training in all on {cpu} ({cores} cores, JAX {backend}, other jobs running).
+  {train_min:.0f} minutes of training in all on {cpu} ({cores} cores, JAX {backend}).
 - Extra overrides: {overrides}.
 - Command: `{command}`{recal}
 
@@ -319,7 +384,7 @@ their step; "init-from" = its parameters with a fresh optimiser):
 
 {phases_table}
 
-## Measured on the ds2 test split ({seqs} clips, {frames} frames), offline, MC dropout M={mc}
+## Measured on the test split ({seqs} clips, {frames} frames), offline, MC dropout M={mc}
 
 MPJAE in degrees (geo: geodesic angle per joint; comp: mean absolute exp-map component, see
 `docs/interpretation.md`); coverage is the fraction of errors within 1 sigma after sigma-scaling
@@ -329,7 +394,7 @@ MPJAE in degrees (geo: geodesic angle per joint; comp: mean absolute exp-map com
 |---|---|---|---|---|---|---|---|---|
 {row}
 
-Stored calibration (calibration.json, applied by `predict`, `demo` and the Python API): the input-novelty
+{set_section}Stored calibration (calibration.json, applied by `predict`, `demo` and the Python API): the input-novelty
 term of `imupose.inference.novelty`, sigma x {nov_scale:.3f} x max(d, 1)^{alpha:.2f}, with d the input's distance from
 the same {val_clips} val clips. {alpha_how}
 On this test split (median d {nov_d:.2f}) it gives 1σ coverage {nov_cov:.3f} (ECE {nov_ece:.3f}); on motion types
