@@ -2,15 +2,17 @@
 
 One short script (bank, config, checkpoint out) that runs the same on a 2-core CPU or a GPU:
 
-    imupose prepare ../shared/data/bandai-namco-ds2/ds2_bvh.tar.xz --out runs/bank-ds2
-    python experiments/pretrain.py --bank runs/bank-ds2 --config paper6 --workdir runs/pretrain-paper6 \
-        --clean-minutes 60 --finetune-minutes 25 --export imupose/weights/paper6
+    imupose prepare ../shared/data/bandai-namco-ds2/ds2_bvh.tar.xz ../shared/data/bandai-namco-ds1/ds1_bvh.tar.xz \
+        --out runs/bank-both30 --fps source
+    python experiments/pretrain.py --bank runs/bank-both30 --config paper6 --workdir runs/pretrain-paper6 \
+        --clean-minutes 60 --finetune-minutes 25 --set model.hidden=256 --export imupose/weights/paper6
 
-The training recipe is float32 matmuls at batch 16 (the config's). `--precision bfloat16` and
-`--batch-size B` choose another (both phases; the learning rate and its decay follow `--lr-rule`, by default
-lr x sqrt(B / 16)); `benchmarks/throughput.py` measures which setting trains fastest to the best accuracy
-(benchmarks/README.md, "Training throughput"). The default stays until that has been measured on a quiet
-machine.
+The CPU recipe (benchmarks/README.md, "Training throughput"): train at the 30 fps capture rate (a `--fps source`
+bank: the model records 30 Hz and serves any sensor rate), bf16 matmuls with float32 accumulation
+(`--precision bfloat16`, the default here), batch 16, 5 s windows. On the 2-core AMX Xeon it trained 3.5x the
+seconds of motion per second of the old recipe (60 Hz bank, float32) and reached a val MPJAE of 2.65 deg after
+15 minutes against 4.04. `--precision float32`, `--batch-size B` (learning rate and decay by `--lr-rule`,
+default lr x sqrt(B / 16)) and a 60 Hz bank choose otherwise.
 
 Each phase resumes from its own workdir after an interruption (re-run the same command); a phase whose
 `result.json` exists is skipped. Progress goes to WORKDIR/PHASE/metrics.jsonl.
@@ -39,6 +41,9 @@ from imupose.data import pipeline as data, subsets
 from imupose.network import model
 from imupose.inference import novelty
 from imupose.evaluation import evaluate, metrics
+
+# The CPU training recipe measured by benchmarks/throughput.py (benchmarks/README.md, "Training throughput").
+RECIPE_PRECISION = "bfloat16"
 
 # Sensor and motion augmentation of the fine-tuning phase (paper: Gaussian noise, impulses, yaw drift;
 # plus mounting offsets and mirroring to widen the training distribution).
@@ -136,8 +141,9 @@ def main(argv=None):
                    help="training window in seconds (data.window_s; 5 s = the paper's 300 frames at 60 Hz, 150 at "
                         "the 30 fps capture rate)")
     p.add_argument("--set", action="append", default=[], help="extra config overrides (both phases)")
-    p.add_argument("--precision", default=None, choices=sorted(model.MATMUL_DTYPES),
-                   help="matmul precision, model.matmul_dtype (default: the config's, float32)")
+    p.add_argument("--precision", default=RECIPE_PRECISION, choices=sorted(model.MATMUL_DTYPES),
+                   help="matmul precision, model.matmul_dtype (bfloat16: bf16 inputs, float32 accumulation; the "
+                        "measured CPU recipe)")
     p.add_argument("--batch-size", type=int, default=None, metavar="B",
                    help="sequences per step (default: the config's, 16); both phases' learning rate and decay "
                         "steps follow --lr-rule (imupose.training.batch_scaling)")
@@ -163,6 +169,10 @@ def main(argv=None):
         p.error("--recalibrate needs --export DIR (the shipped-weights directory to recalibrate)")
 
     bank = data.open_bank(a.bank)
+    if bank_sets(bank) and abs(float(bank.fps) - 30.0) > 1e-6:
+        print(f"note: {a.bank} is at {float(bank.fps):g} Hz, interpolated from the Bandai 30 fps capture; a bank "
+              f"prepared with `--fps source` trains the same motion with {float(bank.fps) / 30:g}x fewer frames",
+              file=sys.stderr, flush=True)
     # The model records the bank's rate as its own (a `--fps source` bank trains a capture-rate model).
     common = [f"data.fps={float(bank.fps)}", f"data.window_s={a.window_seconds}", f"train.eval_every={a.eval_every}",
               *a.set]
