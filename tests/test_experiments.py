@@ -233,3 +233,24 @@ def test_pretrain_recipe_options():
     assert abs(cfg.train.learning_rate - 0.001) < 1e-9 and cfg.train.decay_steps == 1250  # 5e-4 x sqrt(4)
     plain = argparse.Namespace(config="paper6", precision=None, batch_size=None, lr_rule="sqrt", set=[])
     assert pre._with_recipe(plain, phase) == configs.get_config("paper6", phase)
+
+
+@pytest.mark.slow
+def test_compare_models(content_bank, tmp_path):
+    """Two models on each Bandai set's test clips (here one set, so no 'all' row), stored calibration."""
+    import dataclasses
+
+    from imupose.core import configs
+
+    from helpers.models import write_untrained_model
+
+    cfg = configs.get_config("tiny")
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, dense=8, hidden=4))
+    a = write_untrained_model((tmp_path / "a").mkdir() or tmp_path / "a", cfg, seed=0)
+    b = write_untrained_model((tmp_path / "b").mkdir() or tmp_path / "b", cfg, seed=1)
+    rows = _script("compare_models").main(["--bank", str(content_bank), "--models", str(a), str(b), "--mc", "2",
+                                          "--workdir", str(tmp_path / "out")])
+    assert [(r["model"], r["test"]) for r in rows] == [(str(a), "ds2"), (str(b), "ds2")]
+    assert rows[0]["mpjae_deg"] != rows[1]["mpjae_deg"] and 0 <= rows[0]["coverage_1sigma_stored"] <= 1
+    md = (tmp_path / "out" / "compare.md").read_text()
+    assert md.count("\n") == 4 and json.loads((tmp_path / "out" / "compare.json").read_text())["rows"] == rows
