@@ -37,7 +37,7 @@ from imupose.apps import bench
 from imupose.training import batch_scaling, checkpoint, train
 from imupose.inference import loading
 from imupose.core import configs
-from imupose.data import pipeline as data, subsets
+from imupose.data import pipeline as data, stats, subsets
 from imupose.network import model
 from imupose.inference import novelty
 from imupose.evaluation import evaluate, metrics
@@ -302,6 +302,8 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
                                        novelty_alpha=a.novelty_alpha)
     nov = res["novelty"]
     checkpoint.save_sigma_scale(out, nov["scale"], novelty=novelty.InputNovelty.from_dict(nov.pop("model")))
+    # The sigma floor of joints without a sensor (`inference.missing`): their angle spread over the train split.
+    checkpoint.save_joint_angle_std(out, stats.joint_angle_std(bank, "train"))
     shipped = loading.load_model(out)  # with the calibration just stored: what `imupose predict` applies
     per_set = per_set_metrics(seqs, shipped, shipped.config.data.output_kind, float(bank.fps), res["sigma_scale"])
     print("[eval] fp16 weights vs fp32 checkpoint, dropout off", flush=True)
@@ -330,7 +332,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     set_names = " and ".join(SET_TEXT.get(d, (d, d))[1] for d in sets)
     unseen = [SET_TEXT[d][0] for d in SET_TEXT if d not in sets]
     card = MODEL_CARD.format(
-        sets=set_names, prepare=_prepare_command(bank, a.bank),
+        sets=set_names, prepare=_prepare_command(bank, a.bank), train_clips=len(bank.split("train")),
         also=("" if not unseen else f" It has not seen {', '.join(unseen)}."),
         set_section=SET_SECTION.format(rows=_set_rows(per_set)) if per_set else "",
         name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
@@ -412,6 +414,13 @@ never trained on, d and with it sigma grow (experiment 6 in `experiments/README.
 
 Half precision: fp16 minus fp32 weights, dropout off, MPJAE (geo) distal {d_distal:+.3f}, tracking
 {d_tracking:+.3f}, other {d_other:+.3f} degrees. All numbers: `test_metrics.json` next to this file.
+
+## Sigma floor for missing sensors
+
+`calibration.json` holds `joint_angle_std` (15 joints x 3 exp-map components, radians): the standard deviation of
+each predicted joint's local axis-angle over the bank's train split ({train_clips:,} clips), measured with
+`imupose.data.stats.joint_angle_std` and stored with `checkpoint.save_joint_angle_std`. `imupose predict` (files
+and `--stream`) gives joints without a sensor at least this sigma.
 """
 
 
