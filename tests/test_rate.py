@@ -79,9 +79,11 @@ def rec60():
     return np.asarray(sensors.synthesize(m.rot, m.fps).ori, np.float32)
 
 
-@pytest.mark.slow
 def test_model_fps_of_old_models_is_60():
-    assert rates.model_fps(loading.load_model("paper6")) == 60.0
+    """A config written before rates were recorded (no data.fps) is a 60 Hz model; a recorded rate is kept."""
+    old = configs.to_dict(configs.get_config("tiny"))
+    del old["data"]["fps"]
+    assert rates.model_fps(configs.from_dict(old)) == 60.0
     assert rates.model_fps(_model_at(30.0)) == 30.0
 
 
