@@ -370,7 +370,7 @@ Load it by name: `imupose predict --checkpoint {name} ...`, `imupose.inference.l
 
 ## Licence and training data (read this first)
 
-Trained on the {sets}, licensed **CC BY-NC 4.0**. These weights are derived from it and are therefore for
+Trained on the {sets}, licensed **CC BY-NC 4.0**. These weights are derived from that data and are therefore for
 **non-commercial use only**, under the same licence. Attribution: "Bandai Namco Research Motiondataset,
 (c) 2022 Bandai Namco Research Inc., Kobayashi et al. 2023, arXiv:2306.08861".
 

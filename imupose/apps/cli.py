@@ -36,7 +36,7 @@ _WINDOW_HELP = ("online window PAST,FUTURE in frames at the model's rate (defaul
 _WINDOW_S_HELP = "online window PAST,FUTURE in seconds (instead of --window; default: 2.17,0.5)"
 _PRECISION_HELP = ("matmul precision of inference: bfloat16 = bf16 matmul inputs with float32 accumulation, ~1.6x "
                    "faster on CPUs with bf16 matrix units (AMX), results within ~0.02 deg (default: the model's "
-                   "own, float32 for the shipped models)")
+                   "own, the precision it was trained with: bfloat16 for the shipped paper6, float32 for pitchroll3)")
 
 
 def _fps_or_source(text: str):

@@ -154,7 +154,7 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     six held-out Bandai clips shipped in the package (`imupose.io.samples`); then, as the off-domain case, ten
     procedural motions (`imupose.simulation.synth`: walk, wave, turn, raise, mixed; half fit a sigma scale); six
     virtual IMUs with sensor noise (2 deg white noise plus impulses), offline (MC dropout M=20) and, on the
-    procedural clips, online (window 130/30, M=4) prediction; metrics, uncertainty plots, a GIF of a real clip
+    procedural clips, online (window 2.17 s / 0.5 s, i.e. 130/30 frames at 60 Hz, M=4) prediction; metrics, uncertainty plots, a GIF of a real clip
     (prediction and truth on one root, joints by sigma) and `prediction.npz` / `truth.npz` for `imupose view`.
     The coverage printed is under the model's stored calibration, as `imupose predict` gives it.
     """
@@ -177,7 +177,7 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
          f"{seconds:g} s")
     offline, seqs, scale, plots = _evaluate(loaded, bank, mode="offline", mc=20, seed=seed, perturb="noise",
                                             out=out / "offline")
-    _say("[demo] procedural motion: online prediction, window 130/30, MC dropout M=4")
+    _say("[demo] procedural motion: online prediction, window 2.17 s / 0.5 s, MC dropout M=4")
     online, _, _, _ = _evaluate(loaded, bank, mode="online", mc=4, seed=seed, perturb="noise", out=None,
                                 scale=scale)
     _say("[demo] animation and the prediction file for `imupose view`")
@@ -215,7 +215,7 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
               f"{m['other']:.1f} deg, mean sigma {sig:.1f} deg, 1-sigma coverage {cov:.2f} ({what})")
         print(f"    {says}")
     mo = online["mpjae_deg"]
-    print(f"  procedural motion, online (window 130/30): MPJAE distal/tracking/other {mo['distal']:.1f} / "
+    print(f"  procedural motion, online (window 2.17 s / 0.5 s): MPJAE distal/tracking/other {mo['distal']:.1f} / "
           f"{mo['tracking']:.1f} / {mo['other']:.1f} deg")
     if "bandai" in report:
         mb = report["bandai"]["mpjae_deg"]
