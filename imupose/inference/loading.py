@@ -9,11 +9,12 @@ import numpy as np
 
 from imupose.core.errors import InputError
 from imupose.inference import novelty
+from imupose.network import model as model_lib
 from imupose.training import checkpoint
 from imupose.training.checkpoint import LoadedModel
 
 
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = tuple(model_lib.MATMUL_DTYPES)  # the matmul dtypes a model config accepts
 
 
 def load_model(path_or_name, *, precision: str | None = None) -> LoadedModel:

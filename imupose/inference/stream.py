@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from imupose.core import configs, fileio, limits
+from imupose.core.smpl import NUM_SENSORS
 from imupose.core.errors import InputError
 from imupose.geometry import features, rate, rotations, skeleton
 from imupose.inference import mc_dropout as infer
@@ -247,9 +248,6 @@ def stream_sizes(model_fps: float, past=None, future=None, stride=None) -> tuple
 
 
 # ----------------------------------------------------------------------------------------------- line streams
-
-
-NUM_SENSORS = len(skeleton.SENSOR_NAMES)
 
 
 def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
