@@ -1,7 +1,8 @@
 """Models side by side on the test split of each Bandai set of a bank, with the sigma users get.
 
 Each model (a shipped name, exported weights or a training workdir) is evaluated offline with MC dropout on the
-bank's test clips of each set (`subsets.of_dataset`: ds2 and ds1 apart) and on all of them, with its stored
+bank's test clips (one prediction), reported for each set's clips (`evaluate.per_dataset_metrics`: ds2 and ds1
+apart) and for all of them, with its stored
 calibration (`--sigma-calibration stored`: sigma as `imupose predict` outputs it, no val pass); a model trained
 at another rate than the bank's gets its inputs converted to its rate and its outputs back
 (`evaluate.evaluate_model`). Geodesic MPJAE first, the exp-map component error second, stored 1-sigma
@@ -21,7 +22,7 @@ import time
 import jax
 
 from imupose.core import fileio
-from imupose.data import pipeline as data, subsets
+from imupose.data import pipeline as data
 from imupose.evaluation import evaluate
 from imupose.inference import loading
 
@@ -29,24 +30,25 @@ SET_LABELS = {"dataset-2": "ds2", "dataset-1": "ds1"}
 
 
 def compare(bank, models: list[str], mc: int = 20, seed: int = 0, precision: str | None = None) -> list[dict]:
-    sets = sorted({subsets.dataset_of(n) for n in bank.names} - {""}, key=lambda d: (d != "dataset-2", d))
-    views = [(SET_LABELS.get(d, d), subsets.of_dataset(bank, d)) for d in sets]
-    if len(views) != 1:
-        views.append(("all", bank))
+    """One offline prediction of the test split per model; rows for each Bandai set's clips and, when the bank
+    holds several sets, for all of them (`evaluate.per_dataset_metrics`), with the stored calibration."""
     rows = []
     for name in models:
         m = loading.load_model(name, precision=precision)
-        for label, view in views:
-            if not view.split("test"):
-                continue
-            t0 = time.perf_counter()
-            res, _ = evaluate.evaluate_model(m, view, "test", mc_samples=mc, seed=seed, fit_scale=False)
-            st = res["stored"]
-            rows.append({"model": name, "test": label, "clips": res["sequences"], "frames": res["frames"],
-                         "mpjae_deg": res["mpjae_deg"], "mpjae_component_deg": res["mpjae_component_deg"],
+        t0 = time.perf_counter()
+        res, seqs = evaluate.evaluate_model(m, bank, "test", mc_samples=mc, seed=seed, fit_scale=False)
+        seconds = time.perf_counter() - t0
+        per_set = evaluate.per_dataset_metrics(seqs, m, output_kind=m.config.data.output_kind, fps=float(bank.fps))
+        views = [(SET_LABELS.get(d, d), r) for d, r in per_set.items()]
+        if len(views) != 1:
+            views.append(("all", res))
+        for label, r in views:
+            st = r["stored"]
+            rows.append({"model": name, "test": label, "clips": r["sequences"], "frames": r["frames"],
+                         "mpjae_deg": r["mpjae_deg"], "mpjae_component_deg": r["mpjae_component_deg"],
                          "coverage_1sigma_stored": st["coverage_1sigma"], "sigma_mean_deg_stored": st["sigma_mean_deg"],
-                         "jerk": res["jerk"], "jerk_truth": res["jerk_truth"], "model_fps": m.config.data.fps,
-                         "seconds": time.perf_counter() - t0})
+                         "jerk": r["jerk"], "jerk_truth": r["jerk_truth"], "model_fps": m.config.data.fps,
+                         "predict_seconds": seconds})
             print(format_row(rows[-1]), flush=True)
     return rows
 

@@ -40,7 +40,7 @@ from imupose.core import configs
 from imupose.data import pipeline as data, stats, subsets
 from imupose.network import model
 from imupose.inference import novelty
-from imupose.evaluation import evaluate, metrics
+from imupose.evaluation import evaluate
 
 # The CPU training recipe measured by benchmarks/throughput.py (benchmarks/README.md, "Training throughput").
 RECIPE_PRECISION = "bfloat16"
@@ -169,7 +169,7 @@ def main(argv=None):
         p.error("--recalibrate needs --export DIR (the shipped-weights directory to recalibrate)")
 
     bank = data.open_bank(a.bank)
-    if bank_sets(bank) and abs(float(bank.fps) - 30.0) > 1e-6:
+    if subsets.datasets_in(bank.names) and abs(float(bank.fps) - 30.0) > 1e-6:
         print(f"note: {a.bank} is at {float(bank.fps):g} Hz, interpolated from the Bandai 30 fps capture; a bank "
               f"prepared with `--fps source` trains the same motion with {float(bank.fps) / 30:g}x fewer frames",
               file=sys.stderr, flush=True)
@@ -239,12 +239,6 @@ SET_TEXT = {
 }
 
 
-def bank_sets(bank) -> list[str]:
-    """The Bandai sets (`subsets.dataset_of`) the bank's sequences come from, ds2 first; [] for other data."""
-    found = {subsets.dataset_of(n) for n in bank.names} - {""}
-    return sorted(found, key=lambda d: (d != "dataset-2", d))
-
-
 def _prepare_command(bank, bank_path) -> str:
     """The `imupose prepare` command of a bank, from its recorded settings (paths under ../shared as such)."""
     settings = getattr(bank, "meta", {}).get("settings", {}) if hasattr(bank, "meta") else {}
@@ -252,20 +246,6 @@ def _prepare_command(bank, bank_path) -> str:
                for src in settings.get("sources", [])]
     fps = " --fps source" if abs(float(bank.fps) - 30.0) < 1e-6 else ""
     return f"imupose prepare {' '.join(sources) or '...'} --out {bank_path}{fps}"
-
-
-def per_set_metrics(seqs, shipped, kind: str, fps: float, scale: float) -> dict:
-    """{set: metrics} of the test predictions of each Bandai set in `seqs`, with the stored calibration
-    (`evaluate.stored_metrics`) beside the val-scaled ones."""
-    out = {}
-    for ds in sorted({subsets.dataset_of(n) for n in seqs.names} - {""}):
-        keep = [i for i, n in enumerate(seqs.names) if subsets.dataset_of(n) == ds]
-        sub = evaluate.Sequences(*([lst[i] for i in keep] for lst in seqs))
-        res = evaluate.compute_metrics(sub, output_kind=kind, fps=fps, sigma_scale=scale)
-        res["unscaled"] = metrics.uncertainty_metrics(*evaluate.sequence_errors(sub))
-        res["stored"] = evaluate.stored_metrics(sub, shipped)
-        out[ds] = res
-    return out
 
 
 SET_SECTION = """Each Bandai set's test clips on their own, with the stored calibration below (sigma as `imupose predict`
@@ -305,7 +285,8 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     # The sigma floor of joints without a sensor (`inference.missing`): their angle spread over the train split.
     checkpoint.save_joint_angle_std(out, stats.joint_angle_std(bank, "train"))
     shipped = loading.load_model(out)  # with the calibration just stored: what `imupose predict` applies
-    per_set = per_set_metrics(seqs, shipped, shipped.config.data.output_kind, float(bank.fps), res["sigma_scale"])
+    per_set = evaluate.per_dataset_metrics(seqs, shipped, output_kind=shipped.config.data.output_kind,
+                                           fps=float(bank.fps), sigma_scale=res["sigma_scale"])
     print("[eval] fp16 weights vs fp32 checkpoint, dropout off", flush=True)
     det16, _ = evaluate.evaluate_model(shipped, bank, "test", mc_samples=1, fit_scale=False)
     det32, _ = evaluate.evaluate_model(loading.load_model(workdir / "finetune"), bank, "test", mc_samples=1,
@@ -328,7 +309,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     (out / "test_metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=str))
     cfg = shipped.config
     m = report["training"]["machine"]
-    sets = bank_sets(bank) or ["dataset-2"]
+    sets = subsets.datasets_in(bank.names) or ["dataset-2"]
     set_names = " and ".join(SET_TEXT.get(d, (d, d))[1] for d in sets)
     unseen = [SET_TEXT[d][0] for d in SET_TEXT if d not in sets]
     card = MODEL_CARD.format(

@@ -34,6 +34,12 @@ def dataset_of(name: str) -> str:
     return m.group(0)[:-1] if m else ""
 
 
+def datasets_in(names) -> list[str]:
+    """The Bandai sets (`dataset_of`) among sequence names, `dataset-2` first, then by name; [] for other data."""
+    found = {dataset_of(n) for n in names} - {""}
+    return sorted(found, key=lambda d: (d != "dataset-2", d))
+
+
 def of_dataset(bank, dataset: str) -> BankView:
     """The bank's own splits restricted to one set's sequences (`dataset_of`), e.g. to report the test split of
     each set of a bank prepared from both Bandai archives separately."""

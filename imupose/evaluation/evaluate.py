@@ -16,7 +16,7 @@ import numpy as np
 
 from imupose.core import fileio, progress
 from imupose.core.errors import InputError
-from imupose.data import pipeline as data_lib
+from imupose.data import pipeline as data_lib, subsets
 from imupose.evaluation import metrics
 from imupose.evaluation import plots as viz
 from imupose.geometry import features, rate, rotations, skeleton
@@ -223,6 +223,25 @@ _NULL_REASONS = {
     "distance_p90": "the model has no input-novelty calibration",
     "alpha": "the model has no input-novelty calibration",
 }
+
+
+def select(seqs: Sequences, keep) -> Sequences:
+    """The sequences at indices `keep` (a list), in that order."""
+    return Sequences(*([lst[i] for i in keep] for lst in seqs))
+
+
+def per_dataset_metrics(seqs: Sequences, model, *, output_kind: str, fps: float, sigma_scale: float = 1.0) -> dict:
+    """{Bandai set: metrics} of predictions on a bank of several sets (`subsets.datasets_in`, ds2 first), each
+    as `compute_metrics` with `sigma_scale`, plus "unscaled" and "stored" (`stored_metrics`: sigma as
+    `imupose predict` outputs it); {} when the names carry no set."""
+    out = {}
+    for ds in subsets.datasets_in(seqs.names):
+        sub = select(seqs, [i for i, n in enumerate(seqs.names) if subsets.dataset_of(n) == ds])
+        res = compute_metrics(sub, output_kind=output_kind, fps=fps, sigma_scale=sigma_scale)
+        res["unscaled"] = metrics.uncertainty_metrics(*sequence_errors(sub))
+        res["stored"] = stored_metrics(sub, model)
+        out[ds] = res
+    return out
 
 
 def null_reasons(res, path: str = "") -> dict:
