@@ -1,10 +1,8 @@
-"""The batch records that flow from the data pipeline into training and evaluation, and the padded lengths."""
+"""The batch records that flow from the data pipeline into training and evaluation."""
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, NamedTuple
-
-import numpy as np
 
 if TYPE_CHECKING:  # annotations only: the bank's worker processes import this module and stay free of JAX
     import jax
@@ -34,17 +32,3 @@ class Batch(NamedTuple):
     y: jax.Array
     mask: jax.Array
     aux: jax.Array
-
-
-def bucket_length(n: int, minimum: int = 16) -> int:
-    """The smallest of minimum * 2^(k/2) (rounded up to a multiple of 8) that is >= n.
-
-    Padding sequence lengths to these buckets bounds the number of compiled shapes (one per
-    bucket) at under 42% extra work.
-    """
-    k = 0
-    while True:
-        b = int(np.ceil(minimum * 2.0 ** (k / 2) / 8.0)) * 8
-        if b >= n:
-            return b
-        k += 1

@@ -13,9 +13,10 @@ import numpy as np
 
 from imupose.simulation import augment, perturb as body_lib, sensors, synth
 from imupose.data import bank as bank_lib
-from imupose.core import configs
+from imupose.core import configs, shapes
 from imupose.geometry import features, rate, rotations, skeleton
-from imupose.data.batch import Batch, RawBatch, bucket_length
+from imupose.core.shapes import bucket_length
+from imupose.data.batch import Batch, RawBatch
 from imupose.core.errors import InputError
 from imupose.io.motion import Motion
 
@@ -248,6 +249,11 @@ def readings_fn(data_cfg: configs.DataConfig, fps: float):
     return jax.jit(functools.partial(sensor_readings, data_cfg=data_cfg, fps=fps), static_argnames=_STATIC)
 
 
+def _row_inputs(ori, acc, data_cfg: configs.DataConfig, fps: float):
+    """(T, D) model inputs of one row's (T, 6, 3, 3) orientations (and (T, 6, 3) accelerations or None)."""
+    return features.model_inputs(ori[None], data_cfg, fps, acc=None if acc is None else acc[None])[0]
+
+
 def converted_batch(data_cfg: configs.DataConfig, readings, fps: float, model_fps: float) -> Batch:
     """A model batch at `model_fps` from sensor readings at `fps` (`sensor_readings`' output).
 
@@ -266,7 +272,7 @@ def converted_batch(data_cfg: configs.DataConfig, readings, fps: float, model_fp
             continue
         o = np.asarray(rate.to_rate(ori[b, :n], fps, model_fps), np.float32)
         a = rate.linear_to_rate(acc[b, :n], fps, model_fps) if data_cfg.use_acc else None
-        x[b, :k] = np.asarray(features.model_inputs(o[None], data_cfg, model_fps, acc=None if a is None else a[None]))[0]
+        x[b, :k] = shapes.framewise(_row_inputs, o, a, data_cfg=data_cfg, fps=model_fps)
         m2[b, :k] = 1.0
     y = np.asarray(features.targets(rot, data_cfg.output_kind)) * mask[..., None]
     aux = (np.asarray(features.aux_targets(jnp.asarray(x), data_cfg)) * m2[..., None] if data_cfg.use_rate
@@ -283,7 +289,7 @@ def make_eval_batches(
     evaluation batch iterator.
 
     Rows are padded to `batch_size` (copies of the first row; `EvalBatch.names`/`indices` list only
-    the real rows) and frames to `batch.bucket_length` sizes, so a split of clips of many lengths
+    the real rows) and frames to `core.shapes.bucket_length` sizes, so a split of clips of many lengths
     compiles sensor synthesis and the model for a handful of shapes instead of one per batch
     (on bank-ds2, compiling took ~80% of an evaluation without this). Batch i uses the key
     fold_in(key(seed), i) for the perturbations.
@@ -313,7 +319,7 @@ def make_eval_batches(
 
 def bucketed_sequence_batches(bank, split: str, batch_size: int, *, fps: float | None = None) -> Iterator[EvalBatch]:
     """`sequence_batches` with every batch padded to `batch_size` rows (copies of the first row) and
-    its length to a `batch.bucket_length` size, so that few shapes get compiled."""
+    its length to a `core.shapes.bucket_length` size, so that few shapes get compiled."""
     for ev in sequence_batches(bank, split, batch_size, fps=fps, pad_multiple=1):
         B, T = ev.mask.shape
         T2 = bucket_length(T, 64)

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 
-import jax.numpy as jnp
+import jax
 import numpy as np
 
+from imupose.core import shapes
 from imupose.geometry import rotations, rotations_np
 
 # The online window of the paper, [130, 30] frames at 60 Hz, in seconds: every model rate gets the same
@@ -55,7 +56,7 @@ def _positions(num_src: int, src_fps: float, times_s) -> tuple[np.ndarray, np.nd
     return i0, np.clip(s - i0, 0.0, 1.0)
 
 
-def rotations_at(R, src_fps: float, times_s) -> jnp.ndarray:
+def rotations_at(R, src_fps: float, times_s) -> np.ndarray:
     """Rotations of a sequence at arbitrary times, by slerp between the neighbouring frames.
 
     Args:
@@ -64,18 +65,25 @@ def rotations_at(R, src_fps: float, times_s) -> jnp.ndarray:
       times_s: (N,) times in seconds (frame 0 at 0); clamped to the sequence, so an end is held.
 
     Returns:
-      (N, ..., 3, 3) rotations, R's dtype.
+      (N, ..., 3, 3) numpy rotations, R's dtype.
     """
-    R = jnp.asarray(R)
+    R = np.asarray(R)
     if R.ndim < 3 or R.shape[-2:] != (3, 3):
         raise ValueError(f"rotations_at: expected (T, ..., 3, 3), got {R.shape}")
     n = len(np.asarray(times_s))
     if R.shape[0] == 1:
-        return jnp.broadcast_to(R[:1], (n,) + R.shape[1:])
+        return np.broadcast_to(R[:1], (n,) + R.shape[1:]).copy()
     i0, frac = _positions(R.shape[0], src_fps, times_s)
-    frac = jnp.asarray(frac.reshape((n,) + (1,) * (R.ndim - 3)), R.dtype)
-    R0, R1 = R[jnp.asarray(i0)], R[jnp.asarray(i0 + 1)]
-    return rotations.slerp_matrix(R0, R1, jnp.broadcast_to(frac, R0.shape[:-2]))
+    # The neighbours are gathered on the host and the count padded to a `bucket_length`: sequences of every
+    # length share a few compiled slerps, instead of each eager op compiling anew for each clip's length.
+    n_pad = shapes.bucket_length(n, 64)
+    i0, frac = shapes.pad_frames(i0, n_pad), shapes.pad_frames(frac, n_pad)
+    frac = frac.reshape((n_pad,) + (1,) * (R.ndim - 3)).astype(R.dtype)
+    f = np.broadcast_to(frac, (n_pad,) + R.shape[1:-2])
+    return np.asarray(_slerp(R[i0], R[i0 + 1], f))[:n]
+
+
+_slerp = jax.jit(rotations.slerp_matrix)
 
 
 def linear_at(x, src_fps: float, times_s) -> np.ndarray:
@@ -89,7 +97,7 @@ def linear_at(x, src_fps: float, times_s) -> np.ndarray:
     return ((1 - frac) * x[i0] + frac * x[i0 + 1]).astype(x.dtype if x.dtype.kind == "f" else np.float64)
 
 
-def to_rate(R, src_fps: float, dst_fps: float) -> jnp.ndarray:
+def to_rate(R, src_fps: float, dst_fps: float) -> np.ndarray:
     """(T, ..., 3, 3) rotations at `src_fps` -> (`num_frames_at(T, src, dst)`, ..., 3, 3) at `dst_fps` (slerp)."""
     return rotations_at(R, src_fps, frame_times(num_frames_at(np.shape(R)[0], src_fps, dst_fps), dst_fps))
 
@@ -99,7 +107,7 @@ def linear_to_rate(x, src_fps: float, dst_fps: float) -> np.ndarray:
     return linear_at(x, src_fps, frame_times(num_frames_at(np.shape(x)[0], src_fps, dst_fps), dst_fps))
 
 
-def rotations_to_frames(R, src_fps: float, num_frames: int, dst_fps: float) -> jnp.ndarray:
+def rotations_to_frames(R, src_fps: float, num_frames: int, dst_fps: float) -> np.ndarray:
     """(T', ..., 3, 3) rotations at `src_fps` -> exactly `num_frames` frames at `dst_fps` (slerp; the frames past
     the last source frame hold it). The way back of `to_rate`: one output per frame of the original sequence."""
     return rotations_at(R, src_fps, frame_times(num_frames, dst_fps))

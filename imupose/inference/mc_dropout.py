@@ -10,9 +10,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose.core import configs
+from imupose.core import configs, shapes
 from imupose.core.errors import InputError
-from imupose.data.batch import bucket_length
+from imupose.core.shapes import bucket_length
 from imupose.inference import novelty
 from imupose.network import model as model_lib
 
@@ -195,6 +195,19 @@ def calibrated_prediction(means, sigmas, cal: SigmaCalibration, x) -> Prediction
     return Prediction(mean, f * total, f * epi, f * ale, total, cal.scale, dist)
 
 
+def calibrated_frames(means, sigmas, cal: SigmaCalibration, x) -> Prediction:
+    """`calibrated_prediction` of one sequence from chunked windows: (M, L, O) means and sigmas with L >= T
+    frames (the first T are the sequence's), x (T, D). Computed at the `bucket_length` of T (rows cut or padded
+    by repeating the last frame) and cut back to T numpy frames, so that sequences of every length share the
+    compiled ops."""
+    T = x.shape[0]
+    L = bucket_length(T, 64)
+    means, sigmas = (shapes.pad_frames(np.asarray(a)[:, :L], L, axis=1) for a in (means, sigmas))
+    p = calibrated_prediction(means, sigmas, cal, shapes.pad_frames(x, L))
+    return Prediction(*(None if a is None or np.ndim(a) == 0 else np.asarray(a)[:T] for a in p[:5]),
+                      p.sigma_scale, None if p.input_distance is None else np.asarray(p.input_distance)[:T])
+
+
 def predict_offline(
     model, x, mask=None, *, key: jax.Array | None = None, num_samples: int = 20,
     sigma_scale: float | None = None,
@@ -309,6 +322,4 @@ def predict_online(
         sigmas.append(sg)
         if progress is not None:
             progress(min(C, T - s))
-    means = jnp.concatenate(means, axis=1)[:, :T]
-    sigmas = jnp.concatenate(sigmas, axis=1)[:, :T]
-    return calibrated_prediction(means, sigmas, cal, x)
+    return calibrated_frames(np.concatenate(means, axis=1), np.concatenate(sigmas, axis=1), cal, x)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from imupose.core import limits
+from imupose.core import limits, shapes
 from imupose.geometry import features, rate
 from imupose.inference.mc_dropout import Prediction
 
@@ -42,8 +42,10 @@ def prediction_to_frames(p: Prediction, output_kind: str, from_fps: float, num_f
     """
     if rate.same_rate(from_fps, fps) and np.shape(p.mean)[0] == num_frames:
         return p
-    R = features.targets_to_rotations(np.asarray(p.mean, np.float32), output_kind)
-    mean = features.rotations_to_targets(rate.rotations_to_frames(R, from_fps, num_frames, fps), output_kind)
+    # framewise: padded to a few lengths, so clips of every length share the compiled conversions
+    R = shapes.framewise(features.targets_to_rotations, np.asarray(p.mean, np.float32), output_kind=output_kind)
+    mean = shapes.framewise(features.rotations_to_targets, rate.rotations_to_frames(R, from_fps, num_frames, fps),
+                            output_kind=output_kind)
 
     def lin(a):
         return None if a is None else rate.linear_to_frames(np.asarray(a, np.float32), from_fps, num_frames, fps)

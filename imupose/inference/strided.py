@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose.data.batch import bucket_length
+from imupose.core.shapes import bucket_length
 from imupose.inference import mc_dropout as mc
 
 
@@ -85,6 +85,6 @@ def predict_online_strided(model, x, *, key: jax.Array | None = None, num_sample
         if progress is not None:
             progress(min(stride * C, max(T - s * stride, 0)))
     M = means[0].shape[0]
-    means = jnp.concatenate(means, axis=1).reshape(M, -1, means[0].shape[-1])[:, :T]
-    sigmas = jnp.concatenate(sigmas, axis=1).reshape(M, -1, sigmas[0].shape[-1])[:, :T]
-    return mc.calibrated_prediction(means, sigmas, cal, x)
+    means = np.concatenate(means, axis=1).reshape(M, -1, means[0].shape[-1])
+    sigmas = np.concatenate(sigmas, axis=1).reshape(M, -1, sigmas[0].shape[-1])
+    return mc.calibrated_frames(means, sigmas, cal, x)
