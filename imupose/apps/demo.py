@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from imupose.apps.caches import cache_dir
 from imupose.core import configs, fileio
 from imupose.core.errors import InputError
 from imupose.data import bank as bank_lib
@@ -28,11 +29,6 @@ FALLBACK_OVERRIDES = (
     "train.max_steps=400", "train.max_minutes=1.5", "train.eval_every=200", "train.patience=100",
 )
 FALLBACK_SEQUENCES = 120
-
-
-def cache_dir() -> pathlib.Path:
-    """Where generated models and banks are cached (IMUPOSE_CACHE, else ~/.cache/imupose)."""
-    return pathlib.Path(os.environ.get("IMUPOSE_CACHE", pathlib.Path.home() / ".cache" / "imupose"))
 
 
 def _say(msg: str) -> None:
