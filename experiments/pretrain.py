@@ -84,6 +84,7 @@ def _phase(name, cfg, workdir, bank, init_from=None, continue_from=None) -> dict
     summary["runs"] = len(lines)
     summary["config"] = configs.to_dict(cfg)
     summary["workdir"] = str(out)
+    summary["machine"] = bench.machine_info()["cpu"]
     summary["data"] = {"bank": str(getattr(bank, "path", "")), **{k: bank.summary()[k] for k in ("fps", "sequences", "frames")}}
     done.write_text(json.dumps(summary, indent=2, sort_keys=True))
     return summary
@@ -126,7 +127,8 @@ def _entry(name: str, r: dict) -> dict:
     minutes = r.get("wall_minutes_total", r.get("wall_minutes_this_run", 0.0))
     start = r.get("start", {"kind": "fresh", "step": 0})
     return {"phase": name, "workdir": r.get("workdir"), "minutes": float(minutes), "start": start,
-            "steps": [int(start.get("step") or 0), int(r.get("steps") or 0)], "data": r.get("data")}
+            "steps": [int(start.get("step") or 0), int(r.get("steps") or 0)], "data": r.get("data"),
+            "machine": r.get("machine")}
 
 
 def main(argv=None):
@@ -212,13 +214,14 @@ def _with_recipe(a, overrides: list[str]) -> configs.Config:
 
 def phases_table(history: list[dict]) -> str:
     """The model card's table of training phases (minutes, steps, data, how each started, cumulative minutes)."""
-    lines = ["| # | phase | workdir | started | steps | minutes | cumulative | data |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| # | phase | workdir | started | steps | minutes | cumulative | data | machine |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for i, h in enumerate(history, 1):
         st, d = h.get("start") or {}, h.get("data") or {}
         started = st.get("kind", "fresh") + (f" from `{st['from']}`" if st.get("from") else "")
         data_txt = f"`{d.get('bank', '')}` ({d.get('fps', 0):g} Hz, {d.get('sequences', '?')} clips)" if d else "?"
         lines.append(f"| {i} | {h['phase']} | `{h.get('workdir')}` | {started} | {h['steps'][0]} -> {h['steps'][1]} | "
-                     f"{h['minutes']:.0f} | {h['cumulative_minutes']:.0f} | {data_txt} |")
+                     f"{h['minutes']:.0f} | {h['cumulative_minutes']:.0f} | {data_txt} | {h.get('machine') or '?'} |")
     return "\n".join(lines)
 
 
@@ -367,7 +370,8 @@ much on a held-out motion type).{also}
   command), virtual IMUs synthesised on the fly, training windows of {window} frames.
 - Clean phase (mirroring, random heading, time warping +-20%), then fine-tuning with sensor noise
   (learning rate 5e-4: {augment}). Wall-clock minutes per phase: {minutes}; steps per phase: {steps};
-  {train_min:.0f} minutes of training in all on {cpu} ({cores} cores, JAX {backend}).
+  {train_min:.0f} minutes of training in all; this run on {cpu} ({cores} cores, JAX {backend}), each phase's
+  machine in the table below.
 - Extra overrides: {overrides}.
 - Command: `{command}`{recal}
 

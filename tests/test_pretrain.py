@@ -97,3 +97,4 @@ def test_pretrain_continues_and_lists_every_phase(content_bank, tmp_path):
     assert loading.load_model(run2 / "finetune").config.data.fps == 30.0
     table = pre.phases_table(rows)
     assert table.count("\n") == 5 and "state from" in table and "3 -> 6" in table
+    assert all(r["machine"] for r in rows) and rows[0]["machine"] in table.splitlines()[2]  # each phase's CPU
