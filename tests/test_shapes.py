@@ -31,7 +31,7 @@ def test_framewise_is_the_function_on_each_frame():
 
     np.testing.assert_allclose(shapes.framewise(f, x, None, k=2.0), 2 * x)
     assert calls == [((64, 3), None)]
-    with pytest.raises(StopIteration):
+    with pytest.raises(ValueError, match="no frames"):
         shapes.framewise(f, None, None, k=1.0)
 
 

@@ -48,7 +48,10 @@ def framewise(fn: Callable, *frames, minimum: int = 64, **settings) -> np.ndarra
     Returns:
       numpy, (T, ...).
     """
-    n = next(np.shape(f)[0] for f in frames if f is not None)
+    given = [f for f in frames if f is not None]
+    if not given:
+        raise ValueError("framewise: no frames given (every positional argument is None)")
+    n = np.shape(given[0])[0]
     if n == 0:
         return np.asarray(fn(*frames, **settings))
     length = bucket_length(n, minimum)

@@ -15,7 +15,6 @@ from imupose.simulation import augment, perturb as body_lib, sensors, synth
 from imupose.data import bank as bank_lib
 from imupose.core import configs, shapes
 from imupose.geometry import features, rate, rotations, skeleton
-from imupose.core.shapes import bucket_length
 from imupose.data.batch import Batch, RawBatch
 from imupose.core.errors import InputError
 from imupose.io.motion import Motion
@@ -322,7 +321,7 @@ def bucketed_sequence_batches(bank, split: str, batch_size: int, *, fps: float |
     its length to a `core.shapes.bucket_length` size, so that few shapes get compiled."""
     for ev in sequence_batches(bank, split, batch_size, fps=fps, pad_multiple=1):
         B, T = ev.mask.shape
-        T2 = bucket_length(T, 64)
+        T2 = shapes.bucket_length(T, 64)
         rot = np.tile(np.eye(3, dtype=np.float32), (batch_size, T2, 24, 1, 1))
         mask = np.zeros((batch_size, T2), np.float32)
         rot[:B, :T], mask[:B, :T] = ev.rot, ev.mask

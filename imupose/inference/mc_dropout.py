@@ -12,7 +12,6 @@ import numpy as np
 
 from imupose.core import configs, shapes
 from imupose.core.errors import InputError
-from imupose.core.shapes import bucket_length
 from imupose.inference import novelty
 from imupose.network import model as model_lib
 
@@ -201,11 +200,11 @@ def calibrated_frames(means, sigmas, cal: SigmaCalibration, x) -> Prediction:
     by repeating the last frame) and cut back to T numpy frames, so that sequences of every length share the
     compiled ops."""
     T = x.shape[0]
-    L = bucket_length(T, 64)
+    L = shapes.bucket_length(T, 64)
     means, sigmas = (shapes.pad_frames(np.asarray(a)[:, :L], L, axis=1) for a in (means, sigmas))
     p = calibrated_prediction(means, sigmas, cal, shapes.pad_frames(x, L))
-    return Prediction(*(None if a is None or np.ndim(a) == 0 else np.asarray(a)[:T] for a in p[:5]),
-                      p.sigma_scale, None if p.input_distance is None else np.asarray(p.input_distance)[:T])
+    return Prediction(*(np.asarray(a)[:T] for a in p[:5]), p.sigma_scale,
+                      None if p.input_distance is None else np.asarray(p.input_distance)[:T])
 
 
 def predict_offline(
@@ -307,9 +306,9 @@ def predict_online(
     if x.ndim != 2 or x.shape[-1] != (dim or x.shape[-1]) or x.shape[0] == 0:
         raise ValueError(f"expected inputs of shape (time, {dim or 'D'}), got {x.shape}")
     T = x.shape[0]
-    L = min(past + future + 1, bucket_length(min(past + future + 1, T)))
+    L = min(past + future + 1, shapes.bucket_length(min(past + future + 1, T)))
     idx, valid, pos = window_indices(T, past, future, length=L)
-    C = max(1, min(chunk, bucket_length(T)))
+    C = max(1, min(chunk, shapes.bucket_length(T)))
     idx, valid, pos = pad_windows(C, idx, valid, pos)
     means, sigmas = [], []
     for i, s in enumerate(range(0, idx.shape[0], C)):
