@@ -162,6 +162,9 @@ def main(argv=None):
     p.add_argument("--novelty-alpha", type=float, default=None, metavar="A",
                    help="fix the input-novelty exponent (e.g. experiment 6's cross-content estimate) instead of "
                         "fitting it on val")
+    p.add_argument("--scale-objective", default="coverage", choices=["coverage", "nll"],
+                   help="how the stored scale is fitted on val: coverage (68.27%% of the val errors within 1 "
+                        "sigma) or nll (Gaussian NLL, the choice before session 9)")
     p.add_argument("--recalibrate", action="store_true",
                    help="with --export: keep the exported weights, only re-fit the calibration and re-measure")
     a = p.parse_args(argv)
@@ -252,10 +255,11 @@ def _prepare_command(bank, bank_path) -> str:
 
 
 SET_SECTION = """Each Bandai set's test clips on their own, with the stored calibration below (sigma as `imupose predict`
-outputs it); jerk of the prediction / of the truth in deg/s^3 (exp-map components):
+outputs it; a calibrated Gaussian covers 0.683 at 1σ and 0.954 at 2σ); jerk of the prediction / of the truth in
+deg/s^3 (exp-map components):
 
-| test clips | distal (geo) | tracking (geo) | other (geo) | distal (comp) | tracking (comp) | other (comp) | 1σ coverage, stored | jerk pred / truth |
-|---|---|---|---|---|---|---|---|---|
+| test clips | distal (geo) | tracking (geo) | other (geo) | distal (comp) | tracking (comp) | other (comp) | 1σ coverage, stored | 2σ coverage, stored | jerk pred / truth |
+|---|---|---|---|---|---|---|---|---|---|
 {rows}
 
 """
@@ -268,8 +272,15 @@ def _set_rows(per_set: dict) -> str:
         label = SET_TEXT.get(ds, (ds, ""))[0]
         rows.append(f"| {label} test ({r['sequences']} clips) | {g['distal']:.2f} | {g['tracking']:.2f} | "
                     f"{g['other']:.2f} | {c['distal']:.2f} | {c['tracking']:.2f} | {c['other']:.2f} | "
-                    f"{st['coverage_1sigma']:.3f} | {r['jerk']:.4g} / {r['jerk_truth']:.4g} |")
+                    f"{st['coverage_1sigma']:.3f} | {st['coverage_2sigma']:.3f} | {r['jerk']:.4g} / {r['jerk_truth']:.4g} |")
     return "\n".join(rows)
+
+
+# How the card says the stored scale was fitted (`--scale-objective`, `novelty.OBJECTIVES`).
+SCALE_HOW = {
+    "coverage": "the scale so that 68.27% of their errors lie within\n1 sigma (`--scale-objective coverage`).",
+    "nll": "the scale by Gaussian NLL (`--scale-objective nll`).",
+}
 
 
 def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases: dict,
@@ -282,7 +293,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     val_bank = subsets.limit(bank, a.val_clips, splits=("val",))
     print(f"[eval] test split, offline, MC M={a.mc}; sigma scale from {a.val_clips} val clips", flush=True)
     res, seqs = evaluate.evaluate_model(shipped, bank, "test", val_bank=val_bank, mc_samples=a.mc, novelty=True,
-                                       novelty_alpha=a.novelty_alpha)
+                                       novelty_alpha=a.novelty_alpha, scale_objective=a.scale_objective)
     nov = res["novelty"]
     checkpoint.save_sigma_scale(out, nov["scale"], novelty=novelty.InputNovelty.from_dict(nov.pop("model")))
     # The sigma floor of joints without a sensor (`inference.missing`): their angle spread over the train split.
@@ -332,10 +343,11 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         if "recalibrate_command" in report else "",
         row=_row(res), frames=res["frames"], seqs=res["sequences"], scale=res["sigma_scale"],
         nov_scale=nov["scale"], alpha=nov["alpha"], nov_cov=nov["coverage_1sigma"], nov_ece=nov["ece"],
-        nov_d=nov["distance_median"], alpha_how="Both fitted jointly on them." if a.novelty_alpha is None else
-        "The scale is fitted on them; the exponent is fixed (`--novelty-alpha`) from cross-content\ncalibration: "
+        nov_d=nov["distance_median"], alpha_how=(
+            "The exponent is fitted on them by Gaussian NLL, " if a.novelty_alpha is None else
+            "The exponent is fixed (`--novelty-alpha`) from cross-content\ncalibration: "
         "models of this config and width trained without one motion family each, scored on it\n(experiments 6d "
-        "and 6x in `experiments/README.md`).",
+        "and 6x in `experiments/README.md`); ") + SCALE_HOW[a.scale_objective],
         d_distal=delta["distal"], d_tracking=delta["tracking"], d_other=delta["other"],
         augment=", ".join(f"`{s}`" for s in FINETUNE_AUGMENT),
         width_note="" if cfg.model.hidden == 512 else

@@ -89,6 +89,24 @@ def test_evaluate_online_and_fps(model_dir, small_bank):
     assert res["frames"] < 0.6 * n60  # resampled to half the rate
 
 
+def test_scale_objective_sets_the_val_coverage(model_dir, small_bank):
+    """The default scale puts the nominal 68.27% of the val errors within 1 sigma; "nll" is the NLL closed form."""
+    from imupose.core.errors import InputError
+    from imupose.evaluation import evaluate, metrics
+    from imupose.inference import loading
+
+    model = loading.load_model(model_dir)
+    res, seqs = evaluate.evaluate_model(model, small_bank, "val", mc_samples=2, seed=4)
+    assert res["sigma_scale_objective"] == "coverage"
+    assert res["coverage_1sigma"] == pytest.approx(0.6827, abs=0.005)
+    nll, _ = evaluate.evaluate_model(model, small_bank, "val", mc_samples=2, seed=4, scale_objective="nll")
+    err, sigma = evaluate.sequence_errors(seqs)
+    assert nll["sigma_scale"] == pytest.approx(float(np.sqrt(np.mean((err / sigma) ** 2))), rel=1e-6)
+    assert nll["mpjae_deg"] == res["mpjae_deg"]
+    with pytest.raises(InputError, match="--scale-objective"):
+        evaluate.run_evaluate(checkpoint=str(model_dir), data="BANK", scale_objective="median", quiet=True)
+
+
 def test_cli_and_studies_share_one_pipeline(model_dir, small_bank):
     """`run_evaluate` (the CLI) and `evaluate_model` (demo, experiments) give the same numbers, keys included."""
     from imupose.evaluation import evaluate

@@ -98,14 +98,31 @@ def test_nll_standard_normal(calibrated):
     assert metrics.gaussian_nll(z, np.ones_like(z)) == pytest.approx(0.5 * np.log(2 * np.pi) + 0.5, abs=0.01)
 
 
-def test_fit_sigma_scale_recovers_miscalibration(calibrated):
+@pytest.mark.parametrize("objective", ["coverage", "nll"])
+def test_fit_sigma_scale_recovers_miscalibration(calibrated, objective):
     err, sigma = calibrated
-    s = metrics.fit_sigma_scale(1.7 * err, sigma)
-    assert s == pytest.approx(1.7, abs=0.01)
+    s = metrics.fit_sigma_scale(1.7 * err, sigma, objective=objective)
+    assert s == pytest.approx(1.7, abs=0.01)  # Gaussian errors: both objectives find the same scale
     assert metrics.coverage(1.7 * err, s * sigma) == pytest.approx(0.683, abs=0.01)
-    # s minimises the NLL: nudging it either way is worse.
-    nll = [metrics.gaussian_nll(1.7 * err, f * s * sigma) for f in (0.97, 1.0, 1.03)]
-    assert nll[1] < nll[0] and nll[1] < nll[2]
+    if objective == "nll":  # s minimises the NLL: nudging it either way is worse.
+        nll = [metrics.gaussian_nll(1.7 * err, f * s * sigma) for f in (0.97, 1.0, 1.03)]
+        assert nll[1] < nll[0] and nll[1] < nll[2]
+
+
+def test_coverage_objective_holds_the_nominal_coverage_under_heavy_tails():
+    """Laplace errors with sigma = their std: the NLL scale is 1 and covers 1 - exp(-sqrt 2) = 0.757 at 1 sigma;
+    the coverage scale covers the nominal 0.683 (and is smaller)."""
+    rng = np.random.default_rng(5)
+    sigma = rng.uniform(0.05, 0.5, size=(400, 250))
+    err = rng.laplace(scale=1 / np.sqrt(2), size=sigma.shape) * sigma
+    s_nll = metrics.fit_sigma_scale(err, sigma, objective="nll")
+    s_cov = metrics.fit_sigma_scale(err, sigma)
+    assert s_nll == pytest.approx(1.0, abs=0.01)
+    assert metrics.coverage(err, s_nll * sigma) == pytest.approx(1 - np.exp(-np.sqrt(2)), abs=0.005)
+    assert metrics.coverage(err, s_cov * sigma) == pytest.approx(0.6827, abs=0.001)
+    assert s_cov < 0.9 * s_nll
+    with pytest.raises(ValueError, match="objective"):
+        metrics.fit_sigma_scale(err, sigma, objective="median")
 
 
 def test_masked_entries_ignored():

@@ -53,6 +53,22 @@ def test_fit_recovers_scale_and_exponent():
     assert a0 <= 0.03 and s0 == pytest.approx(0.5, rel=0.03)
 
 
+def test_coverage_objective_keeps_the_nll_exponent_and_covers_the_nominal_fraction():
+    rng = np.random.default_rng(6)
+    n = 20000
+    d = np.exp(rng.normal(0.2, 0.4, size=n))
+    sigma = rng.uniform(0.5, 2.0, size=(n, 3))
+    f = np.maximum(d, 1.0)[:, None] ** 0.8
+    err = rng.laplace(scale=1.0, size=(n, 3)) * sigma * f  # heavy-tailed
+    s_nll, a_nll = novelty.fit_calibration(err, sigma, d, objective="nll")
+    s_cov, a_cov = novelty.fit_calibration(err, sigma, d)
+    assert a_cov == a_nll == pytest.approx(0.8, abs=0.06)
+    fa = np.maximum(d, 1.0)[:, None] ** a_cov
+    assert np.mean(np.abs(err) <= s_cov * sigma * fa) == pytest.approx(0.6827, abs=0.001)
+    assert np.mean(np.abs(err) <= s_nll * sigma * fa) > 0.74
+    assert novelty.scale_for_alpha(err, sigma, d, a_cov, "nll") == pytest.approx(s_nll, rel=1e-9)
+
+
 def test_transfer_alpha_learns_the_off_domain_growth_the_val_split_cannot_show():
     """In-domain errors independent of d, unseen errors growing as d^1: the joint val fit says alpha 0,
     the transfer fit (s from val, alpha scored on the unseen frames) finds the growth."""

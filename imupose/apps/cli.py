@@ -147,7 +147,7 @@ def _cmd_evaluate(a):
         checkpoint=a.checkpoint, data=a.data, split=a.split, mode=a.mode, window=a.window,
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
         seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride, smooth=a.smooth,
-        sigma_calibration=a.sigma_calibration, precision=a.precision,
+        sigma_calibration=a.sigma_calibration, precision=a.precision, scale_objective=a.scale_objective,
     )
 
 
@@ -277,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="val: fit the sigma scale and input-novelty term on the bank's val split (predicts it "
                         "too); stored: no val pass (about 1/3 of the time), uncertainty as `imupose predict` "
                         "outputs it")
+    s.add_argument("--scale-objective", default="coverage", choices=["coverage", "nll"],
+                   help="how the fitted sigma scales are chosen: coverage (68.27%% of the val errors within 1 "
+                        "sigma) or nll (Gaussian NLL, which over-covers when errors are heavy-tailed)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_evaluate)
 

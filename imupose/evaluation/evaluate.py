@@ -143,12 +143,14 @@ def sequence_errors(seqs: Sequences) -> tuple[np.ndarray, np.ndarray]:
     return _cat(seqs.mean) - _cat(seqs.y), _cat(seqs.sigma)
 
 
-def fit_novelty(val: Sequences, alpha: float | None = None) -> tuple[float, novelty.InputNovelty]:
+def fit_novelty(val: Sequences, alpha: float | None = None,
+                objective: str = "coverage") -> tuple[float, novelty.InputNovelty]:
     """The input-novelty calibration (scale, `novelty.InputNovelty`) fitted on val predictions.
 
     alpha: a fixed exponent (e.g. from cross-content calibration); None fits it jointly with the scale.
+    objective: how the scale is fitted (`novelty.OBJECTIVES`: the 1-sigma coverage quantile, or Gaussian NLL).
     """
-    return novelty.calibrate(_cat(val.x), *sequence_errors(val), alpha=alpha)
+    return novelty.calibrate(_cat(val.x), *sequence_errors(val), alpha=alpha, objective=objective)
 
 
 def novelty_triple(seqs: Sequences, nov: novelty.InputNovelty) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -422,7 +424,7 @@ def _pipeline(model, bank, split: str = "test", *, val_bank=None, mode: str = "o
               pairs_fn: PairsFn | None = None, sigma_scale: float | None = None, fit_scale: bool = True,
               fallback: tuple[float, str] = (1.0, "none"), novelty: bool = False,
               novelty_alpha: float | None = None, cross_alpha: float | None = None, plots=None,
-              stride: int | None = None, bar_label=None, smooth: bool = False):
+              stride: int | None = None, bar_label=None, smooth: bool = False, scale_objective: str = "coverage"):
     """`evaluate_model`, plus the fitted input-novelty calibration (scale, InputNovelty) or None.
 
     stride: online mode only, the streaming predictor's stride scheme (`predict_split`). bar_label(split) -> (total
@@ -464,7 +466,8 @@ def _pipeline(model, bank, split: str = "test", *, val_bank=None, mode: str = "o
             val = smooth_sequences(val, model, float(fps or vb.fps))
     if sigma_scale is None:
         if fit_scale and val is not None:
-            sigma_scale, source = metrics.fit_sigma_scale(*sequence_errors(val)), "fitted on val"
+            sigma_scale = metrics.fit_sigma_scale(*sequence_errors(val), objective=scale_objective)
+            source = "fitted on val"
         else:
             sigma_scale, source = fallback
     kind = cfg.data.output_kind
@@ -476,15 +479,16 @@ def _pipeline(model, bank, split: str = "test", *, val_bank=None, mode: str = "o
                mc_samples=int(mc_samples) if not is_ensemble(model) else None,
                ensemble_size=len(model) if is_ensemble(model) else None,
                fps=sensor_fps, perturb=perturb, seed=int(seed), config=cfg.name, sigma_scale=float(sigma_scale),
-               sigma_scale_source=source, predict_seconds=seconds, smooth=bool(smooth))
+               sigma_scale_source=source, sigma_scale_objective=scale_objective, predict_seconds=seconds,
+               smooth=bool(smooth))
     # The sigma `imupose predict` outputs (the model's stored calibration); ensembles have none.
     res["stored"] = None if is_ensemble(model) else stored_metrics(seqs, model)
     fit = None
     if novelty and val is not None:
-        fit = fit_novelty(val, novelty_alpha)
+        fit = fit_novelty(val, novelty_alpha, scale_objective)
         res["novelty"] = novelty_metrics(*fit, seqs)
         if cross_alpha is not None:
-            res["novelty_cross"] = novelty_metrics(*fit_novelty(val, cross_alpha), seqs)
+            res["novelty_cross"] = novelty_metrics(*fit_novelty(val, cross_alpha, scale_objective), seqs)
     if plots:
         res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=sensor_fps,
                                                     sigma_scale=sigma_scale)]
@@ -495,7 +499,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                    window=None, mc_samples: int = 20, fps: float | None = None, perturb: str = "none",
                    seed: int = 0, pairs_fn: PairsFn | None = None, sigma_scale: float | None = None,
                    fit_scale: bool = True, novelty: bool = False, novelty_alpha: float | None = None,
-                   cross_alpha: float | None = None, plots=None, smooth: bool = False) -> tuple[dict, Sequences]:
+                   cross_alpha: float | None = None, plots=None, smooth: bool = False,
+                   scale_objective: str = "coverage") -> tuple[dict, Sequences]:
     """The one evaluation pipeline (`imupose evaluate`, the demo, experiments, notebooks): metrics of a model (or
     an ensemble) on one split of a bank object.
 
@@ -529,6 +534,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
       plots: write the evaluation PNGs into this folder.
       smooth: score the predictions (val and this split) smoothed as `imupose predict --smooth` does
         (`smooth_sequences`; one model, exp-map outputs).
+      scale_objective: how fitted scales are chosen (`novelty.OBJECTIVES`): "coverage" (default: 68.27% of the
+        val errors within 1 sigma) or "nll" (Gaussian NLL; over-covers with heavy-tailed errors).
 
     Returns:
       (result dict as `compute_metrics` plus "unscaled", sigma_scale, sigma_scale_source, predict_seconds and
@@ -537,7 +544,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
     res, seqs, _ = _pipeline(model, bank, split, val_bank=val_bank, mode=mode, window=window,
                              mc_samples=mc_samples, fps=fps, perturb=perturb, seed=seed, pairs_fn=pairs_fn,
                              sigma_scale=sigma_scale, fit_scale=fit_scale, novelty=novelty,
-                             novelty_alpha=novelty_alpha, cross_alpha=cross_alpha, plots=plots, smooth=smooth)
+                             novelty_alpha=novelty_alpha, cross_alpha=cross_alpha, plots=plots, smooth=smooth,
+                             scale_objective=scale_objective)
     return res, seqs
 
 
@@ -547,7 +555,8 @@ SIGMA_CALIBRATIONS = ("val", "stored")
 def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=None, mc_samples=20,
                  fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
                  store_scale: bool = True, quiet: bool = False, window_seconds=None, stride=None,
-                 smooth: bool = False, sigma_calibration: str = "val", precision: str | None = None) -> dict:
+                 smooth: bool = False, sigma_calibration: str = "val", precision: str | None = None,
+                 scale_objective: str = "coverage") -> dict:
     """`imupose evaluate`: `evaluate_model` of a checkpoint on a bank split; prints a table, writes JSON and
     plots, stores the calibration; returns the result.
 
@@ -577,6 +586,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         bank: the headline uncertainty is the model's stored calibration, sigma as `imupose predict` outputs
         it; nothing is stored).
       precision: inference matmul precision (`loading.load_model`); None = the model's own.
+      scale_objective: how the fitted scales are chosen, as in `evaluate_model`.
     """
     ckpt_name = checkpoint
     if data is None:
@@ -589,6 +599,9 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
                          f"got {sigma_calibration!r}")
     if mode not in ("offline", "online"):
         raise InputError(f"--mode: expected offline|online, got {mode!r}")
+    if scale_objective not in novelty.OBJECTIVES:
+        raise InputError(f"--scale-objective: expected one of {', '.join(novelty.OBJECTIVES)}, "
+                         f"got {scale_objective!r}")
     if stride is not None and mode != "online":
         warnings.warn("--stride ignored: it applies to --mode online")
         stride = None
@@ -613,7 +626,8 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
                                perturb=perturb, seed=seed, fallback=(stored, "stored"), novelty=use_val,
                                fit_scale=use_val,
                                novelty_alpha=novelty_alpha, stride=stride,
-                               bar_label=lambda b, name: (len(b.split(name)), f"{name} ({mode})"), smooth=smooth)
+                               bar_label=lambda b, name: (len(b.split(name)), f"{name} ({mode})"), smooth=smooth,
+                               scale_objective=scale_objective)
     scale = res["sigma_scale"]
     saved = None
     clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)

@@ -7,6 +7,7 @@ import scipy.special
 import scipy.stats
 
 from imupose.geometry import rotations, skeleton
+from imupose.inference import novelty
 
 # TransPose/PIP "SIP" joints: L/R hip and L/R shoulder (SMPL indices).
 SIP_JOINTS = (1, 2, 16, 17)
@@ -245,18 +246,18 @@ def ause(sigma, abs_err, mask=None, num_fractions: int = 20) -> float:
     return float(np.sum((d[1:] + d[:-1]) * np.diff(frac)) / 2.0)
 
 
-def fit_sigma_scale(err, sigma, mask=None) -> float:
-    """The scalar s minimising the Gaussian NLL of err under s * sigma (sigma-scaling).
+def fit_sigma_scale(err, sigma, mask=None, objective: str = "coverage") -> float:
+    """The scalar s for s * sigma (sigma-scaling), by `novelty.scale_from_ratios` of |err| / sigma.
 
-    d/ds [log s + err^2 / (2 s^2 sigma^2)] = 0 gives s^2 = mean(err^2 / sigma^2).
-
-    References:
-      Laves et al. 2020, "Well-calibrated regression uncertainty in medical imaging".
+    objective "coverage" (default): the 68.27% quantile, so that the 1-sigma coverage of these errors is the
+    nominal one whatever their tails. "nll": the s minimising the Gaussian NLL, d/ds [log s + err^2 / (2 s^2
+    sigma^2)] = 0, s^2 = mean(err^2 / sigma^2) (Laves et al. 2020, "Well-calibrated regression uncertainty in
+    medical imaging"); it over-covers at 1 sigma when the errors are heavier-tailed than a Gaussian.
     """
     e, s = _valid(mask, err, sigma)
     if e.size == 0:
         raise ValueError("fit_sigma_scale: no valid entries")
-    return float(np.sqrt(np.mean((e / s) ** 2)))
+    return novelty.scale_from_ratios(e / s, objective)
 
 
 def uncertainty_metrics(err, sigma, mask=None) -> dict:

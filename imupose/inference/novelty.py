@@ -8,8 +8,11 @@ larger on unseen motion and correlates with |error| / sigma in-domain too. So th
     sigma_cal = s * sigma * max(d, 1) ** alpha,   d = sqrt(z^T P z / D) / median_d,   z = x - mean
 
 with mean and P (shrunk inverse covariance) of the calibration inputs x (D per frame), median_d the median
-of the unnormalised distance over them (so d = 1 is a typical frame), and s, alpha fitted jointly by
-Gaussian NLL on the same (in-domain, held-out from training) frames. alpha = 0 is plain sigma-scaling.
+of the unnormalised distance over them (so d = 1 is a typical frame), and s, alpha fitted on the same
+(in-domain, held-out from training) frames: alpha by Gaussian NLL (the shape of the growth with d), then s so
+that 68.27% of those frames' errors lie within 1 sigma (`scale_from_ratios`, objective "coverage"; "nll" keeps
+the NLL-optimal s, which over-covers when the errors are heavier-tailed than a Gaussian). alpha = 0 is plain
+sigma-scaling.
 Nothing from unseen content is used: the growth with d is learnt from in-domain variation and extrapolated.
 
 That extrapolation is timid: in-domain, error grows little with d, while on unseen motion even frames at
@@ -28,6 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 
 ALPHA_GRID = np.round(np.arange(0.0, 3.0001, 0.01), 4)
+# How a sigma scale is fitted: "coverage" (the 1-sigma quantile of |err| / sigma) or "nll" (Gaussian NLL).
+OBJECTIVES = ("coverage", "nll")
+COVERAGE_1SIGMA = 0.6826894921370859  # P(|z| <= 1) of a standard normal, erf(1 / sqrt(2))
 
 
 @jax.tree_util.register_dataclass
@@ -99,6 +105,24 @@ def factor(nov: InputNovelty, x) -> jax.Array:
     return factor_from_distance(distance(nov, x), nov.alpha)
 
 
+def scale_from_ratios(r, objective: str = "coverage") -> float:
+    """The scale s for sigma given the ratios r = |err| / sigma (any shape, at least one entry).
+
+    "coverage": the 68.27% quantile of r, so that exactly the nominal 1-sigma fraction of these errors lies
+    within s * sigma whatever their tails. "nll": s^2 = mean(r^2), the s minimising the Gaussian NLL
+    (sigma-scaling, Laves et al. 2020); with heavy-tailed errors it puts more than 68.27% within 1 sigma
+    (a Laplace error measured with its own std: 0.757).
+    """
+    r = np.abs(np.asarray(r, np.float64)).ravel()
+    if r.size == 0:
+        raise ValueError("scale_from_ratios: no entries")
+    if objective == "coverage":
+        return float(np.quantile(r, COVERAGE_1SIGMA))
+    if objective == "nll":
+        return float(np.sqrt(np.mean(r**2)))
+    raise ValueError(f"unknown scale objective {objective!r}; expected one of {OBJECTIVES}")
+
+
 def _check(err, sigma, d, who):
     err, sigma, d = (np.asarray(a, np.float64) for a in (err, sigma, d))
     if err.shape != sigma.shape or err.shape[:1] != d.shape:
@@ -112,16 +136,19 @@ def _mean_sq_z(q, logd, alpha):
     return np.mean(q * np.exp(-2.0 * alpha * logd))
 
 
-def scale_for_alpha(err, sigma, d, alpha: float) -> float:
-    """The NLL-optimal s for a fixed alpha: s^2 = mean(err^2 / (sigma max(d, 1)^alpha)^2)."""
-    q, logd = _check(err, sigma, d, "scale_for_alpha")
-    return float(np.sqrt(_mean_sq_z(q, logd, alpha)))
+def scale_for_alpha(err, sigma, d, alpha: float, objective: str = "coverage") -> float:
+    """s for a fixed alpha: `scale_from_ratios` of |err| / (sigma max(d, 1)^alpha) ("nll": s^2 = their mean
+    square)."""
+    _check(err, sigma, d, "scale_for_alpha")
+    f = np.maximum(np.asarray(d, np.float64), 1.0) ** float(alpha)
+    r = np.asarray(err, np.float64) / (np.asarray(sigma, np.float64) * f.reshape((-1,) + (1,) * (np.ndim(err) - 1)))
+    return scale_from_ratios(r, objective)
 
 
 def fit_transfer_alpha(val, unseen, alphas=ALPHA_GRID) -> float:
     """The alpha that best predicts errors on unseen content when s is fitted on in-domain val frames.
 
-    For each alpha, s(alpha) = `scale_for_alpha` on `val`; the choice minimises the Gaussian NLL of the
+    For each alpha, s(alpha) = the NLL-optimal scale on `val`; the choice minimises the Gaussian NLL of the
     `unseen` frames under s(alpha) * sigma * max(d, 1)^alpha. This is how the alpha is then used: s is
     refitted on a model's own val split, alpha comes from models that were shown unseen motion
     (cross-content calibration, `experiments/domain_shift.py --calibration-holdouts`).
@@ -140,10 +167,11 @@ def fit_transfer_alpha(val, unseen, alphas=ALPHA_GRID) -> float:
     return best[1]
 
 
-def fit_calibration(err, sigma, d, alphas=ALPHA_GRID) -> tuple[float, float]:
-    """(s, alpha) minimising the Gaussian NLL of err under s * sigma * max(d, 1) ** alpha.
+def fit_calibration(err, sigma, d, alphas=ALPHA_GRID, objective: str = "coverage") -> tuple[float, float]:
+    """(s, alpha) of err under s * sigma * max(d, 1) ** alpha: alpha minimising the Gaussian NLL, then s by
+    `objective` at that alpha (`scale_for_alpha`; "nll": the joint NLL optimum).
 
-    For a fixed alpha the best s is closed-form (s^2 = mean(err^2 / (sigma f)^2)), so the joint fit is a
+    For a fixed alpha the NLL-best s is closed-form (s^2 = mean(err^2 / (sigma f)^2)), so the NLL fit is a
     1-D search over `alphas`: NLL(alpha) = log s(alpha) + mean(log f) + const.
 
     Args:
@@ -157,18 +185,22 @@ def fit_calibration(err, sigma, d, alphas=ALPHA_GRID) -> tuple[float, float]:
         nll = np.log(s) + a * logd.mean()
         if best is None or nll < best[0]:
             best = (nll, float(s), float(a))
-    return best[1], best[2]
+    if objective == "nll":
+        return best[1], best[2]
+    return scale_for_alpha(err, sigma, d, best[2], objective), best[2]
 
 
-def calibrate(x, err, sigma, shrinkage: float = 1e-3, alpha: float | None = None) -> tuple[float, InputNovelty]:
-    """Input statistics of (N, D) frames `x` and the joint (s, alpha) fit on their errors and sigmas.
+def calibrate(x, err, sigma, shrinkage: float = 1e-3, alpha: float | None = None,
+              objective: str = "coverage") -> tuple[float, InputNovelty]:
+    """Input statistics of (N, D) frames `x` and the (s, alpha) fit on their errors and sigmas
+    (`fit_calibration`; s by `objective`, one of `OBJECTIVES`).
 
     With `alpha` given (e.g. from `fit_transfer_alpha`), only s is fitted (`scale_for_alpha`).
     """
     stats = fit_stats(x, shrinkage)
     d = np.asarray(distance(stats, x))
     if alpha is None:
-        s, alpha = fit_calibration(err, sigma, d)
+        s, alpha = fit_calibration(err, sigma, d, objective=objective)
     else:
-        s = scale_for_alpha(err, sigma, d, float(alpha))
+        s = scale_for_alpha(err, sigma, d, float(alpha), objective)
     return s, dataclasses.replace(stats, alpha=np.float32(alpha))
