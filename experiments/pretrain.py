@@ -157,6 +157,9 @@ def main(argv=None):
                         "finetune) phase workdir (its float32 state: Adam moments, step, schedule) or, when that "
                         "is gone, exported weights (schedule resumed at their step); their phases head the card")
     p.add_argument("--export", default=None, help="write fp16 weights + model card here")
+    p.add_argument("--name", default=None,
+                   help="the model's name in its card, as shipped in imupose/weights/NAME (default: the --export "
+                        "folder's name, or the config's when that folder is called `export`)")
     p.add_argument("--mc", type=int, default=20, help="MC-dropout samples of the test evaluation")
     p.add_argument("--val-clips", type=int, default=200, help="val clips for fitting the sigma scale")
     p.add_argument("--novelty-alpha", type=float, default=None, metavar="A",
@@ -330,7 +333,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         sets=set_names, prepare=_prepare_command(bank, a.bank), train_clips=len(bank.split("train")),
         also=("" if not unseen else f" It has not seen {', '.join(unseen)}."),
         set_section=SET_SECTION.format(rows=_set_rows(per_set)) if per_set else "",
-        name=out.name, version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
+        name=a.name or (out.name if out.name != "export" else a.config), version=__version__, config=cfg.name, hidden=cfg.model.hidden, dense=cfg.model.dense,
         layers=cfg.model.num_layers, fps=bank.fps, window=configs.window_frames(cfg.data),
         fps_note="the 30 fps capture rate, `--fps source`" if abs(bank.fps - 30.0) < 1e-6 else
         "interpolated from the 30 fps capture", phases_table=phases_table(history), input_kind=cfg.data.input_kind,
@@ -362,7 +365,8 @@ MODEL_CARD = """# imupose shipped model `{name}`
 
 BiRAE (Butt et al., IEEE Access 2021) as implemented by imupose {version}: config `{config}`, inputs
 `{input_kind}`, outputs `{output_kind}` with a per-component sigma (aleatoric head) and MC dropout.
-Load it by name: `imupose predict --checkpoint {name} ...`, `imupose.inference.loading.load_model("{name}")`.
+Load it by name once it is in `imupose/weights/{name}` (or by its path): `imupose predict --checkpoint {name} ...`,
+`imupose.inference.loading.load_model("{name}")`.
 
 ## Licence and training data (read this first)
 

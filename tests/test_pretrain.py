@@ -66,13 +66,16 @@ def test_pretrain_tiny_budget_exports_a_loadable_model(content_bank, tmp_path, c
     # Re-running the command skips the finished phases; --recalibrate keeps the weights and the original command.
     weights = (out / "params.npz").read_bytes()
     capsys.readouterr()
-    pretrain.main([*argv, "--recalibrate"])
+    pretrain.main([*argv, "--recalibrate", "--name", "shipped6"])
     printed = capsys.readouterr().out
     assert "[clean] already done" in printed and "[finetune] already done" in printed
     assert (out / "params.npz").read_bytes() == weights
     again = json.loads((out / "test_metrics.json").read_text())
     assert again["command"] == report["command"] and "--recalibrate" in again["recalibrate_command"]
     assert f"--export {out}" in report["command"] and "--recalibrate" not in report["command"]
+    assert report["test_offline_mc"]["sigma_scale_objective"] == "coverage"
+    card = (out / "README.md").read_text()
+    assert "# imupose shipped model `shipped6`" in card and "68.27% of their errors" in card
     assert _weights_listing() == shipped_before  # the shipped weights are untouched
 
 
