@@ -157,6 +157,10 @@ def main(argv=None):
                         "finetune) phase workdir (its float32 state: Adam moments, step, schedule) or, when that "
                         "is gone, exported weights (schedule resumed at their step); their phases head the card")
     p.add_argument("--export", default=None, help="write fp16 weights + model card here")
+    p.add_argument("--compare", action="append", default=[], metavar="LABEL=DIR",
+                   help="a table in the card against earlier models: DIR holds one's test_metrics.json (e.g. a "
+                        "copy of the shipped weights before they are replaced); repeatable; their own comparisons "
+                        "follow them")
     p.add_argument("--name", default=None,
                    help="the model's name in its card, as shipped in imupose/weights/NAME (default: the --export "
                         "folder's name, or the config's when that folder is called `export`)")
@@ -175,6 +179,7 @@ def main(argv=None):
     a.command = " ".join(["python", *sys.argv] if argv is None else ["python", "experiments/pretrain.py", *argv])
     if a.recalibrate and not a.export:
         p.error("--recalibrate needs --export DIR (the shipped-weights directory to recalibrate)")
+    compared_rows(a.compare)  # a wrong --compare fails now, not after hours of training
 
     bank = data.open_bank(a.bank)
     if subsets.datasets_in(bank.names) and abs(float(bank.fps) - 30.0) > 1e-6:
@@ -286,6 +291,65 @@ SCALE_HOW = {
 }
 
 
+COMPARE_SECTION = """## Against earlier models
+
+The same test clips of the same bank, offline, MC dropout M=20, each model with its own stored calibration (geodesic
+MPJAE distal / tracking / other, degrees; 1σ coverage), from each model's `test_metrics.json`
+(`--compare LABEL=DIR`):
+
+| model | training | {heads} |
+|---|---|{bars}
+{rows}
+
+"""
+
+
+def comparison_row(label: str, report: dict) -> dict:
+    """One model's row of the card's comparison: label, training minutes, bank, per-set MPJAE and stored coverage."""
+    return {"label": label, "minutes": float(report["training"]["wall_minutes"]), "bank": report.get("bank"),
+            "sets": {ds: {"sequences": r["sequences"], "mpjae_deg": r["mpjae_deg"],
+                          "coverage_1sigma": r["stored"]["coverage_1sigma"]}
+                     for ds, r in report.get("test_offline_mc_per_set", {}).items()}}
+
+
+def compared_rows(specs: list[str]) -> list[dict]:
+    """`comparison_row`s of `--compare LABEL=DIR` (DIR holds a model's test_metrics.json), each followed by the
+    rows that model's own card compared against (so a chain of continued models keeps its history)."""
+    rows = []
+    for spec in specs:
+        label, sep, d = spec.partition("=")
+        if not sep or not label or not d:
+            raise SystemExit(f"--compare: expected LABEL=DIR, got {spec!r}")
+        f = pathlib.Path(d) / "test_metrics.json"
+        if not f.is_file():
+            raise SystemExit(f"--compare {spec}: {f} not found")
+        report = json.loads(f.read_text())
+        rows += [comparison_row(label, report), *report.get("comparison", [])]
+    return rows
+
+
+def _compare_section(rows: list[dict], bank: str) -> str:
+    if len(rows) < 2:
+        return ""
+    sets = [ds for ds in ("dataset-2", "dataset-1") if ds in rows[0]["sets"]]
+    if not sets:
+        return ""
+    heads = " | ".join(f"{SET_TEXT.get(ds, (ds,))[0]} test ({rows[0]['sets'][ds]['sequences']} clips) | coverage"
+                       for ds in sets)
+    lines = []
+    for i, r in enumerate(rows):
+        cells = []
+        for ds in sets:
+            m = r["sets"].get(ds)
+            same = m is not None and m["sequences"] == rows[0]["sets"][ds]["sequences"]
+            g = m["mpjae_deg"] if same else None
+            txt = f"{g['distal']:.2f} / {g['tracking']:.2f} / {g['other']:.2f}" if g else "-"
+            cells += [f"**{txt}**" if i == 0 and g else txt, f"{m['coverage_1sigma']:.3f}" if same else "-"]
+        other_bank = "" if r.get("bank") in (None, bank) else f" (bank `{r['bank']}`)"
+        lines.append(f"| {r['label']}{other_bank} | {r['minutes']:.0f} min | " + " | ".join(cells) + " |")
+    return COMPARE_SECTION.format(heads=heads, bars="---|---|" * len(sets), rows="\n".join(lines))
+
+
 def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases: dict,
                       history: list[dict] | None = None) -> dict:
     """Measures the shipped weights on the test split and writes test_metrics.json and the model card.
@@ -320,9 +384,14 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
               "training": {"phases": phases, "history": history, "wall_minutes": train_min,
                            "machine": bench.machine_info()},
               "command": a.command, "bank": str(a.bank), "bank_summary": bank.summary()}
+    earlier = compared_rows(a.compare)
     if a.recalibrate and (out / "test_metrics.json").is_file():  # keep the command that trained the weights
+        before = json.loads((out / "test_metrics.json").read_text())
         report["recalibrate_command"] = report["command"]
-        report["command"] = json.loads((out / "test_metrics.json").read_text())["command"]
+        report["command"] = before["command"]
+        earlier = earlier or before.get("comparison", [])
+    report["comparison"] = earlier
+    rows = [comparison_row("this one", report), *earlier]
     (out / "test_metrics.json").write_text(json.dumps(report, indent=2, sort_keys=True, default=str))
     cfg = shipped.config
     m = report["training"]["machine"]
@@ -356,6 +425,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
         width_note="" if cfg.model.hidden == 512 else
         " (the paper uses 512; the smaller width lets the model train on a 2-core CPU in a session)",
     )
+    card += _compare_section(rows, str(a.bank))
     (out / "README.md").write_text(card)
     print(card, flush=True)
     return report

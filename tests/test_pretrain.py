@@ -101,3 +101,37 @@ def test_pretrain_continues_and_lists_every_phase(content_bank, tmp_path):
     table = pre.phases_table(rows)
     assert table.count("\n") == 5 and "state from" in table and "3 -> 6" in table
     assert all(r["machine"] for r in rows) and rows[0]["machine"] in table.splitlines()[2]  # each phase's CPU
+
+
+def _report(minutes, distal, cov, sequences=(294, 13), comparison=None):
+    per_set = {ds: {"sequences": n, "mpjae_deg": {"distal": distal + i, "tracking": 2.0, "other": 1.0},
+                    "stored": {"coverage_1sigma": cov}}
+               for i, (ds, n) in enumerate(zip(("dataset-2", "dataset-1"), sequences))}
+    r = {"training": {"wall_minutes": minutes}, "bank": "runs/bank-both30", "test_offline_mc_per_set": per_set}
+    if comparison is not None:
+        r["comparison"] = comparison
+    return r
+
+
+def test_card_comparison_chains_earlier_models(tmp_path):
+    """`--compare LABEL=DIR`: rows from each DIR's test_metrics.json, then the rows its own card compared against;
+    other test clips give '-' instead of a number that would not compare."""
+    pretrain = _pretrain()
+    s7, s8 = tmp_path / "s7", tmp_path / "s8"
+    s7.mkdir(), s8.mkdir()
+    (s7 / "test_metrics.json").write_text(json.dumps(_report(33, 4.04, 0.733, sequences=(290, 13))))
+    older = [pretrain.comparison_row("session 6", _report(56, 5.59, 0.700))]
+    (s8 / "test_metrics.json").write_text(json.dumps(_report(139, 3.61, 0.741, comparison=older)))
+    rows = pretrain.compared_rows([f"session 8={s8}", f"session 7={s7}"])
+    assert [r["label"] for r in rows] == ["session 8", "session 6", "session 7"]
+    this = pretrain.comparison_row("this one", _report(245, 3.2, 0.69))
+    card = pretrain._compare_section([this, *rows], "runs/bank-both30")
+    lines = {ln.split(" | ")[0]: ln for ln in card.splitlines() if ln.startswith("| ")}
+    assert "**3.20 / 2.00 / 1.00**" in lines["| this one"] and "| 245 min |" in lines["| this one"]
+    assert "3.61 / 2.00 / 1.00 | 0.741 | 4.61 / 2.00 / 1.00" in lines["| session 8"]
+    assert lines["| session 7"].endswith("| 33 min | - | - | 5.04 / 2.00 / 1.00 | 0.733 |")  # other ds2 clips
+    assert pretrain._compare_section([this], "runs/bank-both30") == ""
+    with pytest.raises(SystemExit, match="LABEL=DIR"):
+        pretrain.compared_rows([str(s8)])
+    with pytest.raises(SystemExit, match="not found"):
+        pretrain.compared_rows([f"x={tmp_path}"])
