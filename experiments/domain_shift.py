@@ -31,6 +31,11 @@ from imupose.evaluation import evaluate
 from imupose.data import subsets
 
 
+def content_tag(content: str) -> str:
+    """--content as a folder-name part: "run, dash" -> "run+dash"."""
+    return "+".join(c.strip() for c in content.split(",") if c.strip())
+
+
 def held_out_views(bank, a):
     """(seen, unseen) views of experiment 6 (and 8), cut to --max-clips for evaluation."""
     seen, unseen = subsets.hold_out(bank, a.content, a.finetune_fraction, a.val_fraction, seed=a.seed)
@@ -40,7 +45,9 @@ def held_out_views(bank, a):
 
 
 def add_hold_out_args(p) -> None:
-    p.add_argument("--content", default="run", help="motion content to hold out (e.g. run, walk, wave-left-hand)")
+    p.add_argument("--content", default="run",
+                   help="motion content to hold out (e.g. run, walk, wave-left-hand), or several held out together, "
+                        "comma-separated (run,dash on a bank of both Bandai sets)")
     p.add_argument("--finetune-fraction", type=float, default=0.2, help="share of held-out clips to fine-tune on")
     p.add_argument("--val-fraction", type=float, default=0.1, help="share of held-out clips to early-stop on")
 
@@ -63,10 +70,10 @@ def main(argv=None) -> dict:
     if a.init_from:
         base_info = {"workdir": a.init_from, "trained_here": False}
     else:
-        base_info = common.train_model(common.make_config(a.config, a, seen), seen, a, tag=f"{a.config}-no-{a.content}")
+        base_info = common.train_model(common.make_config(a.config, a, seen), seen, a, tag=f"{a.config}-no-{content_tag(a.content)}")
     base = common.load(base_info)
     ev = {"mc_samples": a.mc, "seed": a.seed, "novelty": True}
-    cross = common.cross_content_alpha(a, seen, a.calibration_holdouts, f"{a.config}-no-{a.content}") \
+    cross = common.cross_content_alpha(a, seen, a.calibration_holdouts, f"{a.config}-no-{content_tag(a.content)}") \
         if a.calibration_holdouts else None
     ev_before = {**ev, "cross_alpha": cross["alpha"] if cross else None}
     before_seen, _ = evaluate.evaluate_model(base, seen, "test", **ev_before)
@@ -75,7 +82,7 @@ def main(argv=None) -> dict:
     # The base model's own model and data settings, with the fine-tuning budget and learning rate.
     train_cfg = common.make_config(a.config, a, unseen, extra=[*limits, f"train.learning_rate={a.finetune_lr}"]).train
     ft_cfg = dataclasses.replace(base.config, train=train_cfg)
-    ft_info = common.train_model(ft_cfg, unseen, a, tag=f"finetune-{a.content}", init_from=base_info["workdir"])
+    ft_info = common.train_model(ft_cfg, unseen, a, tag=f"finetune-{content_tag(a.content)}", init_from=base_info["workdir"])
     ft = common.load(ft_info)
     after_unseen, _ = evaluate.evaluate_model(ft, unseen, "test", **ev)
     after_seen, _ = evaluate.evaluate_model(ft, seen, "test", **ev)

@@ -17,7 +17,7 @@ import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
-from domain_shift import add_hold_out_args, held_out_views
+from domain_shift import add_hold_out_args, content_tag, held_out_views
 
 from imupose.network import model as model_lib
 from imupose.evaluation import evaluate
@@ -36,10 +36,10 @@ def main(argv=None) -> dict:
     member_set = list(MEMBER_SET if a.member_set is None else a.member_set)
     bank = common.open_bank(a)
     seen, unseen = held_out_views(bank, a)
-    mc_info = common.train_model(common.make_config(a.config, a, seen), seen, a, tag=f"{a.config}-no-{a.content}")
+    mc_info = common.train_model(common.make_config(a.config, a, seen), seen, a, tag=f"{a.config}-no-{content_tag(a.content)}")
     members_info = [
         common.train_model(common.make_config(a.config, a, seen, extra=[*member_set, f"train.seed={a.seed + 1 + i}"]),
-                           seen, a, tag=f"member{i}-no-{a.content}")
+                           seen, a, tag=f"member{i}-no-{content_tag(a.content)}")
         for i in range(a.k)
     ]
     mc_model = common.load(mc_info)

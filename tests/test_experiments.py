@@ -80,6 +80,13 @@ def test_content_parsing_and_hold_out(env):
     assert set().union(*parts) == runs and sum(map(len, parts)) == len(runs) and all(parts)
     with pytest.raises(Exception, match="not in the bank"):
         subsets.hold_out(b, "swim")
+    # several contents held out together (issue 18's LOCO: run of both Bandai sets and dash of ds1)
+    seen2, unseen2 = subsets.hold_out(b, "run, wave-left-hand", 0.2, 0.1)
+    out = {subsets.content_of(b.names[i]) for s in ("train", "val", "test") for i in unseen2.split(s)}
+    assert out == {"run", "wave-left-hand"}
+    assert {subsets.content_of(b.names[i]) for s in ("train", "val", "test") for i in seen2.split(s)} == {"walk"}
+    with pytest.raises(Exception, match="'swim' not in the bank"):
+        subsets.hold_out(b, "run,swim")
 
 
 @pytest.mark.slow

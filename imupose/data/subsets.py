@@ -159,7 +159,8 @@ def hold_out(bank, content: str, finetune_fraction: float = 0.2, val_fraction: f
 
     Args:
       bank: a `Bank`, `MemoryBank` or `BankView`.
-      content: the content to hold out (see `content_of`), e.g. "run".
+      content: the content to hold out (see `content_of`), e.g. "run", or several, comma-separated, held out
+        together ("run,dash": on a bank of both Bandai sets, `run` of both and `dash` of Motiondataset-1).
       finetune_fraction, val_fraction: shares of the held-out clips (seeded shuffle, at least one clip
         each when there are >= 3 and the fraction is > 0) used to fine-tune on it and to early-stop that fine-tuning; the rest
         are its test clips.
@@ -173,10 +174,13 @@ def hold_out(bank, content: str, finetune_fraction: float = 0.2, val_fraction: f
     Raises:
       InputError: the content is absent, or nothing else is left to train on.
     """
-    idx = [i for i in range(len(bank.names)) if content_of(bank.names[i]) == content]
-    if not idx:
-        raise InputError(f"content {content!r} not in the bank; it has {', '.join(contents(bank)) or 'none'}")
-    seen = exclude_content(bank, content)
+    names = [c.strip() for c in content.split(",") if c.strip()]
+    have = contents(bank)
+    for c in names or [content]:
+        if c not in have:
+            raise InputError(f"content {c!r} not in the bank; it has {', '.join(have) or 'none'}")
+    idx = [i for i in range(len(bank.names)) if content_of(bank.names[i]) in names]
+    seen = exclude_contents(bank, names)
     if not seen.split("train"):
         raise InputError(f"holding out {content!r} leaves no training sequences")
     rng = np.random.default_rng([int(seed), 4242])
