@@ -54,11 +54,14 @@ def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
     ratio = sigma / (loaded.meta["sigma_scale"] * np.asarray(pred.sigma_unscaled))
     assert np.all(ratio >= 1 - 1e-5)
     metrics = json.loads((checkpoint.WEIGHTS_DIR / name / "test_metrics.json").read_text())["test_offline_mc"]
-    # In-domain the stored calibration must not under-cover; the cross-content exponent (experiments 6d, 6x)
-    # may over-cover a little there (sigma wider than needed on seen motion) in exchange for widening on unseen.
-    # Above 0.683 also because the scale is the Gaussian-NLL fit and the errors are heavier-tailed than a Gaussian
-    # (paper6 of session 8: 0.736; issue 18 aims at 0.65-0.71 with a coverage-targeted fit).
-    assert 0.653 <= metrics["novelty"]["coverage_1sigma"] <= 0.75, "in-domain calibration kept"
+    coverage = metrics["novelty"]["coverage_1sigma"]
+    if metrics.get("sigma_scale_objective", "nll") == "coverage":
+        # The scale fitted for the nominal 1-sigma coverage on val: the test split lands in issue 18's band.
+        assert 0.65 <= coverage <= 0.71, "in-domain calibration kept"
+    else:
+        # Gaussian-NLL scales (models calibrated before session 9) over-cover: the errors are heavier-tailed than
+        # a Gaussian, and the cross-content exponent (experiments 6d, 6x) widens sigma on seen motion too.
+        assert 0.653 <= coverage <= 0.75, "in-domain calibration kept"
 
 
 def test_paper6_is_the_default_for_predict_and_demo():
