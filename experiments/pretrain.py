@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 import time
@@ -127,8 +128,8 @@ def _entry(name: str, r: dict) -> dict:
     minutes = r.get("wall_minutes_total", r.get("wall_minutes_this_run", 0.0))
     start = r.get("start", {"kind": "fresh", "step": 0})
     return {"phase": name, "workdir": r.get("workdir"), "minutes": float(minutes), "start": start,
-            "steps": [int(start.get("step") or 0), int(r.get("steps") or 0)], "data": r.get("data"),
-            "machine": r.get("machine")}
+            "steps": [int(start.get("step") or 0), int(r.get("steps") or 0)], "best_step": r.get("best_step"),
+            "data": r.get("data"), "machine": r.get("machine")}
 
 
 def main(argv=None):
@@ -152,6 +153,9 @@ def main(argv=None):
     p.add_argument("--lr-rule", default="sqrt", choices=batch_scaling.RULES,
                    help="learning rate for --batch-size: lr x sqrt(B / 16) (sqrt, the default), x B / 16 "
                         "(linear) or unchanged (none)")
+    p.add_argument("--lr-scale", type=float, default=1.0, metavar="F",
+                   help="both phases' learning rates times F (e.g. 0.3 when continuing a model that has reached "
+                        "the noise floor of the usual rates: its clean phase no longer improves the val loss)")
     p.add_argument("--continue-from", default=None, metavar="DIR",
                    help="the clean phase continues this run instead of starting fresh: an earlier clean (or "
                         "finetune) phase workdir (its float32 state: Adam moments, step, schedule) or, when that "
@@ -179,6 +183,8 @@ def main(argv=None):
     a.command = " ".join(["python", *sys.argv] if argv is None else ["python", "experiments/pretrain.py", *argv])
     if a.recalibrate and not a.export:
         p.error("--recalibrate needs --export DIR (the shipped-weights directory to recalibrate)")
+    if not (a.lr_scale > 0 and math.isfinite(a.lr_scale)):
+        p.error(f"--lr-scale: must be a positive number, got {a.lr_scale}")
     compared_rows(a.compare)  # a wrong --compare fails now, not after hours of training
 
     bank = data.open_bank(a.bank)
@@ -218,9 +224,14 @@ def _recipe(a, base: configs.TrainConfig) -> list[str]:
 
 
 def _with_recipe(a, overrides: list[str]) -> configs.Config:
-    """A phase's config: its overrides, then those of --precision/--batch-size (which win over --set)."""
+    """A phase's config: its overrides, then those of --precision/--batch-size (which win over --set), then the
+    learning rate times --lr-scale."""
     base = configs.get_config(a.config, overrides)
-    return configs.get_config(a.config, [*overrides, *_recipe(a, base.train)])
+    cfg = configs.get_config(a.config, [*overrides, *_recipe(a, base.train)])
+    if a.lr_scale == 1.0:
+        return cfg
+    return configs.get_config(a.config, [*overrides, *_recipe(a, base.train),
+                                         f"train.learning_rate={cfg.train.learning_rate * a.lr_scale}"])
 
 
 def phases_table(history: list[dict]) -> str:
@@ -231,7 +242,8 @@ def phases_table(history: list[dict]) -> str:
         st, d = h.get("start") or {}, h.get("data") or {}
         started = st.get("kind", "fresh") + (f" from `{st['from']}`" if st.get("from") else "")
         data_txt = f"`{d.get('bank', '')}` ({d.get('fps', 0):g} Hz, {d.get('sequences', '?')} clips)" if d else "?"
-        lines.append(f"| {i} | {h['phase']} | `{h.get('workdir')}` | {started} | {h['steps'][0]} -> {h['steps'][1]} | "
+        best = f" (best {h['best_step']})" if h.get("best_step") is not None else ""
+        lines.append(f"| {i} | {h['phase']} | `{h.get('workdir')}` | {started} | {h['steps'][0]} -> {h['steps'][1]}{best} | "
                      f"{h['minutes']:.0f} | {h['cumulative_minutes']:.0f} | {data_txt} | {h.get('machine') or '?'} |")
     return "\n".join(lines)
 
@@ -463,7 +475,8 @@ much on a held-out motion type).{also}
 
 Every phase that trained these weights, earlier runs first (`--continue-from`: "state" = the float32 state of
 the run before, Adam moments and schedule included; "weights" = its exported weights, schedule resumed at
-their step; "init-from" = its parameters with a fresh optimiser):
+their step; "init-from" = its parameters with a fresh optimiser). A phase passes on its checkpoint of lowest
+val loss ("best"): minutes after that step were spent but did not improve what it passed on:
 
 {phases_table}
 

@@ -135,3 +135,21 @@ def test_card_comparison_chains_earlier_models(tmp_path):
         pretrain.compared_rows([str(s8)])
     with pytest.raises(SystemExit, match="not found"):
         pretrain.compared_rows([f"x={tmp_path}"])
+
+
+def test_lr_scale_and_the_best_step_in_the_phases_table():
+    import argparse
+
+    pretrain = _pretrain()
+    a = argparse.Namespace(config="paper6", precision=None, batch_size=None, lr_rule="sqrt", lr_scale=0.3)
+    assert pretrain._with_recipe(a, []).train.learning_rate == pytest.approx(3e-4)
+    assert pretrain._with_recipe(a, ["train.learning_rate=0.0005"]).train.learning_rate == pytest.approx(1.5e-4)
+    a.batch_size = 64  # the batch rule first (sqrt: x2), then the scale
+    assert pretrain._with_recipe(a, []).train.learning_rate == pytest.approx(6e-4)
+    rows = pretrain.phase_rows([
+        pretrain._entry("clean", {"workdir": "w/clean", "wall_minutes_total": 85.0, "steps": 15025,
+                                  "best_step": 4000, "start": {"kind": "state", "from": "x", "step": 2846}}),
+        {"phase": "finetune", "workdir": "w/finetune", "minutes": 20.0, "steps": [0, 2900]},  # older record
+    ])
+    table = pretrain.phases_table(rows)
+    assert "| 2846 -> 15025 (best 4000) | 85 | 85 |" in table and "| 0 -> 2900 | 20 | 105 |" in table
