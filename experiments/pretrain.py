@@ -30,6 +30,7 @@ import argparse
 import json
 import math
 import pathlib
+import shlex
 import sys
 import time
 
@@ -180,7 +181,7 @@ def main(argv=None):
                    help="with --export: keep the exported weights, only re-fit the calibration and re-measure")
     a = p.parse_args(argv)
     # the command recorded with the weights: this one, also when main() is called with its arguments
-    a.command = " ".join(["python", *sys.argv] if argv is None else ["python", "experiments/pretrain.py", *argv])
+    a.command = shlex.join(["python", *sys.argv] if argv is None else ["python", "experiments/pretrain.py", *argv])
     if a.recalibrate and not a.export:
         p.error("--recalibrate needs --export DIR (the shipped-weights directory to recalibrate)")
     if not (a.lr_scale > 0 and math.isfinite(a.lr_scale)):
@@ -234,13 +235,20 @@ def _with_recipe(a, overrides: list[str]) -> configs.Config:
                                          f"train.learning_rate={cfg.train.learning_rate * a.lr_scale}"])
 
 
+def _repo_relative(path: str) -> str:
+    """A path inside this checkout as the card shows it: relative to the repository root (as the commands are)."""
+    p = pathlib.Path(path)
+    root = pathlib.Path(__file__).resolve().parents[1]
+    return str(p.relative_to(root)) if p.is_absolute() and p.is_relative_to(root) else path
+
+
 def phases_table(history: list[dict]) -> str:
     """The model card's table of training phases (minutes, steps, data, how each started, cumulative minutes)."""
     lines = ["| # | phase | workdir | started | steps | minutes | cumulative | data | machine |",
              "|---|---|---|---|---|---|---|---|---|"]
     for i, h in enumerate(history, 1):
         st, d = h.get("start") or {}, h.get("data") or {}
-        started = st.get("kind", "fresh") + (f" from `{st['from']}`" if st.get("from") else "")
+        started = st.get("kind", "fresh") + (f" from `{_repo_relative(st['from'])}`" if st.get("from") else "")
         data_txt = f"`{d.get('bank', '')}` ({d.get('fps', 0):g} Hz, {d.get('sequences', '?')} clips)" if d else "?"
         best = f" (best {h['best_step']})" if h.get("best_step") is not None else ""
         lines.append(f"| {i} | {h['phase']} | `{h.get('workdir')}` | {started} | {h['steps'][0]} -> {h['steps'][1]}{best} | "
@@ -303,7 +311,8 @@ SCALE_HOW = {
 }
 
 
-COMPARE_SECTION = """## Against earlier models
+COMPARE_SECTION = """
+## Against earlier models
 
 The same test clips of the same bank, offline, MC dropout M=20, each model with its own stored calibration (geodesic
 MPJAE distal / tracking / other, degrees; 1σ coverage), from each model's `test_metrics.json`
@@ -388,7 +397,7 @@ def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases:
     phase_min = {k: p.get("wall_minutes_total", p.get("wall_minutes_this_run", 0.0)) for k, p in phases.items()}
     history = history or phase_rows([_entry(k, p) for k, p in phases.items()])
     train_min = history[-1]["cumulative_minutes"] if history else sum(phase_min.values())
-    steps = {k: p.get("steps") for k, p in phases.items()}
+    steps = ", ".join(f"{k} {p.get('steps')}" for k, p in phases.items())
     minutes = ", ".join(f"{k} {phase_min[k]:.0f}" + (f" (in {p['runs']} runs)" if p.get("runs", 1) > 1 else "")
                         for k, p in phases.items())
     report = {"test_offline_mc": res, "test_offline_mc_per_set": per_set, "fp16_minus_fp32_dropout_off_deg": delta,
