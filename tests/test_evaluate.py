@@ -47,11 +47,11 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     assert set(res["mpjae_deg"]) == {"distal", "tracking", "other", "all"}
     assert res["sequences"] == len(small_bank.split("test")) and res["mc_samples"] == 3
     assert res["sigma_scale"] > 0 and np.isfinite(res["nll"])
-    # Sigma-scaling, fitted on val, moves the test split's 1-sigma coverage towards 0.683 and lowers its NLL
-    # (an untrained model's sigma is far off, so the effect is large).
+    # Sigma-scaling, fitted on val, moves the test split's 1-sigma coverage towards 0.683 (an untrained model's
+    # sigma is far off, so the effect is large); the scale of the default objective is chosen for that coverage,
+    # not for the NLL (that is `--scale-objective nll`, at the end).
     unscaled = res["unscaled"]
     assert abs(res["coverage_1sigma"] - 0.683) < abs(unscaled["coverage_1sigma"] - 0.683) - 0.05, (res, unscaled)
-    assert res["nll"] < unscaled["nll"]
     # What is stored is the input-novelty calibration (its jointly fitted scale and exponent), which
     # inference then applies; the plain scale is reported next to it.
     stored = json.loads((model_dir / "calibration.json").read_text())
@@ -65,6 +65,12 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
         assert (tmp_path / "plots" / name).stat().st_size > 1000
     printed = capsys.readouterr().out
     assert "MPJAE" in printed and "input distance" in printed
+    # The Gaussian-NLL scale lowers the test split's NLL.
+    out_nll = tmp_path / "res-nll.json"
+    assert cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mc-samples", "3",
+                     "--scale-objective", "nll", "--json", str(out_nll)]) == 0
+    res_nll = json.loads(out_nll.read_text())
+    assert res_nll["sigma_scale_objective"] == "nll" and res_nll["nll"] < res_nll["unscaled"]["nll"]
 
 
 @pytest.mark.slow

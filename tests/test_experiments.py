@@ -234,11 +234,11 @@ def test_pretrain_recipe_options():
 
     pre = _script("pretrain")
     phase = ["train.max_minutes=1", "train.learning_rate=0.0005"]
-    a = argparse.Namespace(config="paper6", precision="bfloat16", batch_size=64, lr_rule="sqrt", set=[])
+    a = argparse.Namespace(config="paper6", precision="bfloat16", batch_size=64, lr_rule="sqrt", lr_scale=1.0, set=[])
     cfg = pre._with_recipe(a, phase)
     assert cfg.model.matmul_dtype == "bfloat16" and cfg.train.batch_size == 64
     assert abs(cfg.train.learning_rate - 0.001) < 1e-9 and cfg.train.decay_steps == 1250  # 5e-4 x sqrt(4)
-    plain = argparse.Namespace(config="paper6", precision=None, batch_size=None, lr_rule="sqrt", set=[])
+    plain = argparse.Namespace(config="paper6", precision=None, batch_size=None, lr_rule="sqrt", lr_scale=1.0, set=[])
     assert pre._with_recipe(plain, phase) == configs.get_config("paper6", phase)
 
 
