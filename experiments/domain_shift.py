@@ -33,7 +33,7 @@ from imupose.data import subsets
 
 def content_tag(content: str) -> str:
     """--content as a folder-name part: "run, dash" -> "run+dash"."""
-    return "+".join(c.strip() for c in content.split(",") if c.strip())
+    return "+".join(subsets.content_names(content))
 
 
 def held_out_views(bank, a):

@@ -227,12 +227,11 @@ def _recipe(a, base: configs.TrainConfig) -> list[str]:
 def _with_recipe(a, overrides: list[str]) -> configs.Config:
     """A phase's config: its overrides, then those of --precision/--batch-size (which win over --set), then the
     learning rate times --lr-scale."""
-    base = configs.get_config(a.config, overrides)
-    cfg = configs.get_config(a.config, [*overrides, *_recipe(a, base.train)])
+    overrides = [*overrides, *_recipe(a, configs.get_config(a.config, overrides).train)]
+    cfg = configs.get_config(a.config, overrides)
     if a.lr_scale == 1.0:
         return cfg
-    return configs.get_config(a.config, [*overrides, *_recipe(a, base.train),
-                                         f"train.learning_rate={cfg.train.learning_rate * a.lr_scale}"])
+    return configs.get_config(a.config, [*overrides, f"train.learning_rate={cfg.train.learning_rate * a.lr_scale}"])
 
 
 def _repo_relative(path: str) -> str:

@@ -153,6 +153,11 @@ def family(bank, prefix: str) -> list[str]:
     return sorted(found)
 
 
+def content_names(content: str) -> list[str]:
+    """The contents of a comma-separated `--content`: "run, dash" -> ["run", "dash"]."""
+    return [c.strip() for c in content.split(",") if c.strip()]
+
+
 def hold_out(bank, content: str, finetune_fraction: float = 0.2, val_fraction: float = 0.1,
              seed: int = 0) -> tuple[BankView, BankView]:
     """Leave-one-content-out views of a bank.
@@ -174,7 +179,7 @@ def hold_out(bank, content: str, finetune_fraction: float = 0.2, val_fraction: f
     Raises:
       InputError: the content is absent, or nothing else is left to train on.
     """
-    names = [c.strip() for c in content.split(",") if c.strip()]
+    names = content_names(content)
     have = contents(bank)
     for c in names or [content]:
         if c not in have:

@@ -123,10 +123,16 @@ def scale_from_ratios(r, objective: str = "coverage") -> float:
     raise ValueError(f"unknown scale objective {objective!r}; expected one of {OBJECTIVES}")
 
 
-def _check(err, sigma, d, who):
+def _arrays(err, sigma, d, who):
+    """err, sigma (N, ...) and d (N,) as float64, their shapes checked."""
     err, sigma, d = (np.asarray(a, np.float64) for a in (err, sigma, d))
     if err.shape != sigma.shape or err.shape[:1] != d.shape:
         raise ValueError(f"{who}: err {err.shape}, sigma {sigma.shape}, d {d.shape} do not match")
+    return err, sigma, d
+
+
+def _check(err, sigma, d, who):
+    err, sigma, d = _arrays(err, sigma, d, who)
     q = np.mean((err / sigma) ** 2, axis=tuple(range(1, err.ndim)))  # (N,) mean squared z per frame
     return q, np.log(np.maximum(d, 1.0))
 
@@ -139,10 +145,9 @@ def _mean_sq_z(q, logd, alpha):
 def scale_for_alpha(err, sigma, d, alpha: float, objective: str = "coverage") -> float:
     """s for a fixed alpha: `scale_from_ratios` of |err| / (sigma max(d, 1)^alpha) ("nll": s^2 = their mean
     square)."""
-    _check(err, sigma, d, "scale_for_alpha")
-    f = np.maximum(np.asarray(d, np.float64), 1.0) ** float(alpha)
-    r = np.asarray(err, np.float64) / (np.asarray(sigma, np.float64) * f.reshape((-1,) + (1,) * (np.ndim(err) - 1)))
-    return scale_from_ratios(r, objective)
+    err, sigma, d = _arrays(err, sigma, d, "scale_for_alpha")
+    f = np.maximum(d, 1.0) ** float(alpha)
+    return scale_from_ratios(err / (sigma * f.reshape((-1,) + (1,) * (err.ndim - 1))), objective)
 
 
 def fit_transfer_alpha(val, unseen, alphas=ALPHA_GRID) -> float:
