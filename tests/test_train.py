@@ -127,7 +127,7 @@ def test_resume_equals_uninterrupted(cfg, tmp_path):
     assert again["steps"] == 12 and _params_equal(again["state"].params, full["state"].params)
 
 
-def test_per_epoch_eval_and_early_stopping(cfg, tmp_path):
+def test_per_epoch_eval_and_early_stopping(cfg, tmp_path, capsys):
     c = dataclasses.replace(cfg, train=dataclasses.replace(
         cfg.train, eval_every=0, max_steps=0, max_epochs=50, patience=1, learning_rate=0.0))
     res = train.train_and_evaluate(c, tmp_path, FakeSource(c, n_train=2))
@@ -135,6 +135,20 @@ def test_per_epoch_eval_and_early_stopping(cfg, tmp_path):
     assert res["stop_reason"] == "early_stopping"
     assert res["steps"] == 4 and res["epochs"] == 2
     assert res["best_step"] in (2, 4)  # equal losses: Orbax keeps the later checkpoint as the best
+    # Without a terminal (no progress bar) each evaluation still prints one progress line to stderr.
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("[train] ")]
+    assert [ln.split(" (")[0] for ln in lines] == ["[train] step 2", "[train] step 4"]
+    assert all("val loss" in ln and ln.endswith("best step 2") for ln in lines)
+
+
+def test_eval_line_says_budget_speed_and_accuracy():
+    record = {"step": 1000, "epoch": 5, "time_s": 768.0, "steps_per_s": 2.434, "val_loss": -28481.3,
+              "val_mpjae_deg": 6.8012}
+    assert train.eval_line(record, 1000, 95) == (
+        "[train] step 1000 (epoch 5) 12.8 of 95 min, 2.43 steps/s: val loss -2.848e+04, val MPJAE 6.80 deg; "
+        "best step 1000")
+    del record["val_mpjae_deg"]
+    assert train.eval_line(record, 0).startswith("[train] step 1000 (epoch 5) 12.8 min, 2.43 steps/s: val loss")
 
 
 def test_init_from_loads_params(cfg, tmp_path):

@@ -148,6 +148,26 @@ def _progress_bar(total: int | None, initial: int):
     return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, leave=True)
 
 
+def eval_line(record: dict, best_step: int, max_minutes: float = 0.0) -> str:
+    """One line of progress per evaluation, e.g. "[train] step 1000 (epoch 5) 12.8 of 95 min, 2.43 steps/s:
+    val loss -2.848e+04, val MPJAE 6.80 deg; best step 1000". time_s counts from this run's start, as
+    `train.max_minutes` does."""
+    minutes = f"{record['time_s'] / 60:.1f}" + (f" of {max_minutes:g}" if max_minutes else "")
+    val = f"val loss {record['val_loss']:.4g}"
+    if "val_mpjae_deg" in record:
+        val += f", val MPJAE {record['val_mpjae_deg']:.2f} deg"
+    return (f"[train] step {record['step']} (epoch {record['epoch']}) {minutes} min, "
+            f"{record['steps_per_s']:.2f} steps/s: {val}; best step {best_step}")
+
+
+def _report(bar, line: str) -> None:
+    """Above the progress bar on a terminal; a plain stderr line in logs and batch jobs (no bar there)."""
+    if bar is not None:
+        bar.write(line, file=sys.stderr)
+    else:
+        print(line, file=sys.stderr, flush=True)
+
+
 def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, continue_from=None) -> dict:
     """Trains with early stopping, evaluating and checkpointing; resumes from WORKDIR's latest checkpoint.
 
@@ -242,6 +262,7 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
             }
             t_last, step_last = now, step
             mlog.write(record)
+            _report(bar, eval_line(record, p.best_step, tc.max_minutes))
             checkpoint.save(mngr, step, state, _meta(cfg, step, p, num_batches), last["val_loss"])
             last_saved = step
             return p.bad_evals >= tc.patience
