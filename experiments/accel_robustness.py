@@ -18,6 +18,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
+from imupose.apps import hugepages
 from imupose.data import pipeline as data
 from imupose.simulation import perturb
 from imupose.evaluation import evaluate
@@ -57,4 +58,5 @@ def _pairs(cfg, bank, split, *, bone_std, placement, seed):
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

@@ -21,6 +21,7 @@ import time
 
 import jax
 
+from imupose.apps import hugepages
 from imupose.core import fileio
 from imupose.data import pipeline as data
 from imupose.evaluation import evaluate
@@ -86,4 +87,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

@@ -27,6 +27,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
+from imupose.apps import hugepages
 from imupose.evaluation import evaluate
 from imupose.data import subsets
 
@@ -122,4 +123,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

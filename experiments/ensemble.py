@@ -19,6 +19,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 from domain_shift import add_hold_out_args, content_tag, held_out_views
 
+from imupose.apps import hugepages
 from imupose.network import model as model_lib
 from imupose.evaluation import evaluate
 
@@ -76,4 +77,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

@@ -17,6 +17,7 @@ import re
 
 import numpy as np
 
+from imupose.apps import hugepages
 from imupose.data import pipeline as data
 from imupose.geometry import rotations
 from imupose.io import samples
@@ -55,4 +56,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

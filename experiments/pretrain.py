@@ -14,8 +14,10 @@ seconds of motion per second of the old recipe (60 Hz bank, float32) and reached
 15 minutes against 4.04. `--precision float32`, `--batch-size B` (learning rate and decay by `--lr-rule`,
 default lr x sqrt(B / 16)) and a 60 Hz bank choose otherwise.
 
-Each phase resumes from its own workdir after an interruption (re-run the same command); a phase whose
-`result.json` exists is skipped. Progress goes to WORKDIR/PHASE/metrics.jsonl.
+Each phase resumes from its own workdir after an interruption (re-run the same command): after Ctrl-C or SIGTERM
+with what is left of its minutes (WORKDIR/PHASE/runs.jsonl counts every run); a phase whose `result.json` exists is
+skipped. Progress: one line per validation pass on stderr, every metric in WORKDIR/PHASE/metrics.jsonl. Run as a
+script, it re-executes itself once with huge pages for XLA's buffers, as the `imupose` command does.
 
 With `--export`, the best fine-tuned checkpoint is written as half-precision weights, then evaluated on
 the bank's test split (offline, MC dropout M=--mc, sigma scale and the input-novelty term fitted on val
@@ -27,6 +29,7 @@ licence, training, measured metrics) and test_metrics.json are written next to t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import pathlib
@@ -34,6 +37,7 @@ import shlex
 import sys
 import time
 
+from imupose.apps import hugepages
 from imupose.core.version import __version__
 from imupose.apps import bench
 from imupose.training import batch_scaling, checkpoint, train
@@ -70,17 +74,21 @@ def _phase(name, cfg, workdir, bank, init_from=None, continue_from=None) -> dict
         print(f"[{name}] already done: {done}")
         return json.loads(done.read_text())
     t0 = time.time()
-    source = data.DataSource(cfg, bank)
+    runs = out / "runs.jsonl"
+    run_cfg = _remaining_budget(name, cfg, runs)
+    source = data.DataSource(run_cfg, bank)
     print(f"[{name}] {source.num_train_batches()} batches/epoch; workdir {out}", flush=True)
-    res = train.train_and_evaluate(cfg, out, source, init_from=init_from, continue_from=continue_from)
+    try:
+        res = train.train_and_evaluate(run_cfg, out, source, init_from=init_from, continue_from=continue_from)
+    except train.Interrupted as e:  # Ctrl-C / SIGTERM: the step is checkpointed; the minutes count when resumed
+        _log_run(runs, e.step, (time.time() - t0) / 60, interrupted=True)
+        raise
     summary = {k: v for k, v in res.items() if k in ("best_step", "best_val_loss", "steps", "epochs", "stop_reason")}
     summary["start"] = _start(out, init_from)
     summary["last"] = {k: float(v) for k, v in res.get("last", {}).items() if isinstance(v, (int, float))}
     summary["wall_minutes_this_run"] = (time.time() - t0) / 60
     # A phase continued later (result.json removed, same command) adds to the earlier runs' minutes.
-    runs = out / "runs.jsonl"
-    with runs.open("a") as f:
-        f.write(json.dumps({"steps": summary.get("steps"), "wall_minutes": summary["wall_minutes_this_run"]}) + "\n")
+    _log_run(runs, summary.get("steps"), summary["wall_minutes_this_run"])
     lines = [json.loads(line) for line in runs.read_text().splitlines()]
     summary["wall_minutes_total"] = sum(r["wall_minutes"] for r in lines)
     summary["runs"] = len(lines)
@@ -90,6 +98,35 @@ def _phase(name, cfg, workdir, bank, init_from=None, continue_from=None) -> dict
     summary["data"] = {"bank": str(getattr(bank, "path", "")), **{k: bank.summary()[k] for k in ("fps", "sequences", "frames")}}
     done.write_text(json.dumps(summary, indent=2, sort_keys=True))
     return summary
+
+
+def _log_run(runs: pathlib.Path, steps, minutes: float, interrupted: bool = False) -> None:
+    """Appends one run of a phase to its runs.jsonl: {"steps", "wall_minutes"[, "interrupted": true]}."""
+    runs.parent.mkdir(parents=True, exist_ok=True)
+    with runs.open("a") as f:
+        f.write(json.dumps({"steps": steps, "wall_minutes": minutes, **({"interrupted": True} if interrupted else {})})
+                + "\n")
+
+
+def _remaining_budget(name: str, cfg: configs.Config, runs: pathlib.Path) -> configs.Config:
+    """The phase's config for this run: a phase resumed after Ctrl-C / SIGTERM (its last runs interrupted) gets
+    what is left of its `train.max_minutes`, so that the same command, interrupted and re-run, trains the phase for
+    the minutes it asks for in all (a process killed outright, e.g. `kill -9`, records nothing: its minutes are
+    neither subtracted nor counted)."""
+    lines = [json.loads(line) for line in runs.read_text().splitlines()] if runs.is_file() else []
+    spent = 0.0
+    for r in reversed(lines):  # interrupted runs since the last finished one
+        if not r.get("interrupted"):
+            break
+        spent += float(r["wall_minutes"])
+    budget = cfg.train.max_minutes
+    if not spent or not budget:
+        return cfg
+    left = max(budget - spent, 0.0)
+    print(f"[{name}] resuming: {spent:.1f} of its {budget:g} minutes spent before the interruption, {left:.1f} left",
+          flush=True)
+    # a budget of ~0 stops before the first step: the phase ends at its checkpoint
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_minutes=max(left, 1e-6)))
 
 
 def _start(out: pathlib.Path, init_from) -> dict:
@@ -517,4 +554,5 @@ and `--stream`) gives joints without a sensor at least this sigma.
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from imupose.apps import hugepages
 from imupose.data import pipeline as data
 from imupose.geometry import root_motion, skeleton
 from imupose.io import archives, bvh
@@ -150,4 +151,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

@@ -17,6 +17,7 @@ import pathlib
 
 import numpy as np
 
+from imupose.apps import hugepages
 from imupose.data import pipeline, subsets
 from imupose.evaluation import evaluate, metrics
 from imupose.inference import loading
@@ -76,4 +77,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

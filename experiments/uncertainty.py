@@ -15,6 +15,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common
 
+from imupose.apps import hugepages
 from imupose.evaluation import evaluate, metrics
 
 KEYS = ("coverage_1sigma", "coverage_2sigma", "ece", "nll", "spearman_sigma_error", "ause")
@@ -53,4 +54,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # huge pages for XLA's CPU buffers, as the `imupose` command (imupose/apps/hugepages.py)
     main()

@@ -5,6 +5,7 @@ imupose/weights."""
 import importlib.util
 import json
 import pathlib
+import types
 
 import numpy as np
 import pytest
@@ -153,3 +154,40 @@ def test_lr_scale_and_the_best_step_in_the_phases_table():
     ])
     table = pretrain.phases_table(rows)
     assert "| 2846 -> 15025 (best 4000) | 85 | 85 |" in table and "| 0 -> 2900 | 20 | 105 |" in table
+
+
+def test_an_interrupted_phase_resumes_with_what_is_left_of_its_minutes(tmp_path, monkeypatch, capsys):
+    from imupose.core import configs
+    from imupose.training import train
+
+    pretrain = _pretrain()
+    cfg = configs.get_config("tiny", ["train.max_minutes=95"])
+    bank = types.SimpleNamespace(path="runs/bank", summary=lambda: {"fps": 30.0, "sequences": 1, "frames": 300})
+    seen = []
+
+    class Source:
+        def __init__(self, c, b):
+            self.c = c
+
+        def num_train_batches(self):
+            return 1
+
+    def fake_train(c, out, source, **kw):
+        seen.append(c.train.max_minutes)
+        if len(seen) == 1:
+            raise train.Interrupted(15, 2000, out)
+        return {"best_step": 3000, "best_val_loss": -1.0, "steps": 3000, "epochs": 1, "stop_reason": "max_minutes"}
+
+    monkeypatch.setattr(pretrain.data, "DataSource", Source)
+    monkeypatch.setattr(pretrain.train, "train_and_evaluate", fake_train)
+    clock = iter([0.0, 40 * 60.0, 40 * 60.0, 95 * 60.0, 95 * 60.0])  # 40 minutes, interrupted, then 55
+    monkeypatch.setattr(pretrain.time, "time", lambda: next(clock))
+    with pytest.raises(train.Interrupted):
+        pretrain._phase("clean", cfg, tmp_path, bank)
+    r = pretrain._phase("clean", cfg, tmp_path, bank)  # the same command again
+    assert seen == [95.0, pytest.approx(55.0)]
+    assert r["wall_minutes_total"] == pytest.approx(95.0) and r["runs"] == 2
+    assert r["config"]["train"]["max_minutes"] == 95.0, "the phase records the budget it was given"
+    assert "40.0 of its 95 minutes spent before the interruption, 55.0 left" in capsys.readouterr().out
+    runs = [json.loads(line) for line in (tmp_path / "clean" / "runs.jsonl").read_text().splitlines()]
+    assert runs[0] == {"steps": 2000, "wall_minutes": 40.0, "interrupted": True} and "interrupted" not in runs[1]
