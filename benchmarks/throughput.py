@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from imupose.apps import bench
+from imupose.apps import bench, hugepages
 from imupose.core import configs
 from imupose.data import pipeline
 from imupose.training import batch_scaling, train
@@ -168,4 +168,5 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    hugepages.maybe_reexec()  # as the `imupose` command and experiments/pretrain.py train (imupose/apps/hugepages.py)
     main()
