@@ -363,10 +363,18 @@ MPJAE distal / tracking / other, degrees; 1σ coverage), from each model's `test
 
 def comparison_row(label: str, report: dict) -> dict:
     """One model's row of the card's comparison: label, training minutes, bank, per-set MPJAE and stored coverage."""
+    whole = report.get("test_offline_mc", {})
     return {"label": label, "minutes": float(report["training"]["wall_minutes"]), "bank": report.get("bank"),
             "sets": {ds: {"sequences": r["sequences"], "mpjae_deg": r["mpjae_deg"],
                           "coverage_1sigma": r["stored"]["coverage_1sigma"]}
-                     for ds, r in report.get("test_offline_mc_per_set", {}).items()}}
+                     for ds, r in report.get("test_offline_mc_per_set", {}).items()},
+            # the whole test split of its own bank, for models measured on other clips (no per-set table)
+            "whole": {"sequences": whole["sequences"], "fps": whole.get("fps"), "mpjae_deg": whole["mpjae_deg"],
+                      "coverage_1sigma": whole["novelty"]["coverage_1sigma"]} if "mpjae_deg" in whole else None}
+
+
+def _comparable(r: dict, first: dict) -> bool:
+    return any(m["sequences"] == first["sets"].get(ds, {}).get("sequences") for ds, m in r["sets"].items())
 
 
 def compared_rows(specs: list[str]) -> list[dict]:
@@ -393,6 +401,8 @@ def _compare_section(rows: list[dict], bank: str) -> str:
         return ""
     heads = " | ".join(f"{SET_TEXT.get(ds, (ds,))[0]} test ({rows[0]['sets'][ds]['sequences']} clips) | coverage"
                        for ds in sets)
+    elsewhere = [r for r in rows[1:] if not _comparable(r, rows[0])]
+    rows = [r for r in rows if r not in elsewhere]
     lines = []
     for i, r in enumerate(rows):
         cells = []
@@ -404,7 +414,26 @@ def _compare_section(rows: list[dict], bank: str) -> str:
             cells += [f"**{txt}**" if i == 0 and g else txt, f"{m['coverage_1sigma']:.3f}" if same else "-"]
         other_bank = "" if r.get("bank") in (None, bank) else f" (bank `{r['bank']}`)"
         lines.append(f"| {r['label']}{other_bank} | {r['minutes']:.0f} min | " + " | ".join(cells) + " |")
-    return COMPARE_SECTION.format(heads=heads, bars="---|---|" * len(sets), rows="\n".join(lines))
+    text = COMPARE_SECTION.format(heads=heads, bars="---|---|" * len(sets), rows="\n".join(lines)) if len(rows) > 1 else ""
+    if elsewhere:
+        text += "\n" + ELSEWHERE_TEXT.format(models="; ".join(_elsewhere(r) for r in elsewhere)) + "\n"
+    return text
+
+
+ELSEWHERE_TEXT = ("## Earlier models measured on other test clips\n\n"
+                  "Not comparable cell by cell (another bank, rate or split); each model's whole test split, offline, "
+                  "MC dropout M=20, its own stored calibration (geodesic MPJAE distal / tracking / other, degrees; "
+                  "1σ coverage): {models}.")
+
+
+def _elsewhere(r: dict) -> str:
+    w = r.get("whole")
+    where = f"{r['label']} ({r['minutes']:.0f} min; bank `{r.get('bank') or '?'}`"
+    if not w:
+        return where + "): no metrics recorded"
+    g, rate = w["mpjae_deg"], f" at {w['fps']:g} Hz" if w.get("fps") else ""
+    return (where + f", {w['sequences']} test clips{rate}): {g['distal']:.2f} / {g['tracking']:.2f} / "
+            f"{g['other']:.2f}, coverage {w['coverage_1sigma']:.3f}")
 
 
 def evaluate_and_card(out: pathlib.Path, workdir: pathlib.Path, bank, a, phases: dict,

@@ -191,3 +191,18 @@ def test_an_interrupted_phase_resumes_with_what_is_left_of_its_minutes(tmp_path,
     assert "40.0 of its 95 minutes spent before the interruption, 55.0 left" in capsys.readouterr().out
     runs = [json.loads(line) for line in (tmp_path / "clean" / "runs.jsonl").read_text().splitlines()]
     assert runs[0] == {"steps": 2000, "wall_minutes": 40.0, "interrupted": True} and "interrupted" not in runs[1]
+
+
+def test_card_lists_models_measured_on_other_clips_below_the_table():
+    pretrain = _pretrain()
+    this = pretrain.comparison_row("this one", _report(121, 4.64, 0.695))
+    old = {"training": {"wall_minutes": 45.0}, "bank": "runs/bank-ds2",  # before per-set tables existed
+           "test_offline_mc": {"sequences": 290, "fps": 60.0, "novelty": {"coverage_1sigma": 0.7213},
+                               "mpjae_deg": {"distal": 10.34, "tracking": 8.23, "other": 2.93}}}
+    card = pretrain._compare_section([this, pretrain.comparison_row("session 5", old)], "runs/bank-both30")
+    assert "| this one" not in card, "no table of one row"
+    assert ("session 5 (45 min; bank `runs/bank-ds2`, 290 test clips at 60 Hz): 10.34 / 8.23 / 2.93, coverage 0.721"
+            in card)
+    s7 = pretrain.comparison_row("session 7", _report(33, 4.04, 0.733))
+    card = pretrain._compare_section([this, s7, pretrain.comparison_row("session 5", old)], "runs/bank-both30")
+    assert "| session 7 | 33 min | 4.04" in card and "| session 5" not in card and "session 5 (45 min" in card
