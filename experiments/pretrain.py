@@ -89,7 +89,7 @@ def _phase(name, cfg, workdir, bank, init_from=None, continue_from=None) -> dict
     summary["wall_minutes_this_run"] = (time.time() - t0) / 60
     # A phase continued later (result.json removed, same command) adds to the earlier runs' minutes.
     _log_run(runs, summary.get("steps"), summary["wall_minutes_this_run"])
-    lines = [json.loads(line) for line in runs.read_text().splitlines()]
+    lines = _runs(runs)
     summary["wall_minutes_total"] = sum(r["wall_minutes"] for r in lines)
     summary["runs"] = len(lines)
     summary["config"] = configs.to_dict(cfg)
@@ -98,6 +98,11 @@ def _phase(name, cfg, workdir, bank, init_from=None, continue_from=None) -> dict
     summary["data"] = {"bank": str(getattr(bank, "path", "")), **{k: bank.summary()[k] for k in ("fps", "sequences", "frames")}}
     done.write_text(json.dumps(summary, indent=2, sort_keys=True))
     return summary
+
+
+def _runs(runs: pathlib.Path) -> list[dict]:
+    """The runs of a phase recorded so far (`_log_run`), oldest first; [] before its first."""
+    return [json.loads(line) for line in runs.read_text().splitlines()] if runs.is_file() else []
 
 
 def _log_run(runs: pathlib.Path, steps, minutes: float, interrupted: bool = False) -> None:
@@ -113,9 +118,8 @@ def _remaining_budget(name: str, cfg: configs.Config, runs: pathlib.Path) -> con
     what is left of its `train.max_minutes`, so that the same command, interrupted and re-run, trains the phase for
     the minutes it asks for in all (a process killed outright, e.g. `kill -9`, records nothing: its minutes are
     neither subtracted nor counted)."""
-    lines = [json.loads(line) for line in runs.read_text().splitlines()] if runs.is_file() else []
     spent = 0.0
-    for r in reversed(lines):  # interrupted runs since the last finished one
+    for r in reversed(_runs(runs)):  # interrupted runs since the last finished one
         if not r.get("interrupted"):
             break
         spent += float(r["wall_minutes"])
@@ -373,8 +377,10 @@ def comparison_row(label: str, report: dict) -> dict:
                       "coverage_1sigma": whole["novelty"]["coverage_1sigma"]} if "mpjae_deg" in whole else None}
 
 
-def _comparable(r: dict, first: dict) -> bool:
-    return any(m["sequences"] == first["sets"].get(ds, {}).get("sequences") for ds, m in r["sets"].items())
+def _same_clips(r: dict, first: dict, ds: str) -> bool:
+    """Whether row r was measured on as many test clips of set ds as the first row (the same bank's split)."""
+    m = r["sets"].get(ds)
+    return m is not None and m["sequences"] == first["sets"][ds]["sequences"]
 
 
 def compared_rows(specs: list[str]) -> list[dict]:
@@ -401,14 +407,13 @@ def _compare_section(rows: list[dict], bank: str) -> str:
         return ""
     heads = " | ".join(f"{SET_TEXT.get(ds, (ds,))[0]} test ({rows[0]['sets'][ds]['sequences']} clips) | coverage"
                        for ds in sets)
-    elsewhere = [r for r in rows[1:] if not _comparable(r, rows[0])]
+    elsewhere = [r for r in rows[1:] if not any(_same_clips(r, rows[0], ds) for ds in sets)]
     rows = [r for r in rows if r not in elsewhere]
     lines = []
     for i, r in enumerate(rows):
         cells = []
         for ds in sets:
-            m = r["sets"].get(ds)
-            same = m is not None and m["sequences"] == rows[0]["sets"][ds]["sequences"]
+            m, same = r["sets"].get(ds), _same_clips(r, rows[0], ds)
             g = m["mpjae_deg"] if same else None
             txt = f"{g['distal']:.2f} / {g['tracking']:.2f} / {g['other']:.2f}" if g else "-"
             cells += [f"**{txt}**" if i == 0 and g else txt, f"{m['coverage_1sigma']:.3f}" if same else "-"]
