@@ -373,9 +373,11 @@ def comparison_row(label: str, report: dict) -> dict:
             "sets": {ds: {"sequences": r["sequences"], "mpjae_deg": r["mpjae_deg"],
                           "coverage_1sigma": r["stored"]["coverage_1sigma"]}
                      for ds, r in report.get("test_offline_mc_per_set", {}).items()},
-            # the whole test split of its own bank, for models measured on other clips (no per-set table)
+            # the whole test split of its own bank, for models measured on other clips (no per-set table); the
+            # stored calibration as for the sets ("novelty" in reports from before the `stored` block)
             "whole": {"sequences": whole["sequences"], "fps": whole.get("fps"), "mpjae_deg": whole["mpjae_deg"],
-                      "coverage_1sigma": whole["novelty"]["coverage_1sigma"]} if "mpjae_deg" in whole else None}
+                      "coverage_1sigma": (whole.get("stored") or whole["novelty"])["coverage_1sigma"]}
+            if "mpjae_deg" in whole else None}
 
 
 def _same_clips(r: dict, first: dict, ds: str) -> bool:

@@ -206,3 +206,6 @@ def test_card_lists_models_measured_on_other_clips_below_the_table():
     s7 = pretrain.comparison_row("session 7", _report(33, 4.04, 0.733))
     card = pretrain._compare_section([this, s7, pretrain.comparison_row("session 5", old)], "runs/bank-both30")
     assert "| session 7 | 33 min | 4.04" in card and "| session 5" not in card and "session 5 (45 min" in card
+    # a report with the `stored` block: its coverage is the stored calibration's, as in the per-set cells
+    newer = {**old, "test_offline_mc": {**old["test_offline_mc"], "stored": {"coverage_1sigma": 0.6895}}}
+    assert pretrain.comparison_row("newer", newer)["whole"]["coverage_1sigma"] == 0.6895
