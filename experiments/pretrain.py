@@ -12,8 +12,9 @@ bank: the model records 30 Hz and serves any sensor rate), bf16 matmuls with flo
 (`--precision bfloat16`, the default here), batch 16, 5 s windows. On the 2-core AMX Xeon it trained 3.5x the
 seconds of motion per second of the old recipe (60 Hz bank, float32) and reached a val MPJAE of 2.65 deg after
 15 minutes against 4.04; on a 2-core AMD EPYC without AMX, over 60 minutes each on both Bandai sets, 4.16x
-and 2.60 against 3.87 deg. `--precision float32`, `--batch-size B` (learning rate and decay by `--lr-rule`,
-default lr x sqrt(B / 16)) and a 60 Hz bank choose otherwise.
+and 2.60 against 3.87 deg. Batch 32 and 64 trained more motion per second there but reached no better val MPJAE
+in 15 minutes (bf16: 3.92 / 3.93 / 4.74 deg at batch 16 / 32 / 64). `--precision float32`, `--batch-size B`
+(learning rate and decay by `--lr-rule`, default lr x sqrt(B / 16)) and a 60 Hz bank choose otherwise.
 
 Each phase resumes from its own workdir after an interruption (re-run the same command): after Ctrl-C or SIGTERM
 with what is left of its minutes (WORKDIR/PHASE/runs.jsonl counts every run); a phase whose `result.json` exists is
