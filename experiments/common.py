@@ -91,6 +91,13 @@ def _fingerprint(cfg: configs.Config, bank, init_from) -> str:
     return hashlib.sha256(json.dumps(desc, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
+def budget_label(train_cfg) -> str:
+    """The budget a train config runs to, as --budget spells it ("60m", "800steps"; "none" without limits)."""
+    if train_cfg.max_minutes:
+        return f"{train_cfg.max_minutes:g}m"
+    return f"{train_cfg.max_steps}steps" if train_cfg.max_steps else "none"
+
+
 def train_model(cfg: configs.Config, bank, args, *, tag: str | None = None, init_from=None) -> dict:
     """Trains (or reuses, or resumes) one model; returns {workdir, train_seconds, steps, ...}.
 
@@ -104,12 +111,13 @@ def train_model(cfg: configs.Config, bank, args, *, tag: str | None = None, init
         info = json.loads(done.read_text())
         info["reused"] = True
         return info
-    say(f"training {tag or cfg.name} ({args.budget}) in {wd}")
+    budget = budget_label(cfg.train)
+    say(f"training {tag or cfg.name} ({budget}) in {wd}")
     t0 = time.perf_counter()
     res = train.train_and_evaluate(cfg, wd, data.DataSource(cfg, bank), init_from=init_from)
     info = {"workdir": str(wd), "config": cfg.name, "train_seconds": time.perf_counter() - t0,
             "steps": int(res["steps"]), "best_step": res["best_step"], "stop_reason": res["stop_reason"],
-            "best_val_loss": checkpoint.finite_or_big(res["best_val_loss"]), "budget": args.budget,
+            "best_val_loss": checkpoint.finite_or_big(res["best_val_loss"]), "budget": budget,
             "init_from": str(init_from) if init_from else None, "hidden": cfg.model.hidden}
     done.write_text(json.dumps(info, indent=2, sort_keys=True))
     info["reused"] = False
@@ -209,7 +217,7 @@ def brief(res: dict) -> dict:
             "coverage_1sigma", "coverage_2sigma", "nll", "ece", "spearman_sigma_error", "ause", "unscaled",
             "sigma_mean_deg", "sigma_unscaled_mean_deg", "sigma_epistemic_mean_deg", "sigma_aleatoric_mean_deg",
             "sigma_scale", "sigma_scale_source", "frames", "sequences", "fps", "perturb", "mode", "window",
-            "mc_samples", "ensemble_size", "predict_seconds", "plots")
+            "mc_samples", "ensemble_size", "predict_seconds", "plots", "posture_split", "stored")
     out = {k: res[k] for k in keep if k in res}
     for key in ("novelty", "novelty_cross"):
         if key in res:

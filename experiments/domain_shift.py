@@ -4,7 +4,7 @@
    model from --init-from.
 2. Evaluate it offline (MC M = --mc) on the seen test split and on the held-out content's test clips,
    both with the sigma scale fitted on the seen val split (the honest case: no unseen data to calibrate on).
-3. Fine-tune it (--init-from, --finetune-budget) on --finetune-fraction of the held-out clips, early-stopped
+3. Unless --no-finetune: fine-tune it (--init-from, --finetune-budget) on --finetune-fraction of the held-out clips, early-stopped
    on another --val-fraction of them; evaluate again on the same held-out test clips (scale fitted on that
    val part) and on the seen test split (forgetting).
 The held-out split (`subsets.hold_out`, seeded) is the one experiment 8 (ensemble.py) uses.
@@ -59,6 +59,9 @@ def main(argv=None) -> dict:
     p.add_argument("--config", default="paper6")
     p.add_argument("--init-from", default=None, help="a model already trained on the seen contents (skips step 1)")
     p.add_argument("--finetune-budget", default="10m", help="fine-tuning budget (" + common.BUDGET_HELP + ")")
+    p.add_argument("--no-finetune", action="store_true",
+                   help="steps 1-2 only: train (or take --init-from) and evaluate, no fine-tuning (the held-out "
+                        "coverage of a model trained without the content needs nothing more)")
     p.add_argument("--finetune-lr", type=float, default=5e-4)
     p.add_argument("--calibration-holdouts", default="",
                    help="comma-separated content families (a content or its prefix, e.g. wave,walk) for the "
@@ -79,16 +82,12 @@ def main(argv=None) -> dict:
     ev_before = {**ev, "cross_alpha": cross["alpha"] if cross else None}
     before_seen, _ = evaluate.evaluate_model(base, seen, "test", **ev_before)
     before_unseen, _ = evaluate.evaluate_model(base, unseen, "test", val_bank=seen, **ev_before)
-    limits, _ = common.parse_budget(a.finetune_budget)
-    # The base model's own model and data settings, with the fine-tuning budget and learning rate.
-    train_cfg = common.make_config(a.config, a, unseen, extra=[*limits, f"train.learning_rate={a.finetune_lr}"]).train
-    ft_cfg = dataclasses.replace(base.config, train=train_cfg)
-    ft_info = common.train_model(ft_cfg, unseen, a, tag=f"finetune-{content_tag(a.content)}", init_from=base_info["workdir"])
-    ft = common.load(ft_info)
-    after_unseen, _ = evaluate.evaluate_model(ft, unseen, "test", **ev)
-    after_seen, _ = evaluate.evaluate_model(ft, seen, "test", **ev)
-    cases = [("before fine-tuning", "seen test", before_seen), ("before fine-tuning", f"held-out {a.content}", before_unseen),
-             ("after fine-tuning", f"held-out {a.content}", after_unseen), ("after fine-tuning", "seen test", after_seen)]
+    cases = [("before fine-tuning", "seen test", before_seen), ("before fine-tuning", f"held-out {a.content}", before_unseen)]
+    ft_info = None
+    if not a.no_finetune:
+        ft_info, after_unseen, after_seen = finetune(a, base, base_info, unseen, seen, ev)
+        cases += [("after fine-tuning", f"held-out {a.content}", after_unseen),
+                  ("after fine-tuning", "seen test", after_seen)]
     rows = [[m, d, *common.mpjae_cells(r), r["sigma_mean_deg"], r["sigma_unscaled_mean_deg"], r["coverage_1sigma"],
              r["unscaled"]["coverage_1sigma"], r["novelty"]["distance_median"], r["novelty"]["sigma_mean_deg"],
              r["novelty"]["coverage_1sigma"]] for m, d, r in cases]
@@ -107,6 +106,10 @@ def main(argv=None) -> dict:
               f"Before fine-tuning the scale is fitted on the seen val split; after, on the held-out val clips. "
               f"Novelty: sigma x max(d, 1)^alpha with the input distance d and (s, alpha) fitted on the same val "
               f"frames (`imupose.inference.novelty`; alpha {before_unseen['novelty']['alpha']:.2f} before fine-tuning).")
+    split = "; ".join(f"{d}: {r['posture_split']['offset_deg']['all']:.2f} of {r['posture_split']['component_deg']['all']:.2f} "
+                      f"(residual {r['posture_split']['residual_deg']['all']:.2f})" for m, d, r in cases[:2])
+    table += (f" Posture, not motion (before fine-tuning; exp-map component error of all joints, deg): each clip's "
+              f"constant part {split}.")
     if cross:
         per = ", ".join(f"{f} {c['alpha']:.2f} (input distance {c['distance_median_unseen']:.2f}, coverage "
                         f"{c['coverage_1sigma_unseen_plain']:.2f} -> {c['coverage_1sigma_unseen']:.2f})"
@@ -120,6 +123,19 @@ def main(argv=None) -> dict:
            "results": {f"{m} / {d}": common.brief(r) for m, d, r in cases}}
     common.write_results(a, "domain_shift", res, table)
     return res
+
+
+def finetune(a, base, base_info, unseen, seen, ev):
+    """Step 3: fine-tune the base model on the held-out train clips; (info, held-out result, seen result)."""
+    limits, _ = common.parse_budget(a.finetune_budget)
+    # The base model's own model and data settings, with the fine-tuning budget and learning rate.
+    train_cfg = common.make_config(a.config, a, unseen, extra=[*limits, f"train.learning_rate={a.finetune_lr}"]).train
+    ft_cfg = dataclasses.replace(base.config, train=train_cfg)
+    ft_info = common.train_model(ft_cfg, unseen, a, tag=f"finetune-{content_tag(a.content)}", init_from=base_info["workdir"])
+    ft = common.load(ft_info)
+    after_unseen, _ = evaluate.evaluate_model(ft, unseen, "test", **ev)
+    after_seen, _ = evaluate.evaluate_model(ft, seen, "test", **ev)
+    return ft_info, after_unseen, after_seen
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import pathlib
 
 import pytest
 
+from imupose.core import configs
 from imupose.data import bank as bank_lib
 from imupose.data import subsets
 from imupose.simulation import perturb
@@ -183,6 +184,16 @@ def test_domain_shift(env):
     held_x = res["results"]["before fine-tuning / held-out run"]["novelty_cross"]
     assert held_x["alpha"] == pytest.approx(cross["alpha"], abs=1e-6)
     assert "cross-content α" in (work / "table.md").read_text()
+    split = res["results"]["before fine-tuning / held-out run"]["posture_split"]
+    assert split["clips"] == res["views"]["unseen"]["split"]["test"]
+    assert split["offset_deg"]["all"] <= split["component_deg"]["all"] + 1e-9
+    assert res["results"]["before fine-tuning / seen test"]["stored"]["scale"] > 0
+    # --init-from the same base and --no-finetune: the before rows again, nothing trained.
+    again, _ = _run(env, "domain_shift", "--init-from", res["base_model"]["workdir"], "--no-finetune")
+    assert set(again["results"]) == {"before fine-tuning / seen test", "before fine-tuning / held-out run"}
+    assert again["finetune_model"] is None and env["before"] == set(env["models"].iterdir())
+    assert again["results"]["before fine-tuning / held-out run"]["mpjae_deg"] == pytest.approx(
+        res["results"]["before fine-tuning / held-out run"]["mpjae_deg"])
 
 
 @SCRIPTS
@@ -215,6 +226,9 @@ def test_budget_parsing():
     assert common.parse_budget("500steps")[1] == {"steps": 500}
     with pytest.raises(SystemExit):
         common.parse_budget("soon")
+    # The label a trained model records and prints is its own config's budget (a fine-tune's, not --budget).
+    for text, label in (("30m", "30m"), ("2h", "120m"), ("500", "500steps"), ("45s", "0.75m")):
+        assert common.budget_label(configs.get_config("paper6", common.parse_budget(text)[0]).train) == label
 
 
 def test_limit_spreads_clips_over_the_split():
