@@ -4,9 +4,9 @@
    model from --init-from.
 2. Evaluate it offline (MC M = --mc) on the seen test split and on the held-out content's test clips,
    both with the sigma scale fitted on the seen val split (the honest case: no unseen data to calibrate on).
-3. Unless --no-finetune: fine-tune it (--init-from, --finetune-budget) on --finetune-fraction of the held-out clips, early-stopped
-   on another --val-fraction of them; evaluate again on the same held-out test clips (scale fitted on that
-   val part) and on the seen test split (forgetting).
+3. Unless --no-finetune: fine-tune it (--init-from, --finetune-budget) on --finetune-fraction of the
+   held-out clips, early-stopped on another --val-fraction of them; evaluate again on the same held-out test
+   clips (scale fitted on that val part) and on the seen test split (forgetting).
 The held-out split (`subsets.hold_out`, seeded) is the one experiment 8 (ensemble.py) uses.
 With --calibration-holdouts (e.g. `wave,walk`), the novelty exponent is also estimated by cross-content
 calibration, without the held-out content: for each content family F, a model of the same config and
@@ -103,11 +103,12 @@ def main(argv=None) -> dict:
     ratio = before_unseen["sigma_unscaled_mean_deg"] / max(before_seen["sigma_unscaled_mean_deg"], 1e-12)
     table += (f"\n\nHeld out: {a.content} ({len(unseen.split('train'))} fine-tune / {len(unseen.split('val'))} val / "
               f"{len(unseen.split('test'))} test clips). Unscaled sigma on unseen / seen content: {ratio:.2f}x. "
-              f"Before fine-tuning the scale is fitted on the seen val split; after, on the held-out val clips. "
+              f"Before fine-tuning the scale is fitted on the seen val split"
+              f"{'' if a.no_finetune else '; after, on the held-out val clips'}. "
               f"Novelty: sigma x max(d, 1)^alpha with the input distance d and (s, alpha) fitted on the same val "
               f"frames (`imupose.inference.novelty`; alpha {before_unseen['novelty']['alpha']:.2f} before fine-tuning).")
     split = "; ".join(f"{d}: {r['posture_split']['offset_deg']['all']:.2f} of {r['posture_split']['component_deg']['all']:.2f} "
-                      f"(residual {r['posture_split']['residual_deg']['all']:.2f})" for m, d, r in cases[:2])
+                      f"(residual {r['posture_split']['residual_deg']['all']:.2f})" for _, d, r in cases[:2])
     table += (f" Posture, not motion (before fine-tuning; exp-map component error of all joints, deg): each clip's "
               f"constant part {split}.")
     if cross:

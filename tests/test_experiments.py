@@ -192,6 +192,7 @@ def test_domain_shift(env):
     again, _ = _run(env, "domain_shift", "--init-from", res["base_model"]["workdir"], "--no-finetune")
     assert set(again["results"]) == {"before fine-tuning / seen test", "before fine-tuning / held-out run"}
     assert again["finetune_model"] is None and env["before"] == set(env["models"].iterdir())
+    assert "after, on the held-out val clips" not in (env["root"] / "domain_shift" / "table.md").read_text()
     assert again["results"]["before fine-tuning / held-out run"]["mpjae_deg"] == pytest.approx(
         res["results"]["before fine-tuning / held-out run"]["mpjae_deg"])
 
