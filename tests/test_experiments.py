@@ -12,6 +12,7 @@ import importlib.util
 import json
 import pathlib
 
+import numpy as np
 import pytest
 
 from imupose.core import configs
@@ -195,6 +196,34 @@ def test_domain_shift(env):
     assert "after, on the held-out val clips" not in (env["root"] / "domain_shift" / "table.md").read_text()
     assert again["results"]["before fine-tuning / held-out run"]["mpjae_deg"] == pytest.approx(
         res["results"]["before fine-tuning / held-out run"]["mpjae_deg"])
+
+
+@SCRIPTS
+def test_novelty_features(env):
+    """Its `frame` row is experiment 6's stored-style calibration and cross-content alpha, from the same models."""
+    ds = env["ran"].get("domain_shift") or {}
+    if not ds.get("cross_content"):  # its models come from the models directory where test_domain_shift ran
+        ds, _ = _run(env, "domain_shift", "--no-finetune", "--calibration-holdouts", "walk")
+    walk = ds["cross_content"]["families"]["walk"]
+    res, work = _run(env, "novelty_features", "--checkpoint", ds["base_model"]["workdir"],
+                     "--transfer-checkpoint", walk["model"]["workdir"])
+    rows = {r["distance feature"]: r for r in res["rows"]}
+    assert set(rows) == set(_script("novelty_features").FEATURES)
+    held = ds["results"]["before fine-tuning / held-out run"]["novelty"]
+    assert rows["frame"]["alpha"] == pytest.approx(held["alpha"], abs=1e-6)
+    assert rows["frame"]["1σ cov (held out)"] == pytest.approx(held["coverage_1sigma"], abs=1e-6)
+    assert rows["frame"]["alpha (cross-content)"] == pytest.approx(walk["alpha"], abs=1e-6)
+    assert all(0 <= r["1σ cov (held out, cross-content alpha)"] <= 1 for r in rows.values())
+    assert sorted(p.name for p in work.glob("pred-*.npz")) == [
+        "pred-held-out-test.npz", "pred-no-walk-on-it.npz", "pred-no-walk-val.npz", "pred-seen-val.npz"]
+
+
+def test_novelty_feature_helpers():
+    nf = _script("novelty_features")
+    x = np.stack([np.arange(5.0), np.zeros(5)], axis=1)
+    assert nf.features(x, "vel", 30.0) == pytest.approx(np.stack([np.full(5, 30.0), np.zeros(5)], axis=1))
+    assert nf.features(x, "frame+vel-1s", 30.0).shape == (5, 4)
+    assert nf.window_mean(np.array([0.0, 3.0, 0.0, 3.0]), 3) == pytest.approx([1.5, 1.0, 2.0, 1.5])
 
 
 @SCRIPTS

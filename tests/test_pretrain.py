@@ -63,6 +63,7 @@ def test_pretrain_tiny_budget_exports_a_loadable_model(content_bank, tmp_path, c
     card = (out / "README.md").read_text()
     assert "`tinyp`" in card and "hidden **8**" in card and "CC BY-NC 4.0" in card
     assert f"{res['mpjae_deg']['distal']:.2f}" in card
+    assert "docs/model_quality.md" in card, "the card links the targets page"
 
     # Re-running the command skips the finished phases; --recalibrate keeps the weights and the original command.
     weights = (out / "params.npz").read_bytes()

@@ -33,6 +33,22 @@ def test_card_states_licence_data_and_measured_metrics(name):
     assert (d / "params.npz").stat().st_size < 20e6, "shipped weight files stay small"
 
 
+@pytest.mark.parametrize("name", SHIPPED)
+def test_targets_page_quotes_the_shipped_numbers(name):
+    """docs/model_quality.md (linked from every card) states each shipped model's ds2 test MPJAE: replacing the
+    weights without updating that page fails here."""
+    root = checkpoint.WEIGHTS_DIR.parents[1]
+    page = root / "docs" / "model_quality.md"
+    if not page.is_file():
+        pytest.skip("not a source checkout (docs/ absent)")
+    assert "docs/model_quality.md" in (checkpoint.WEIGHTS_DIR / name / "README.md").read_text()
+    metrics = json.loads((checkpoint.WEIGHTS_DIR / name / "test_metrics.json").read_text())
+    ds2 = metrics["test_offline_mc_per_set"]["dataset-2"]["mpjae_deg"]
+    text = page.read_text()
+    for g in ("distal", "tracking", "other"):
+        assert f"{ds2[g]:.2f}" in text, f"{name} ds2 test {g} {ds2[g]:.2f} is not on {page.name}"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SHIPPED)
 def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
