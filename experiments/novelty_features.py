@@ -67,16 +67,19 @@ class Preds:
         return cls(*evaluate.sequence_errors(seqs), np.concatenate(seqs.x), [len(x) for x in seqs.x])
 
 
-def predict(model, bank, split, key, mc, path: pathlib.Path) -> Preds:
-    """MC-dropout predictions of a bank split, cached in `path` (npz) so the analysis can be re-run."""
+def predict(model, bank, split, key, mc, path: pathlib.Path, source: str) -> Preds:
+    """MC-dropout predictions of a bank split, cached in `path` (npz) so the analysis can be re-run; `source`
+    (the checkpoint, M, the clips) must match the cached one, else it is predicted again."""
+    source = f"{source}; M={mc}; clips {bank.split(split)}"
     if path.is_file():
         z = np.load(path)
-        return Preds(z["err"], z["sigma"], z["x"], z["lengths"])
+        if "source" in z.files and str(z["source"]) == source:
+            return Preds(z["err"], z["sigma"], z["x"], z["lengths"])
     common.say(f"predicting {path.stem} ({len(bank.split(split))} clips, MC M={mc})")
     seqs = evaluate.predict_split(model, evaluate.default_pairs()(model.config, bank, split), mc_samples=mc, key=key)
     p = Preds.of(seqs)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, err=p.err, sigma=p.sigma, x=p.x_all, lengths=p.lengths)
+    np.savez(path, err=p.err, sigma=p.sigma, x=p.x_all, lengths=p.lengths, source=np.array(source))
     return p
 
 
@@ -139,16 +142,19 @@ def main(argv=None) -> dict:
     # The keys of `evaluate.evaluate_model` (val 1, evaluated split 2) and `studies.transfer_alpha` (val 1,
     # unseen 3): the `frame` row is then experiment 6's stored-style calibration and cross-content alpha exactly.
     wd, key = pathlib.Path(a.workdir), jax.random.key(a.seed)
-    val = predict(model, seen, "val", jax.random.fold_in(key, 1), a.mc, wd / "pred-seen-val.npz")
-    held = predict(model, unseen, "test", jax.random.fold_in(key, 2), a.mc, wd / "pred-held-out-test.npz")
+    val = predict(model, seen, "val", jax.random.fold_in(key, 1), a.mc, wd / "pred-seen-val.npz",
+                  f"{a.checkpoint}, seed {a.seed}")
+    held = predict(model, unseen, "test", jax.random.fold_in(key, 2), a.mc, wd / "pred-held-out-test.npz",
+                   f"{a.checkpoint}, seed {a.seed}")
     transfer, extra = None, []
     if a.transfer_checkpoint:
         names = subsets.family(seen, a.transfer_family)
         tmodel = common.load(a.transfer_checkpoint)
         tval = predict(tmodel, subsets.exclude_contents(seen, names), "val", jax.random.fold_in(key, 1), a.mc,
-                       wd / f"pred-no-{a.transfer_family}-val.npz")
+                       wd / f"pred-no-{a.transfer_family}-val.npz", f"{a.transfer_checkpoint}, seed {a.seed}")
         tun = predict(tmodel, subsets.content_clips(seen, names, a.transfer_max_clips), "test",
-                      jax.random.fold_in(key, 3), a.mc, wd / f"pred-no-{a.transfer_family}-on-it.npz")
+                      jax.random.fold_in(key, 3), a.mc, wd / f"pred-no-{a.transfer_family}-on-it.npz",
+                      f"{a.transfer_checkpoint}, seed {a.seed}")
         transfer = (tval, tun)
         extra = [f"d median ({a.transfer_family}, transfer model)", "alpha (cross-content)",
                  "1σ cov (held out, cross-content alpha)"]

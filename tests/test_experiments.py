@@ -214,8 +214,15 @@ def test_novelty_features(env):
     assert rows["frame"]["1σ cov (held out)"] == pytest.approx(held["coverage_1sigma"], abs=1e-6)
     assert rows["frame"]["alpha (cross-content)"] == pytest.approx(walk["alpha"], abs=1e-6)
     assert all(0 <= r["1σ cov (held out, cross-content alpha)"] <= 1 for r in rows.values())
-    assert sorted(p.name for p in work.glob("pred-*.npz")) == [
+    cached = {p.name: p.stat().st_mtime_ns for p in work.glob("pred-*.npz")}
+    assert sorted(cached) == [
         "pred-held-out-test.npz", "pred-no-walk-on-it.npz", "pred-no-walk-val.npz", "pred-seen-val.npz"]
+    # Re-run on the same workdir: the predictions come from the cache, except those of a model that changed.
+    again, _ = _run(env, "novelty_features", "--checkpoint", walk["model"]["workdir"],
+                    "--transfer-checkpoint", walk["model"]["workdir"])
+    now = {p.name: p.stat().st_mtime_ns for p in work.glob("pred-*.npz")}
+    assert [n for n in sorted(now) if now[n] != cached[n]] == ["pred-held-out-test.npz", "pred-seen-val.npz"]
+    assert again["rows"][0]["alpha (cross-content)"] == pytest.approx(rows["frame"]["alpha (cross-content)"])
 
 
 def test_novelty_feature_helpers():
