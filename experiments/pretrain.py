@@ -578,7 +578,8 @@ term of `imupose.inference.novelty`, sigma x {nov_scale:.3f} x max(d, 1)^{alpha:
 the same {val_clips} val clips. {alpha_how}
 On this test split (median d {nov_d:.2f}) it gives 1σ coverage {nov_cov:.3f} (ECE {nov_ece:.3f}); on motion types
 never trained on, d and with it sigma grow (experiment 6 in `experiments/README.md`).
-The project's targets for this model, met and missed, and what was tried: `docs/model_quality.md`.
+How the shipped models stand against the project's accuracy and calibration targets, and what was tried
+where they fall short: `docs/model_quality.md`.
 
 Half precision: fp16 minus fp32 weights, dropout off, MPJAE (geo) distal {d_distal:+.3f}, tracking
 {d_tracking:+.3f}, other {d_other:+.3f} degrees. All numbers: `test_metrics.json` next to this file.
