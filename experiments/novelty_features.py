@@ -161,7 +161,7 @@ def main(argv=None) -> dict:
     rows = compare(val, held, fps, transfer)
     headers = ["distance feature", "d median (seen val)", "d median (held out)", "d p90 (held out)", "alpha",
                "s", "1σ cov (seen val)", "1σ cov (held out)", "Spearman σ-error (held out)",
-               "corr(log d, log |err|/σ) (held out)", *extra]
+               "corr(log d, log err/σ) (held out)", *extra]
     table = common.md_table(headers, rows)
     table += (f"\n\nHeld out: {a.content} ({len(unseen.split('test'))} test clips); (s, alpha) fitted on the "
               f"{len(seen.split('val'))} seen val clips (alpha by Gaussian NLL, s for the nominal 1σ coverage), "
