@@ -403,7 +403,8 @@ def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: f
     err, sigma = sequence_errors(seqs)
     levels, observed = metrics.reliability(err, sigma_scale * sigma)
     written.append(viz.plot_reliability(levels, observed, d / "reliability.png",
-                                        title=f"calibration (ECE {res['ece']:.3f})"))
+                                        title=f"calibration (ECE {res['ece']:.3f})\nσ × {sigma_scale:.2f} "
+                                              f"({res.get('sigma_scale_source', 'given')})"))
     written.append(viz.plot_sigma_vs_error(np.degrees(sigma_scale * sigma), np.degrees(err),
                                            d / "sigma_vs_error.png"))
     written.append(viz.plot_per_joint_error(res["per_joint_deg"], d / "per_joint_error.png"))
