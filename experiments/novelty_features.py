@@ -83,18 +83,30 @@ def predict(model, bank, split, key, mc, path: pathlib.Path, source: str) -> Pre
     return p
 
 
-def distances(nov, xs, kind, fps):
+def clip_features(p: Preds, kind: str, fps: float) -> list[np.ndarray]:
+    """Each clip's (T, D') distance features."""
+    return [features(np.asarray(x, np.float64), kind, fps) for x in p.x]
+
+
+def distances(nov, feats, kind, fps):
+    """All frames' distances of per-clip features (1 s means for the `-1s` kinds)."""
     out = []
-    for x in xs:
-        d = np.asarray(novelty.distance(nov, features(np.asarray(x, np.float64), kind, fps)), np.float64)
+    for f in feats:
+        d = np.asarray(novelty.distance(nov, f), np.float64)
         out.append(window_mean(d, int(round(fps))) if kind.endswith("-1s") else d)
     return np.concatenate(out)
 
 
 def fitted(val: Preds, kind: str, fps: float):
     """Input statistics of the val features and the val frames' distances."""
-    nov = novelty.fit_stats(np.concatenate([features(np.asarray(x, np.float64), kind, fps) for x in val.x]))
-    return nov, distances(nov, val.x, kind, fps)
+    feats = clip_features(val, kind, fps)
+    nov = novelty.fit_stats(np.concatenate(feats))
+    return nov, distances(nov, feats, kind, fps)
+
+
+def metrics_under(p: Preds, d, s, alpha) -> dict:
+    """Uncertainty metrics of p under the calibration s * sigma * max(d, 1)^alpha."""
+    return metrics.uncertainty_metrics(p.err, s * p.sigma * np.asarray(novelty.factor_from_distance(d, alpha))[:, None])
 
 
 def compare(val: Preds, held: Preds, fps: float, transfer=None) -> list[list]:
@@ -102,23 +114,22 @@ def compare(val: Preds, held: Preds, fps: float, transfer=None) -> list[list]:
     with `transfer` = (val, unseen) Preds of a model trained without one more family, also the cross-content
     alpha of that feature (`novelty.fit_transfer_alpha`) and the held-out coverage under it."""
     rows = []
+    log_ratio = np.log(np.abs(held.err).mean(axis=1) / held.sigma.mean(axis=1))  # per frame, any feature
     for kind in FEATURES:
         nov, dv = fitted(val, kind, fps)
-        dh = distances(nov, held.x, kind, fps)
+        dh = distances(nov, clip_features(held, kind, fps), kind, fps)
         s, alpha = novelty.fit_calibration(val.err, val.sigma, dv)
-        cov = lambda p, d, s, a: metrics.uncertainty_metrics(p.err, s * p.sigma * np.maximum(d, 1.0)[:, None] ** a)
-        mv, mh = cov(val, dv, s, alpha), cov(held, dh, s, alpha)
-        ratio = np.abs(held.err).mean(axis=1) / held.sigma.mean(axis=1)
+        mv, mh = metrics_under(val, dv, s, alpha), metrics_under(held, dh, s, alpha)
         row = [kind, float(np.median(dv)), float(np.median(dh)), float(np.percentile(dh, 90)), alpha, s,
                mv["coverage_1sigma"], mh["coverage_1sigma"], mh["spearman_sigma_error"],
-               float(np.corrcoef(np.log(np.maximum(dh, 1e-9)), np.log(ratio))[0, 1])]
+               float(np.corrcoef(np.log(np.maximum(dh, 1e-9)), log_ratio)[0, 1])]
         if transfer is not None:
             tv, tu = transfer
             tnov, tdv = fitted(tv, kind, fps)
-            tdu = distances(tnov, tu.x, kind, fps)
+            tdu = distances(tnov, clip_features(tu, kind, fps), kind, fps)
             a_t = novelty.fit_transfer_alpha((tv.err, tv.sigma, tdv), (tu.err, tu.sigma, tdu))
             s_t = novelty.scale_for_alpha(val.err, val.sigma, dv, a_t)
-            row += [float(np.median(tdu)), a_t, cov(held, dh, s_t, a_t)["coverage_1sigma"]]
+            row += [float(np.median(tdu)), a_t, metrics_under(held, dh, s_t, a_t)["coverage_1sigma"]]
         rows.append(row)
     return rows
 

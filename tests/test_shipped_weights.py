@@ -1,6 +1,7 @@
 """The weights shipped in imupose/weights/: load by name, carry a model card and licence, predict sanely."""
 
 import json
+import pathlib
 
 import jax
 import numpy as np
@@ -37,10 +38,7 @@ def test_card_states_licence_data_and_measured_metrics(name):
 def test_targets_page_quotes_the_shipped_numbers(name):
     """docs/model_quality.md (linked from every card) states each shipped model's ds2 test MPJAE: replacing the
     weights without updating that page fails here."""
-    root = checkpoint.WEIGHTS_DIR.parents[1]
-    page = root / "docs" / "model_quality.md"
-    if not page.is_file():
-        pytest.skip("not a source checkout (docs/ absent)")
+    page = pathlib.Path(__file__).resolve().parents[1] / "docs" / "model_quality.md"
     assert "docs/model_quality.md" in (checkpoint.WEIGHTS_DIR / name / "README.md").read_text()
     metrics = json.loads((checkpoint.WEIGHTS_DIR / name / "test_metrics.json").read_text())
     ds2 = metrics["test_offline_mc_per_set"]["dataset-2"]["mpjae_deg"]
