@@ -4,6 +4,7 @@ import dataclasses
 import functools
 import io
 import json
+import re
 
 import jax
 import jax.numpy as jnp
@@ -221,9 +222,70 @@ def test_run_stream_applies_calibration(tiny, frames):
 ])
 def test_run_stream_bad_line_names_line_number(tiny, frames, bad, match):
     lines = _lines(frames[:2]) + [bad] + _lines(frames[2:4])
+    out, err = io.StringIO(), io.StringIO()
     with pytest.raises(InputError, match=f"line 3: .*{match}"):
-        stream.run_stream(tiny, infile=io.StringIO("\n".join(lines)), outfile=io.StringIO(), past=2, future=1,
-                          stride=2, mc_samples=1, seed=0)
+        stream.run_stream(tiny, infile=io.StringIO("\n".join(lines)), outfile=out, past=2, future=1,
+                          stride=2, mc_samples=1, seed=0, on_error="stop", errfile=err)
+    # stop: the two frames before the bad line still come out (flushed), nothing after it
+    assert [json.loads(x)["frame"] for x in out.getvalue().splitlines()] == [0, 1]
+
+
+def test_run_stream_skips_a_bad_line_reports_it_and_flushes_every_pose(tiny, frames):
+    n = 12
+    lines = _lines(frames[:n])
+    lines.insert(5, '{"ori": [1, 2]')  # line 6
+    lines.insert(9, "1,2,3")  # line 10
+    out, err = io.StringIO(), io.StringIO()
+    summary = stream.run_stream(tiny, infile=io.StringIO("\n".join(lines)), outfile=out, past=4, future=2,
+                                stride=3, mc_samples=1, seed=0, errfile=err)
+    rows = [json.loads(x) for x in out.getvalue().splitlines()]
+    assert [r["frame"] for r in rows] == list(range(n))  # every good frame, the buffered ones at the end included
+    assert summary["skipped"] == 2 and summary["poses"] == n
+    msgs = err.getvalue().splitlines()
+    assert any("skipped line 6: invalid JSON" in m for m in msgs), msgs
+    assert any("skipped line 10: expected 54" in m for m in msgs), msgs
+
+
+def test_run_stream_reports_a_missing_sensor_once_when_it_goes_and_comes_back(tiny, frames):
+    lines = []
+    for t, R in enumerate(frames[:14]):
+        ori = R.tolist()
+        if 4 <= t < 9:
+            ori[2] = None  # left lower leg gives nothing for frames 4-8
+        lines.append(json.dumps({"ori": ori}))
+    out, err = io.StringIO(), io.StringIO()
+    stream.run_stream(tiny, infile=io.StringIO("\n".join(lines)), outfile=out, past=4, future=2, stride=3,
+                      mc_samples=1, seed=0, errfile=err)
+    msgs = err.getvalue()
+    assert msgs.count("no data from left_lower_leg") == 1 and "frame 4)" in msgs
+    assert msgs.count("left_lower_leg back") == 1 and "frame 9)" in msgs
+    rows = [json.loads(x) for x in out.getvalue().splitlines()]
+    assert [r["sensor_present"][2] for r in rows] == [not 4 <= t < 9 for t in range(14)]
+
+
+def test_run_stream_prints_its_speed_periodically_and_at_the_end(tiny, frames, monkeypatch):
+    clock = {"t": 0.0}
+    monkeypatch.setattr(stream.time, "perf_counter", lambda: clock["t"])
+
+    def lines():  # one frame every 1/60 s of the fake clock
+        for line in _lines(frames[:30]):
+            clock["t"] += 1 / 60
+            yield line
+
+    out, err = io.StringIO(), io.StringIO()
+    summary = stream.run_stream(tiny, infile=lines(), outfile=out, past=4, future=2, stride=3, mc_samples=1,
+                                errfile=err, report_every_s=0.2)
+    msgs = [m for m in err.getvalue().splitlines() if "poses/s" in m]
+    assert len(msgs) >= 2, msgs  # every 0.2 s of the 0.5 s stream, and the final line
+    final = msgs[-1]
+    assert final.startswith("imupose predict --stream: 30 poses in 0.5 s, 60.0 poses/s"), final
+    # a pose waits for future + stride - 1 later frames at most: 4 frames = 67 ms on this clock (median 33 ms)
+    m = re.search(r"latency median (\d+) ms / p90 (\d+) ms \(frame arrival to pose out\), window "
+                  r"(\d\.\d\d) s \+ (\d\.\d\d) s", final)
+    assert m, final
+    assert 0 <= int(m.group(1)) <= int(m.group(2)) <= 67
+    assert (float(m.group(3)), float(m.group(4))) == (round(4 / 60, 2), round(2 / 60, 2))
+    assert summary["latency_ms_p90"] <= 67 and summary["poses_per_s"] == pytest.approx(60.0)
 
 
 def test_measure_reports_rates(tiny):

@@ -31,8 +31,9 @@ def _window_seconds(text: str) -> tuple[float, float]:
     return past, future
 
 
-_WINDOW_HELP = ("online window PAST,FUTURE in frames at the model's rate (default: 2.17 s and 0.5 s, "
-                "i.e. 130,30 for a 60 Hz model, 65,15 for a 30 Hz one)")
+_WINDOW_HELP = ("online window PAST,FUTURE in frames at the model's rate, not the sensors': the shipped paper6 and "
+                "pitchroll3 run at 30 Hz, so there 65,15 = 2.17 s back, 0.5 s ahead and 130,30 = 4.33 s, 1.0 s "
+                "(at 60 Hz 130,30 = 2.17 s, 0.5 s); prefer --window-seconds (default: 2.17 s and 0.5 s)")
 _WINDOW_S_HELP = "online window PAST,FUTURE in seconds (instead of --window; default: 2.17,0.5)"
 _PRECISION_HELP = ("matmul precision of inference: bfloat16 = bf16 matmul inputs with float32 accumulation, ~1.6x "
                    "faster on CPUs with bf16 matrix units (AMX), results within ~0.02 deg (default: the model's "
@@ -63,7 +64,7 @@ def _split(text: str) -> tuple[float, float, float]:
 NUMBER_RANGES = {
     "fps": (0.0, 10000.0, False), "seconds": (0.0, 600.0, False), "mc_samples": (1, 1000, True),
     "seed": (0, 2**31 - 1, True), "workers": (0, 256, True), "stride": (1, 100_000, True),
-    "novelty_alpha": (0.0, 10.0, True),
+    "novelty_alpha": (0.0, 10.0, True), "replay_speed": (0.0, 1000.0, True),
 }
 WINDOW_MAX = 100_000  # frames on either side of an online window
 
@@ -158,7 +159,8 @@ def _cmd_predict(a):
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
         sensor_map=a.sensor_map, seed=a.seed, stride=a.stride, window_seconds=a.window_seconds, fps=a.fps,
-        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision,
+        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision, on_error=a.on_error, replay=a.replay,
+        replay_speed=a.replay_speed,
     )
 
 
@@ -311,6 +313,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--stream: also show the poses live in the browser viewer (needs the [view] extra)")
     s.add_argument("--port", type=int, default=0, help="--view: viewer port on 127.0.0.1 (default 0: a free port)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
+    s.add_argument("--on-error", default="skip", choices=["skip", "stop"],
+                   help="--stream: a bad input line is reported on stderr (line number, reason) and skipped (skip), "
+                        "or ends the stream after the buffered poses are written (stop)")
+    s.add_argument("--replay", default=None, metavar="FILE",
+                   help="stream a recording file (any --format) through the streaming path at its own rate, as a "
+                        "live sensor would send it, for testing and demos (implies --stream; default: none)")
+    s.add_argument("--replay-speed", type=float, default=1.0, metavar="X",
+                   help="--replay: X times the recording's own rate (0 = as fast as possible)")
     s.set_defaults(func=_cmd_predict)
 
     s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH", description="the pose in 3D in the browser: a prediction, AMASS npz or BVH", formatter_class=_Formatter)

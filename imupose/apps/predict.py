@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 import pathlib
 import sys
+import time
 import warnings
 from typing import NamedTuple
 
@@ -272,7 +274,8 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
 def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=None,
                 mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
                 stride=None, *, window_seconds=None, fps=None, view=False, port=0,
-                smooth=False, precision=None) -> PosePrediction | dict:
+                smooth=False, precision=None, on_error="skip", replay=None,
+                replay_speed=1.0) -> PosePrediction | dict:
     """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
 
     The output has one pose per input frame, at the recording's rate: a model trained at another rate gets the
@@ -284,15 +287,22 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     `precision` overrides the model's matmul precision (`loading.load_model`; "bfloat16" is faster on CPUs with bf16
     matrix units). With `smooth` (files only), the offline result is smoothed (`smooth_prediction`). With `view` (stream only),
     the poses are also drawn live in the browser viewer (`imupose.apps.view`, on
-    127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM.
+    127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM. `on_error` ("skip" or "stop")
+    is what the stream does with a bad line (`stream.run_stream`). `replay` streams a recording file (read as for
+    `input`, `format`, `sensor_map`, `calibration`) through the same streaming path, one frame every 1 / (its fps x
+    `replay_speed`) seconds (0: as fast as possible), for testing and demos.
     """
-    if smooth and stream:
+    if smooth and (stream or replay is not None):
         raise InputError("--smooth: offline only (the smoother needs the whole recording); not with --stream")
-    if view and not stream:
+    if view and not (stream or replay is not None):
         raise InputError("--view: only with --stream (for a file, run `imupose view OUT.npz` on the output)")
+    if replay is not None:
+        stream = True
     if stream:
         return _run_stream(checkpoint, input, window, 4 if mc_samples is None else mc_samples, seed,
-                           calibration, stride, window_seconds, fps, view=view, port=port, precision=precision)
+                           calibration, stride, window_seconds, fps, view=view, port=port, precision=precision,
+                           on_error=on_error, replay=replay, replay_speed=replay_speed, format=format,
+                           sensor_map=sensor_map)
     mc_samples = 20 if mc_samples is None else mc_samples
     if input is None or input == "-":
         raise InputError("--input: a recording file is required")
@@ -357,13 +367,64 @@ def novelty_summary(input_distance) -> str:
     return line
 
 
+def replay_lines(rec, speed: float = 1.0, clock=time.perf_counter, sleep=time.sleep):
+    """JSON input lines of a recording (`Recording`: calibrated orientations), each yielded when its frame is due:
+    frame i at i / (fps * speed) seconds after the first (speed 0: as fast as they are read). Sensors the
+    recording lacks (`present`) are null, as a live bridge would send them."""
+    ori = np.asarray(rec.ori, np.float64)
+    acc = None if getattr(rec, "acc", None) is None else np.asarray(rec.acc, np.float64)
+    present = getattr(rec, "present", None)
+    present = np.ones(ori.shape[1], bool) if present is None else np.asarray(present, bool)
+    step = 0.0 if not speed else 1.0 / (float(rec.fps) * float(speed))
+    t0 = clock()
+    for i in range(ori.shape[0]):
+        wait = t0 + i * step - clock()
+        if wait > 0:
+            sleep(wait)
+        obj = {"ori": [np.round(R, 7).tolist() if p else None for R, p in zip(ori[i], present)]}
+        if acc is not None:
+            obj["acc"] = [np.round(a, 5).tolist() if p else None for a, p in zip(acc[i], present)]
+        yield fileio.dumps_json(obj) + "\n"
+
+
+def _text_input(path):
+    """The --stream input file opened as text; a binary file (a recording) is refused with what to do instead."""
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise InputError(f"--input {p}: file not found")
+    with open(p, "rb") as f:
+        head = f.read(4096)
+    try:
+        if b"\0" in head:
+            raise UnicodeDecodeError("utf-8", head, 0, 1, "NUL byte")
+        head.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"--stream reads JSON or CSV lines (one frame per line); {p} is not text (a recording "
+                         f"file?): stream it with --replay {p} (at its own rate), or predict it whole with "
+                         f"--input {p} --out OUT.npz") from None
+    return open(p, encoding="utf-8")
+
+
 def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride, window_seconds=None,
-                fps=None, view=False, port=0, precision=None) -> dict:
+                fps=None, view=False, port=0, precision=None, on_error="skip", replay=None, replay_speed=1.0,
+                format="auto", sensor_map=None) -> dict:
     import sys
 
     infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
     if fps is not None and not fps > 0:
         raise InputError(f"--fps: must be a positive number, got {fps}")
+    if on_error not in stream_lib.ON_ERROR:
+        raise InputError(f"--on-error: expected one of {', '.join(stream_lib.ON_ERROR)}, got {on_error!r}")
+    rec = None
+    if replay is not None:  # the recording first: its errors need no model
+        if input not in (None, "-"):
+            raise InputError("--replay: streams that file; leave out --input")
+        if not (replay_speed >= 0 and math.isfinite(replay_speed)):
+            raise InputError(f"--replay-speed: must be >= 0 (0 = as fast as possible), got {replay_speed}")
+        rec = _calibrate(_read_input(replay, format, sensor_map), calibration, str(replay))
+        if fps is not None and not rate.same_rate(fps, rec.fps):
+            warnings.warn(f"--fps {fps:g} ignored: --replay streams the recording at its own {rec.fps:g} Hz")
+        fps, calibration = float(rec.fps), None
     viewer = None
     if view:
         from imupose.apps import view as view_lib  # lazy: the browser viewer (viser) loads only with --view
@@ -377,15 +438,26 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
         pred = stream_rates.make_stream(loaded, fps=fps, past=window[0], future=window[1], stride=stride,
                                         mc_samples=mc_samples, key=jax.random.key(seed))
         settings = dict(outfile=sys.stdout, mc_samples=mc_samples, seed=seed, calibration=calibration,
-                        predictor=pred, on_result=None if viewer is None else viewer.live_pose)
+                        predictor=pred, on_result=None if viewer is None else viewer.live_pose, on_error=on_error)
         if viewer is not None:
             viewer.live_start(float(fps or rates.model_fps(loaded)))
             print(f"imupose predict --stream: live view at {viewer.url}", file=sys.stderr, flush=True)
-        if input in (None, "-"):
-            summary = stream_lib.run_stream(loaded, infile=sys.stdin, **settings)
-        else:
-            with open(input, encoding="utf-8") as src:
-                summary = stream_lib.run_stream(loaded, infile=src, **settings)
+        past_s, future_s = stream_lib.window_seconds(pred)
+        print(f"imupose predict --stream: window {past_s:.2f} s back, {future_s:.2f} s ahead (model at "
+              f"{rates.model_fps(loaded):g} Hz), stride {pred.stride} frames, M={mc_samples}"
+              + (f"; replaying {replay} ({len(rec.ori)} frames at {rec.fps:g} Hz)" if rec is not None else ""),
+              file=sys.stderr, flush=True)
+        try:
+            if rec is not None:
+                summary = stream_lib.run_stream(loaded, infile=replay_lines(rec, replay_speed), **settings)
+            elif input in (None, "-"):
+                summary = stream_lib.run_stream(loaded, infile=sys.stdin, **settings)
+            else:
+                with _text_input(input) as src:
+                    summary = stream_lib.run_stream(loaded, infile=src, **settings)
+        except UnicodeDecodeError:
+            raise InputError("--stream reads JSON or CSV lines (one frame per line) and got bytes that are not "
+                             "text (a recording file?): stream a recording with --replay FILE") from None
         print(f"imupose predict --stream: {summary.get('poses')} poses from {summary.get('frames')} frames",
               file=sys.stderr, flush=True)
         if viewer is not None:

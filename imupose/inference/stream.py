@@ -334,10 +334,57 @@ def _result_json(r: StreamResult, present: np.ndarray, observed: np.ndarray) -> 
                               "joint_observed": [bool(v) for v in observed]})
 
 
+ON_ERROR = ("skip", "stop")  # what a stream does with a bad input line
+REPORT_EVERY_S = 5.0  # seconds between the speed lines on stderr
+MAX_LINE_REPORTS = 20  # bad lines reported one by one; the rest are counted in the final speed line
+
+
+class StreamStats:
+    """Speed of a stream, for the stderr lines: poses/s, latency (frame arrival to pose out) and the window."""
+
+    def __init__(self, window_s: tuple[float, float], every_s: float = REPORT_EVERY_S, history: int = 65536):
+        self.window_s, self.every_s = window_s, float(every_s)
+        self.t0 = self._last = time.perf_counter()
+        self.poses, self._since = 0, 0
+        self.latencies: collections.deque = collections.deque(maxlen=history)  # seconds, the last `history` poses
+        self._recent: list[float] = []
+
+    def add(self, latency_s: float) -> None:
+        self.poses += 1
+        self.latencies.append(latency_s)
+        self._recent.append(latency_s)
+
+    def due(self) -> bool:
+        return self.every_s > 0 and time.perf_counter() - self._last >= self.every_s
+
+    def line(self, final: bool = False) -> str:
+        """'N poses, R poses/s, latency median M ms / p90 P ms (frame arrival to pose out), window A s + B s'."""
+        now = time.perf_counter()
+        if final:
+            lat, n, dt = list(self.latencies), self.poses, now - self.t0
+        else:
+            lat, n, dt = self._recent, len(self._recent), now - self._last
+        self._last, self._recent = now, []
+        rate = n / dt if dt > 0 else 0.0
+        ms = (f"latency median {1e3 * float(np.median(lat)):.0f} ms / p90 {1e3 * float(np.percentile(lat, 90)):.0f} ms"
+              if lat else "latency -")
+        what = f"{self.poses} poses in {now - self.t0:.1f} s" if final else f"{self.poses} poses"
+        return (f"{what}, {rate:.1f} poses/s{'' if final else ' (last ' + f'{dt:.0f} s)'}, {ms} (frame arrival to "
+                f"pose out), window {self.window_s[0]:.2f} s + {self.window_s[1]:.2f} s")
+
+
+def window_seconds(pred) -> tuple[float, float]:
+    """(past, future) of a predictor's window in seconds (a `StreamingPredictor` or a wrapper with `.inner`)."""
+    inner = getattr(pred, "inner", pred)
+    fps = float(inner.config.data.fps)
+    return inner.past / fps, inner.future / fps
+
+
 def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = None, future: int | None = None,
                stride: int | None = None, mc_samples: int = 4, seed: int = 0, fmt: str = "json",
-               calibration=None, predictor=None, on_result=None) -> dict:
-    """Streams poses for frames read line by line (the back-end of `imupose predict --stream`).
+               calibration=None, predictor=None, on_result=None, on_error: str = "skip", errfile=None,
+               report_every_s: float = REPORT_EVERY_S, label: str = "imupose predict --stream") -> dict:
+    """Streams poses for frames read line by line (the back-end of `imupose predict --stream` and `--replay`).
 
     Input lines (blank lines and lines starting with '#' are skipped), at the model's rate (or at any rate with a
     `stream_rates.ResampledStream` as `predictor`: one pose per input line), sensors in
@@ -349,16 +396,18 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
     raw R_inertial_sensor and acc (if any) is the accelerometer's specific force in sensor axes. In JSON a sensor
     that gave nothing this frame may be `null` (not the pelvis): its input is the pelvis orientation (a neutral
     limb) and the joints it drives get at least the model's joint-angle std as sigma
-    (`missing.floor_unobserved`), as `imupose predict` does for files.
+    (`missing.floor_unobserved`), as `imupose predict` does for files. A sensor that goes missing is reported
+    once on `errfile` when it goes and once when it comes back.
 
     Output (fmt "json"): one line per pose, written and flushed as soon as it is available (keys, shapes and
     units: `imupose.io.prediction_schema.STREAM_FIELDS`):
       {"frame": i, "pose": 24 x [x, y, z] axis-angle rad, "sigma": 15 x [..] rad, "confidence": c,
        "sensor_present": 6 bools, "joint_observed": 15 bools}
+    At the end of the input (and when a bad line stops the stream) every buffered pose is flushed first.
 
     Args:
       model: `checkpoint.LoadedModel` or (Config, params).
-      infile, outfile: text streams (e.g. sys.stdin, sys.stdout).
+      infile, outfile: text streams (e.g. sys.stdin, sys.stdout); `infile` may be any iterable of lines.
       past, future, stride, mc_samples: as for `StreamingPredictor` (frames at the model's rate; None = the
         defaults in seconds).
       seed: dropout seed.
@@ -369,22 +418,41 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
       on_result: None, or a callable on_result(result, root, latency_s) called for every pose after it is
         written: the `StreamResult`, the (3, 3) pelvis-sensor orientation R_world_pelvis of its frame, and
         the wall-clock seconds from reading that frame's line to writing its pose (the live viewer uses it).
+      on_error: "skip" (default: a bad line is reported on `errfile` with its line number and reason, and the
+        stream goes on) or "stop" (the buffered poses are flushed, then the InputError is raised).
+      errfile: where messages go (bad lines, missing sensors, the speed lines); None = sys.stderr.
+      report_every_s: a speed line (`StreamStats.line`) on `errfile` every so many seconds and one at the end;
+        0 = only at the end; None = never.
+      label: the prefix of every message.
 
     Returns:
-      {"frames": frames read, "poses": poses written, "windows": windows run, "compute_s_mean": ...}
+      {"frames": frames read, "poses": poses written, "windows": windows run, "skipped": bad lines skipped,
+       "latency_ms_median", "latency_ms_p90", "poses_per_s", "compute_s_mean", ...}
 
     Raises:
-      InputError: a bad line (the message names its line number and the problem), an unknown fmt.
+      InputError: with on_error "stop", a bad line (the message names its line number and the problem); an
+        unknown fmt or on_error.
     """
+    import sys
+
     if fmt != "json":
         raise InputError(f"--stream: unknown output format {fmt!r}; only 'json' (JSON lines) is supported")
+    if on_error not in ON_ERROR:
+        raise InputError(f"--on-error: expected one of {', '.join(ON_ERROR)}, got {on_error!r}")
     pred = predictor if predictor is not None else StreamingPredictor(
         model, past=past, future=future, stride=stride, mc_samples=mc_samples, key=jax.random.key(seed))
     cal = _load_calibration(calibration)
-    written = 0
-    pending: dict[int, tuple[np.ndarray, float]] = {}  # frame -> (pelvis orientation, time read), for on_result
+    stats = StreamStats(window_seconds(pred), every_s=report_every_s or 0.0)
+
+    def say(msg: str) -> None:
+        f = errfile if errfile is not None else sys.stderr
+        print(f"{label}: {msg}", file=f, flush=True)
+
+    written, skipped = 0, 0
+    pending: dict[int, tuple[np.ndarray, float]] = {}  # frame -> (pelvis orientation, time read)
     absent: dict[int, np.ndarray] = {}  # frame -> present mask, for frames with a null sensor
     all_present, floor = np.ones(NUM_SENSORS, bool), missing.missing_sensor_floor(model)
+    was_present = all_present
 
     def emit(results):
         nonlocal written
@@ -396,26 +464,60 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
             outfile.write(_result_json(r, present, observed) + "\n")
             outfile.flush()
             written += 1
+            root, t_read = pending.pop(r.frame_index, (np.eye(3, dtype=np.float32), time.perf_counter()))
+            latency = time.perf_counter() - t_read
+            stats.add(latency)
             if on_result is not None:
-                root, t_read = pending.pop(r.frame_index, (np.eye(3, dtype=np.float32), time.perf_counter()))
-                on_result(r, root, time.perf_counter() - t_read)
+                on_result(r, root, latency)
+        if report_every_s is not None and stats.due():
+            say(stats.line())
 
-    for lineno, line in enumerate(infile, 1):
-        text = line.strip()
-        if not text or text.startswith("#"):
-            continue
-        ori, acc, present = _parse_line(text, lineno, pred.use_acc and cal is None)
-        if cal is not None:
-            ori, acc = _apply_calibration(cal, ori, acc, lineno, pred.use_acc)
-        if not present.all():  # stand-ins after calibration: the (calibrated) pelvis orientation
-            ori = recording.fill_missing(ori[None], present)[0]
-            absent[pred.frames_received] = present
-        if on_result is not None:
-            pending[pred.frames_received] = (np.array(ori[skeleton.ROOT_SENSOR], np.float32), time.perf_counter())
-        emit(pred.push(ori, acc))
-    emit(pred.flush())
-    return {"frames": pred.frames_received, "poses": written, "windows": pred.windows_run,
-            "stride": pred.stride,
+    lineno = 0
+    try:
+        for lineno, line in enumerate(infile, 1):
+            t_read = time.perf_counter()
+            text = line.strip()
+            if not text or text.startswith("#"):
+                continue
+            try:
+                ori, acc, present = _parse_line(text, lineno, pred.use_acc and cal is None)
+                if cal is not None:
+                    ori, acc = _apply_calibration(cal, ori, acc, lineno, pred.use_acc)
+            except InputError as e:
+                if on_error == "stop":
+                    raise
+                skipped += 1
+                if skipped <= MAX_LINE_REPORTS:
+                    say(f"skipped {e}" + (f" (further bad lines are only counted)" if skipped == MAX_LINE_REPORTS
+                                          else ""))
+                continue
+            frame = pred.frames_received
+            if not np.array_equal(present, was_present):
+                gone = [n for n, a, b in zip(skeleton.SENSOR_NAMES, was_present, present) if a and not b]
+                back = [n for n, a, b in zip(skeleton.SENSOR_NAMES, was_present, present) if b and not a]
+                if gone:
+                    say(f"line {lineno} (frame {frame}): no data from {', '.join(gone)} (null); its joints get "
+                        f"the missing-sensor sigma until it comes back")
+                if back:
+                    say(f"line {lineno} (frame {frame}): {', '.join(back)} back")
+                was_present = present
+            if not present.all():  # stand-ins after calibration: the (calibrated) pelvis orientation
+                ori = recording.fill_missing(ori[None], present)[0]
+                absent[frame] = present
+            pending[frame] = (np.array(ori[skeleton.ROOT_SENSOR], np.float32), t_read)
+            emit(pred.push(ori, acc))
+    finally:  # the end of the input, or a stop: every buffered pose still goes out
+        if pred.frames_received > 0:
+            emit(pred.flush())
+        if report_every_s is not None:
+            say(stats.line(final=True) + (f"; {skipped} bad lines skipped" if skipped else ""))
+    lat = np.asarray(stats.latencies, np.float64)
+    elapsed = time.perf_counter() - stats.t0
+    return {"frames": pred.frames_received, "poses": written, "windows": pred.windows_run, "skipped": skipped,
+            "lines": lineno, "stride": pred.stride, "window_seconds": list(stats.window_s),
+            "poses_per_s": written / elapsed if elapsed > 0 else 0.0,
+            "latency_ms_median": float(1e3 * np.median(lat)) if lat.size else None,
+            "latency_ms_p90": float(1e3 * np.percentile(lat, 90)) if lat.size else None,
             "compute_s_mean": pred.compute_s_total / max(pred.windows_run, 1), "compute_s_max": pred.compute_s_max}
 
 

@@ -9,6 +9,7 @@ import warnings
 from imupose.core.errors import InputError
 from imupose.io import dip, mvnx, recording, sensormap, transpose, xsens_mt
 
+MOCAP_SUFFIXES = (".bvh",)  # motion capture, not sensor data: `prepare` and `view` read it
 FORMATS = ("auto", "transpose", "dip", "totalcapture", "mvnx", "xsens", "npz", "csv")
 
 
@@ -18,6 +19,10 @@ def detect_format(path) -> str:
     if p.is_dir():
         return "xsens"
     ext = p.suffix.lower()
+    if ext in MOCAP_SUFFIXES:
+        raise InputError(f"{path}: {ext[1:].upper()} is motion capture (joint rotations), not IMU data; `imupose "
+                         f"predict` needs sensor orientations. To train on it: `imupose prepare {path} --out BANK`; "
+                         f"to look at it: `imupose view {path}`")
     table = {".pt": "transpose", ".pkl": "dip", ".mvnx": "mvnx", ".txt": "xsens", ".npz": "npz", ".csv": "csv"}
     if ext not in table:
         raise InputError(f"{path}: cannot tell the format from the extension {ext or '(none)'!r}; pass --format "
