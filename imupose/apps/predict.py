@@ -425,12 +425,13 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
         if fps is not None and not rate.same_rate(fps, rec.fps):
             warnings.warn(f"--fps {fps:g} ignored: --replay streams the recording at its own {rec.fps:g} Hz")
         fps, calibration = float(rec.fps), None
+    src = None if rec is not None or input in (None, "-") else _text_input(input)  # refused before the model loads
     viewer = None
-    if view:
-        from imupose.apps import view as view_lib  # lazy: the browser viewer (viser) loads only with --view
-
-        viewer = view_lib.Viewer(port, title="imupose live")
     try:
+        if view:
+            from imupose.apps import view as view_lib  # lazy: the browser viewer (viser) loads only with --view
+
+            viewer = view_lib.Viewer(port, title="imupose live")
         loaded = loading.load_model(checkpoint, precision=precision)
         if window is None:
             window = rate.window_frames(rate.ONLINE_WINDOW_S if window_seconds is None else window_seconds,
@@ -453,8 +454,7 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
             elif input in (None, "-"):
                 summary = stream_lib.run_stream(loaded, infile=sys.stdin, **settings)
             else:
-                with _text_input(input) as src:
-                    summary = stream_lib.run_stream(loaded, infile=src, **settings)
+                summary = stream_lib.run_stream(loaded, infile=src, **settings)
         except UnicodeDecodeError:
             raise InputError("--stream reads JSON or CSV lines (one frame per line) and got bytes that are not "
                              "text (a recording file?): stream a recording with --replay FILE") from None
@@ -465,6 +465,8 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
                   flush=True)
             view_lib.wait_for_signal()
     finally:
+        if src is not None:
+            src.close()
         if viewer is not None:
             viewer.stop()
     return summary

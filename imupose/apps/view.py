@@ -178,6 +178,36 @@ def _bones(pos: np.ndarray) -> np.ndarray:
     return np.stack([pos[[p for p, _ in BONES]], pos[[j for _, j in BONES]]], 1)
 
 
+def check_port(port: int) -> None:
+    """Refuses a --port that cannot be served on 127.0.0.1 with a one-line InputError (0 = any free port)."""
+    import errno
+    import socket
+
+    if port == 0 or not 0 < port <= 65535:
+        return  # 0: the OS picks; the range is checked by the caller
+    if port < 1024:  # refused even where it would work (root): system services live there
+        raise InputError(f"--port {port}: ports below 1024 are privileged (system services); use one from 1024 to "
+                         f"65535, or 0 for any free port")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise InputError(f"--port {port}: in use by another program; give another port, or 0 for any "
+                                 f"free one") from None
+            raise InputError(f"--port {port}: cannot listen on 127.0.0.1:{port} ({e.strerror})") from None
+
+
+def _quiet_library() -> None:
+    """viser prints its banner box and "Server stopped" with rich on stdout whatever `verbose` says; stdout carries
+    only data (the stream's JSON lines), so rich's global console writes to stderr instead."""
+    try:
+        import rich
+    except ImportError:
+        return
+    rich.get_console().stderr = True
+
+
 class Viewer:
     """A viser server with the skeleton scene and the controls; `show(clip, truth)` or `live_*` for streams."""
 
@@ -185,7 +215,14 @@ class Viewer:
         viser = _viser()
         if not 0 <= int(port) <= 65535:
             raise InputError(f"--port: expected 0..65535, got {port}")
+        check_port(int(port))
+        _quiet_library()
         self.server = viser.ViserServer(host="127.0.0.1", port=int(port), label=title, verbose=False)
+        if int(port) and self.server.get_port() != int(port):  # viser moves on to the next free port silently
+            got = self.server.get_port()
+            self.server.stop()
+            raise InputError(f"--port {port}: in use by another program (the next free one was {got}); give "
+                             f"another port, or 0 for any free one")
         self.server.scene.set_up_direction("+y")
         # Everything under /world, which `render` shifts so the camera follows the prediction's pelvis.
         self.world = self.server.scene.add_frame("/world", show_axes=False)
