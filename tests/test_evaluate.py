@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -37,7 +39,7 @@ def small_bank(monkeypatch):
 def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
     out = tmp_path / "res.json"
     rc = cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mc-samples", "3",
-                   "--json", str(out), "--plots", str(tmp_path / "plots")])
+                   "--json", str(out), "--plots", str(tmp_path / "plots"), "--recalibrate"])
     assert rc == 0
     res = json.loads(out.read_text())
     for k in ("mpjae_deg", "per_joint_deg", "global_angle_deg", "sip_deg", "jerk", "coverage_1sigma",
@@ -77,7 +79,7 @@ def test_evaluate_end_to_end(model_dir, small_bank, tmp_path, capsys):
 def test_evaluate_with_a_fixed_novelty_alpha(model_dir, small_bank, tmp_path):
     out = tmp_path / "res.json"
     assert cli.main(["evaluate", "--checkpoint", str(model_dir), "--data", "BANK", "--mc-samples", "2",
-                     "--novelty-alpha", "0.7", "--json", str(out)]) == 0
+                     "--novelty-alpha", "0.7", "--json", str(out), "--recalibrate"]) == 0
     res = json.loads(out.read_text())
     assert res["novelty"]["alpha"] == pytest.approx(0.7)
     assert json.loads((model_dir / "calibration.json").read_text())["novelty"]["alpha"] == pytest.approx(0.7)
@@ -93,6 +95,46 @@ def test_evaluate_online_and_fps(model_dir, small_bank):
     assert res["perturb"] == "magnetic" and res["sigma_scale_saved_to"] is None
     n60 = sum(small_bank.motion(i).num_frames for i in small_bank.split("test"))
     assert res["frames"] < 0.6 * n60  # resampled to half the rate
+
+
+def test_evaluate_writes_into_the_model_folder_only_with_recalibrate_and_prints_what_it_stored(small_bank, tmp_path,
+                                                                                                capsys):
+    d = write_untrained_model(tmp_path, TINY)
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in d.iterdir())
+    assert cli.main(["evaluate", "--checkpoint", str(d), "--data", "BANK", "--mc-samples", "1"]) == 0
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in d.iterdir()) == before  # nothing written
+    assert "--recalibrate stores" in capsys.readouterr().out
+    out = tmp_path / "res.json"
+    assert cli.main(["evaluate", "--checkpoint", str(d), "--data", "BANK", "--mc-samples", "1", "--json", str(out),
+                     "--recalibrate"]) == 0
+    printed = capsys.readouterr().out
+    stored = json.loads((d / "calibration.json").read_text())
+    m = re.search(r"calibration stored in (\S+) \(read back\): sigma scale ([\d.]+), novelty exponent ([\d.]+); "
+                  r"under it test has 1-sigma coverage ([\d.]+)", printed)
+    assert m, printed
+    assert pathlib.Path(m.group(1)) == d / "calibration.json"
+    assert float(m.group(2)) == pytest.approx(stored["sigma_scale"], abs=5e-5)
+    assert float(m.group(3)) == pytest.approx(stored["novelty"]["alpha"], abs=5e-4)
+    # the coverage printed is the one `predict` gives: the split under the model loaded back from the folder
+    from imupose.evaluation import evaluate
+    from imupose.inference import loading
+
+    res = json.loads(out.read_text())
+    again = evaluate.run_evaluate(checkpoint=str(d), data="BANK", mc_samples=1, sigma_calibration="stored",
+                                  quiet=True)
+    assert again["stored"]["coverage_1sigma"] == pytest.approx(res["recalibrated"]["coverage_1sigma"], abs=1e-6)
+    assert float(m.group(4)) == pytest.approx(res["recalibrated"]["coverage_1sigma"], abs=5e-4)
+    assert loading.load_model(d).meta["sigma_scale"] == pytest.approx(res["recalibrated"]["sigma_scale"])
+
+
+def test_recalibrate_is_refused_where_nothing_can_be_stored(small_bank, tmp_path, capsys):
+    d = write_untrained_model(tmp_path, TINY)
+    for extra, what in ((["--perturb", "noise"], "--perturb"), (["--sigma-calibration", "stored"], "no val pass")):
+        assert cli.main(["evaluate", "--checkpoint", str(d), "--data", "BANK", "--recalibrate", *extra]) == 2
+        assert what in capsys.readouterr().err
+    assert cli.main(["evaluate", "--checkpoint", "paper6", "--data", "BANK", "--recalibrate"]) == 2
+    assert "shipped model" in capsys.readouterr().err
+    assert not (d / "calibration.json").exists()
 
 
 def test_scale_objective_sets_the_val_coverage(model_dir, small_bank):

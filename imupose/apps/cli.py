@@ -149,6 +149,7 @@ def _cmd_evaluate(a):
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
         seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride, smooth=a.smooth,
         sigma_calibration=a.sigma_calibration, precision=a.precision, scale_objective=a.scale_objective,
+        recalibrate=a.recalibrate,
     )
 
 
@@ -283,6 +284,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how the fitted sigma scales are chosen: coverage (68.27%% of the val errors within 1 "
                         "sigma) or nll (Gaussian NLL, which over-covers when errors are heavy-tailed)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
+    s.add_argument("--recalibrate", action="store_true",
+                   help="store the calibration fitted on val (sigma scale and input-novelty term) in the model "
+                        "folder's calibration.json, which `imupose predict` then applies; prints what it read "
+                        "back (default: nothing is written)")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording", description="pose + sigma from a sensor recording", formatter_class=_Formatter)

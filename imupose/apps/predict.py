@@ -44,6 +44,8 @@ class PosePrediction(NamedTuple):
     joint_observed: (15,) bool over the predicted joints (`skeleton.observed_joints`): False where no present
       sensor constrains the joint. There `sigma` is at least the joint's angle standard deviation over the
       training data (`missing.MISSING_SENSOR_SIGMA`), so sigma^2 >= sigma_epistemic^2 + sigma_aleatoric^2 for them.
+    sigma_calibrated: False when the model has no stored calibration (no calibration.json): `sigma` is the raw
+      model sigma.
     """
 
     pose: np.ndarray
@@ -57,6 +59,7 @@ class PosePrediction(NamedTuple):
     trans: np.ndarray | None = None
     sensor_present: np.ndarray | None = None
     joint_observed: np.ndarray | None = None
+    sigma_calibrated: bool | None = None
 
 
 def _read_input(path, format: str, sensor_map):
@@ -180,8 +183,17 @@ def predict_recording(loaded, ori, fps: float, *, acc=None, mode: str = "offline
     present = np.ones(len(skeleton.SENSOR_NAMES), bool) if present is None else np.asarray(present, bool)
     sig, observed = missing.floor_unobserved(sig, present, missing.missing_sensor_floor(loaded))
     pred = pred._replace(sigma=sig, confidence=confidence(sig).astype(np.float32), sensor_present=present,
-                         joint_observed=observed)
+                         joint_observed=observed, sigma_calibrated=is_calibrated(loaded))
     return pred._replace(trans=root_motion.root_translation(global_pose(pred), fps))
+
+
+def is_calibrated(loaded) -> bool:
+    """Whether a model has a stored calibration (calibration.json), i.e. its sigma is calibrated."""
+    return (getattr(loaded, "meta", None) or {}).get("calibration_file") is not None
+
+
+UNCALIBRATED = ("the model has no stored calibration (calibration.json): sigma is its raw, uncalibrated sigma; "
+                "`imupose evaluate --checkpoint DIR --data BANK --recalibrate` fits and stores one")
 
 
 def smooth_prediction(pred: PosePrediction, accel_psd: float = smoothing.DEFAULT_ACCEL_PSD) -> PosePrediction:
@@ -332,6 +344,7 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
             "window_seconds": [w / model_fps for w in window], "model_fps": model_fps,
             "mc_samples": int(mc_samples), "seed": int(seed), "input_fps": float(rec.fps),
             "sigma_scale": float(loaded.meta.get("sigma_scale", 1.0)),
+            "calibration": loaded.meta.get("calibration_file") or "none: " + UNCALIBRATED,
             "novelty_alpha": None if loaded.meta.get("novelty") is None else float(loaded.meta["novelty"].alpha),
             "confidence": "exp(-rms(sigma) / 10 deg) per frame",
             "missing_sensors": [n for n, p in zip(skeleton.SENSOR_NAMES, present) if not p],
@@ -341,6 +354,8 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     via = "" if rate.same_rate(rec.fps, model_fps) else f" (model at {model_fps:g} Hz; converted both ways)"
     print(f"imupose predict: {pred.pose.shape[0]} frames @ {pred.fps:g} Hz{via}, mean confidence "
           f"{float(pred.confidence.mean()):.3f}, mean sigma {np.degrees(pred.sigma.mean()):.2f} deg -> {path}")
+    if not pred.sigma_calibrated:
+        print(f"imupose predict: warning: {UNCALIBRATED}", file=sys.stderr)
     novel = novelty_summary(pred.input_distance)
     if novel:
         print(f"imupose predict: {novel}")
@@ -443,6 +458,8 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
         if viewer is not None:
             viewer.live_start(float(fps or rates.model_fps(loaded)))
             print(f"imupose predict --stream: live view at {viewer.url}", file=sys.stderr, flush=True)
+        if not is_calibrated(loaded):
+            print(f"imupose predict --stream: warning: {UNCALIBRATED}", file=sys.stderr, flush=True)
         past_s, future_s = stream_lib.window_seconds(pred)
         print(f"imupose predict --stream: window {past_s:.2f} s back, {future_s:.2f} s ahead (model at "
               f"{rates.model_fps(loaded):g} Hz), stride {pred.stride} frames, M={mc_samples}"

@@ -557,17 +557,19 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
                  fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
                  store_scale: bool = True, quiet: bool = False, window_seconds=None, stride=None,
                  smooth: bool = False, sigma_calibration: str = "val", precision: str | None = None,
-                 scale_objective: str = "coverage") -> dict:
+                 scale_objective: str = "coverage", recalibrate: bool = False) -> dict:
     """`imupose evaluate`: `evaluate_model` of a checkpoint on a bank split; prints a table, writes JSON and
-    plots, stores the calibration; returns the result.
+    plots, and with `recalibrate` stores the calibration; returns the result.
 
     The sigma scale is fitted on the val split with the same mode, window, MC samples, fps and
     perturbation (`metrics.fit_sigma_scale`); uncertainty metrics are reported unscaled
     (`result["unscaled"]`), scaled (top level) and under the input-novelty calibration fitted on the same
-    val predictions (`result["novelty"]`, `imupose.inference.novelty`). For a user's checkpoint directory evaluated
-    with clean inputs at the bank's rate the novelty calibration (its scale and exponent, which inference
-    then applies) is stored with it (`checkpoint.save_sigma_scale`). Without a val split the stored sigma
-    scale is used.
+    val predictions (`result["novelty"]`, `imupose.inference.novelty`). Nothing is written into the model folder
+    unless `recalibrate` is set: then, for a user's checkpoint directory evaluated with clean inputs at the bank's
+    rate, the novelty calibration (its scale and exponent, which inference then applies) is stored with it
+    (`checkpoint.save_sigma_scale`), read back from the file, and what was read (scale, exponent, the split's
+    1-sigma coverage under it: what `imupose predict` then outputs) is printed and kept in
+    result["recalibrated"]. Without a val split the stored sigma scale is used.
 
     Args:
       checkpoint: checkpoint directory or shipped model name.
@@ -577,7 +579,9 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         `window_seconds`, default `rate.ONLINE_WINDOW_S`, converted at the model's rate).
       mc_samples, fps, perturb, seed, novelty_alpha: as in `evaluate_model`.
       json_out: write the result here; plots: write PNGs into this folder.
-      store_scale: allow storing the fitted scale; quiet: do not print the table.
+      recalibrate: store the calibration fitted on val in the model folder (`--recalibrate`); refused (InputError)
+        where it cannot be stored: a shipped model, --perturb, another --fps, --smooth, --sigma-calibration stored.
+      store_scale: False vetoes storing even with `recalibrate`; quiet: do not print the table.
       stride: online mode only: the streaming predictor's stride scheme (frames at the model's rate; see
         `predict_split`); None = one window per frame.
       smooth: smooth every predicted sequence as `imupose predict --smooth` does (`smooth_sequences`) before
@@ -608,9 +612,21 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         stride = None
     if stride is not None and not 1 <= stride <= 100_000:
         raise InputError(f"--stride: must be >= 1 and <= 100000, got {stride}")
+    if recalibrate:
+        why = ("a shipped model (copy its folder and recalibrate the copy)" if not _is_workdir(ckpt_name) else
+               f"--perturb {perturb}" if perturb != "none" else "--smooth" if smooth else
+               "--sigma-calibration stored (no val pass)" if sigma_calibration != "val" else None)
+        if why:
+            raise InputError(f"--recalibrate: the calibration is stored only for your own model, evaluated with "
+                             f"clean inputs; not with {why}")
     loaded = loading.load_model(ckpt_name, precision=precision)
     cfg = loaded.config
     bank = data_lib.open_bank(data)
+    if recalibrate and fps is not None and abs(fps - float(bank.fps)) > 1e-6:
+        raise InputError(f"--recalibrate: the calibration is fitted at the bank's rate ({bank.fps:g} Hz); leave out "
+                         f"--fps {fps:g}")
+    if recalibrate and not bank.split("val"):
+        raise InputError(f"--recalibrate: {data} has no val split to fit the calibration on")
     if not bank.split(split):
         raise InputError(f"{data}: the {split} split is empty")
     if smooth and (mode != "offline" or cfg.data.output_kind != "expmap"):
@@ -632,11 +648,16 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     scale = res["sigma_scale"]
     saved = None
     clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)
-    if store_scale and fit is not None and clean and not smooth and _is_workdir(ckpt_name):
+    if recalibrate and store_scale and fit is not None and clean and not smooth and _is_workdir(ckpt_name):
         try:  # inference applies the stored calibration: the novelty term with its own jointly fitted scale
             saved = str(ckpt_lib.save_sigma_scale(ckpt_name, fit[0], novelty=fit[1]))
         except OSError as e:
-            warnings.warn(f"{ckpt_name}: could not store the sigma scale ({e})")
+            raise InputError(f"--recalibrate: could not store the calibration in {ckpt_name} ({e})") from None
+        # What was stored, as inference will read it: the file loaded back, and this split under it.
+        back = loading.load_model(ckpt_name, precision=precision)
+        after = stored_metrics(seqs, back)
+        res["recalibrated"] = {"file": saved, "sigma_scale": after["scale"], "novelty_alpha": after["alpha"],
+                               "coverage_1sigma": after["coverage_1sigma"], "sigma_mean_deg": after["sigma_mean_deg"]}
     headline = "fitted on val"
     if fit is None:  # no val pass: the headline is the sigma users get (`stored`, as loaded before any saving)
         res.update({k: res["stored"][k] for k in (*_UNC_KEYS, "sigma_mean_deg")})
@@ -662,7 +683,12 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         fileio.write_text_atomic(json_out, fileio.dumps_json(res, indent=2, sort_keys=True))
     if not quiet:
         print(format_table(res))
-        if saved:
-            print(f"sigma scale {scale:.4f} stored in {saved}")
+        if (rc := res.get("recalibrated")) is not None:
+            alpha = "none" if rc["novelty_alpha"] is None else f"{rc['novelty_alpha']:.3f}"
+            print(f"calibration stored in {rc['file']} (read back): sigma scale {rc['sigma_scale']:.4f}, novelty "
+                  f"exponent {alpha}; under it {split} has 1-sigma coverage {rc['coverage_1sigma']:.3f}, mean sigma "
+                  f"{rc['sigma_mean_deg']:.2f} deg (what `imupose predict` now outputs)")
+        elif fit is not None and _is_workdir(ckpt_name):
+            print(f"(nothing written to {ckpt_name}: --recalibrate stores the calibration fitted on val there)")
         sys.stdout.flush()
     return res

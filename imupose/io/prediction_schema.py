@@ -46,6 +46,9 @@ FIELDS: dict[str, Field] = {
                             "`skeleton.SENSOR_NAMES` order"),
     "joint_observed": Field((15,), "bool", "-", "False where no present sensor constrains the joint (its sigma is "
                             "then at least the joint's angle std over the training data)"),
+    "sigma_calibrated": Field((), "bool", "-", "False when the model has no stored calibration (calibration.json, "
+                              "written by `imupose evaluate --recalibrate`): `sigma` is then the model's raw, "
+                              "uncalibrated sigma"),
     "fps": Field((), "float64", "Hz", "frame rate of every T axis: the recording's (the model's own rate may "
                  "differ, `info.model_fps`)"),
     "poses": Field(("T", 72), "float32", "rad", "AMASS layout: root orientation (Z-up world) then the 23 body "
