@@ -165,3 +165,24 @@ def test_precision_bfloat16_is_close_to_float32(calibrated, bank, tmp_path):
     with pytest.raises(SystemExit) as e:
         cli.main(["evaluate", "--checkpoint", str(calibrated), "--data", "BANK", "--precision", "float16"])
     assert e.value.code == 2
+
+
+def test_demo_plots_show_the_sigma_the_console_reports(calibrated, bank, tmp_path):
+    """The demo's plots, metrics.json and console line all use the stored calibration (scale x novelty), and
+    each case keeps one coverage under one name."""
+    from imupose.apps import demo
+
+    loaded = loading.load_model(calibrated)
+    res, seqs = demo._evaluate(loaded, bank, mode="offline", mc=1, seed=0, perturb="noise", out=tmp_path / "p")
+    cov, sig, what = demo._stored_coverage(res)
+    ref = evaluate.stored_metrics(seqs, loaded)
+    assert cov == res["coverage_1sigma"] == pytest.approx(ref["coverage_1sigma"])
+    assert res["plot_sigma"]["coverage_1sigma"] == pytest.approx(cov)  # the plotted sigma is the reported one
+    assert "novelty" in res["plot_sigma"]["what"] and "1.70" in res["plot_sigma"]["what"] and "novelty" in what
+    assert sig == pytest.approx(ref["sigma_mean_deg"])
+    assert not {"stored", "stored_calibration", "unscaled", "novelty"} & set(res)
+    for png in ("reliability", "sigma_bands", "sigma_vs_error", "per_joint_error"):
+        assert (tmp_path / "p" / f"{png}.png").stat().st_size > 1000
+    # without the novelty term the plot would show another coverage: the test can tell them apart
+    err, raw = evaluate.sequence_errors(seqs)
+    assert abs(float(np.mean(np.abs(err) <= 1.7 * raw)) - cov) > 1e-3

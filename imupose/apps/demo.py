@@ -58,7 +58,7 @@ def demo_model(name: str, seed: int = 0) -> tuple[checkpoint.LoadedModel, str]:
 
 
 def demo_bank(seconds: float, fps: float, seed: int) -> bank_lib.MemoryBank:
-    """Ten procedural clips, half for fitting the sigma scale (val), half for the report (test)."""
+    """Ten procedural clips split val / test; the report uses the five test clips (sigma: the stored calibration)."""
     motions = [
         synth.generate(seed * 100 + i, kind, seconds, fps)
         for i, kind in enumerate(DEMO_KINDS + DEMO_KINDS)
@@ -66,23 +66,30 @@ def demo_bank(seconds: float, fps: float, seed: int) -> bank_lib.MemoryBank:
     return bank_lib.MemoryBank(motions, split=(0, 50, 50), seed=seed)
 
 
-def _evaluate(loaded, bank, *, mode: str, mc: int, seed: int, perturb: str, out: pathlib.Path | None,
-              scale: float | None = None):
-    """`evaluate.evaluate_model` on the test clips (sigma scale fitted on the val clips unless `scale` is
-    given), plus the test uncertainty under the model's own stored calibration when it has a novelty term."""
+def _evaluate(loaded, bank, *, mode: str, mc: int, seed: int, perturb: str, out: pathlib.Path | None):
+    """`evaluate.evaluate_model` on the test clips with the model's stored calibration, as `imupose predict` applies
+    it (scale and input-novelty term): the console, metrics.json and every plot show that one sigma. Each case
+    keeps one set of uncertainty metrics, at the top level (`stored_metrics`), and says which calibration it is."""
     res, seqs = evaluate.evaluate_model(loaded, bank, "test", mode=mode, mc_samples=mc, perturb=perturb, seed=seed,
-                                       sigma_scale=scale, plots=out)
-    if loaded.meta.get("novelty") is not None:  # the model's own calibration, as `predict` applies it
-        stored = evaluate.novelty_metrics(loaded.meta["sigma_scale"], loaded.meta["novelty"], seqs)
-        res["stored_calibration"] = {k: v for k, v in stored.items() if k != "model"}
-    return res, seqs, res["sigma_scale"], res.get("plots", [])
+                                       sigma_scale=float(loaded.meta.get("sigma_scale", 1.0)), plots=out,
+                                       plot_sigma="stored")
+    st = res.pop("stored")
+    for k in (*evaluate._UNC_KEYS, "sigma_mean_deg"):
+        res[k] = st[k]
+    res.pop("unscaled", None)
+    res.pop("sigma_unscaled_mean_deg", None)
+    res["sigma_scale"], res["novelty_alpha"] = st["scale"], st["alpha"]
+    res["sigma_scale_source"] = ("stored calibration: scale and input novelty" if st["novelty"] else
+                                 "stored sigma scale")
+    return res, seqs
 
 
-def _animation(seqs, scale: float, loaded, out: pathlib.Path, fps: float, i: int | None = None) -> pathlib.Path:
+def _animation(seqs, loaded, out: pathlib.Path, fps: float, i: int | None = None) -> pathlib.Path:
 
     i = int(np.argmax([len(m) for m in seqs.mean])) if i is None else i
+    sigma = evaluate.stored_sigmas(seqs, loaded)[i]  # as `predict` outputs it, as in the plots
     return viz.animate_prediction(
-        seqs.rot[i], seqs.mean[i], scale * seqs.sigma[i], out / "animation.gif", fps=fps,
+        seqs.rot[i], seqs.mean[i], sigma, out / "animation.gif", fps=fps,
         output_kind=loaded.config.data.output_kind, title=seqs.names[i],
     )
 
@@ -131,16 +138,14 @@ def _bandai(loaded, seed: int, out: pathlib.Path, max_clips: int = 24) -> dict:
     bank_lib.prepare([str(tar)], str(bank_dir), fps=float(loaded.config.data.fps), progress=sys.stderr.isatty())
     bank = data.open_bank(bank_dir)
     sub = subsets.limit(bank, max_clips, splits=("val", "test"))
-    res, _, _, _ = _evaluate(loaded, sub, mode="offline", mc=20, seed=seed, perturb="none", out=out / "bandai")
+    res, _ = _evaluate(loaded, sub, mode="offline", mc=20, seed=seed, perturb="none", out=out / "bandai")
     res["clips"] = f"{max_clips} clips of the val and test splits, evenly spread over each"
     return res
 
 
 def _stored_coverage(res: dict) -> tuple[float, float, str]:
     """(1-sigma coverage, mean sigma in degrees, what) under the model's stored calibration, as `predict` applies it."""
-    if (st := res.get("stored_calibration")) is not None:
-        return st["coverage_1sigma"], st["sigma_mean_deg"], "stored calibration: scale and input novelty"
-    return res["coverage_1sigma"], res["sigma_mean_deg"], f"stored sigma scale {res['sigma_scale']:.2f}"
+    return res["coverage_1sigma"], res["sigma_mean_deg"], res["sigma_scale_source"]
 
 
 def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float = 8.0, seed: int = 0) -> dict:
@@ -148,7 +153,7 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
 
     Steps: a model (the shipped `checkpoint`, or a small stand-in trained on the spot); first real motion: the
     six held-out Bandai clips shipped in the package (`imupose.io.samples`); then, as the off-domain case, ten
-    procedural motions (`imupose.simulation.synth`: walk, wave, turn, raise, mixed; half fit a sigma scale); six
+    procedural motions (`imupose.simulation.synth`: walk, wave, turn, raise, mixed; the five of the test split), six
     virtual IMUs with sensor noise (2 deg white noise plus impulses), offline (MC dropout M=20) and, on the
     procedural clips, online (window 2.17 s / 0.5 s, i.e. 130/30 frames at 60 Hz, M=4) prediction; metrics, uncertainty plots, a GIF of a real clip
     (prediction and truth on one root, joints by sigma) and `prediction.npz` / `truth.npz` for `imupose view`.
@@ -163,22 +168,19 @@ def run_demo(out="imupose-demo", checkpoint="paper6", data=None, seconds: float 
     loaded, note = demo_model(checkpoint, seed)  # a bad --checkpoint fails before the report folder exists
     out.mkdir(parents=True, exist_ok=True)
     fps = float(loaded.config.data.fps)
-    stored_scale = float(loaded.meta.get("sigma_scale", 1.0))
     real = real_bank()
     _say(f"[demo] real motion: offline prediction, MC dropout M=20 on the {len(real)} shipped held-out Bandai clips")
-    real_res, real_seqs, _, real_plots = _evaluate(loaded, real, mode="offline", mc=20, seed=seed, perturb="noise",
-                                                   out=out / "real", scale=stored_scale)
+    real_res, real_seqs = _evaluate(loaded, real, mode="offline", mc=20, seed=seed, perturb="noise", out=out / "real")
     bank = demo_bank(seconds, fps, seed)
     _say(f"[demo] procedural motion: offline prediction, MC dropout M=20 on {len(bank.split('test'))} clips of "
          f"{seconds:g} s")
-    offline, seqs, scale, plots = _evaluate(loaded, bank, mode="offline", mc=20, seed=seed, perturb="noise",
-                                            out=out / "offline")
+    offline, seqs = _evaluate(loaded, bank, mode="offline", mc=20, seed=seed, perturb="noise", out=out / "offline")
     _say("[demo] procedural motion: online prediction, window 2.17 s / 0.5 s, MC dropout M=4")
-    online, _, _, _ = _evaluate(loaded, bank, mode="online", mc=4, seed=seed, perturb="noise", out=None,
-                                scale=scale)
+    online, _ = _evaluate(loaded, bank, mode="online", mc=4, seed=seed, perturb="noise", out=None)
     _say("[demo] animation and the prediction file for `imupose view`")
     first = [k for k, n in enumerate(real_seqs.names) if str(n).endswith(real.names[0])]  # the clip of the view files
-    anim = _animation(real_seqs, stored_scale, loaded, out, float(real.fps), i=first[0] if first else 0)
+    anim = _animation(real_seqs, loaded, out, float(real.fps), i=first[0] if first else 0)
+    real_plots, plots = real_res.get("plots", []), offline.get("plots", [])
     view_files = write_view_files(out, loaded, seed=seed, clip=0)
     report = {
         "note": note,

@@ -390,24 +390,52 @@ def _pick_components(seqs: Sequences, output_kind: str, fps: float):
     return seqs.names[i], names, pick(y), pick(mu), pick(sg), n
 
 
-def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: float, sigma_scale: float) -> list:
-    """The evaluation PNGs: sigma bands, reliability, sigma vs error, per-joint error."""
+def stored_sigmas(seqs: Sequences, model) -> list[np.ndarray]:
+    """Each sequence's sigma as `imupose predict` outputs it: the model's stored calibration (scale and, when
+    stored, the per-frame input-novelty factor) applied to the unscaled sigma that `Sequences` keeps."""
+    cal = infer.calibration_of(model)
+    return [(_stored_factor(cal, x) * np.asarray(sig, np.float64)).astype(np.float32)
+            for sig, x in zip(seqs.sigma, seqs.x)]
+
+
+def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: float, sigma_scale: float,
+                model=None) -> list:
+    """The evaluation PNGs: sigma bands, reliability, sigma vs error, per-joint error.
+
+    The sigma they show: `sigma_scale` x the unscaled sigma, or with `model` the model's stored calibration
+    (`stored_sigmas`: what `imupose predict` outputs, and what `stored_metrics` scores); the reliability title
+    says which. res["plot_sigma"] records it with the 1-sigma coverage of exactly the plotted sigma.
+    """
     d = pathlib.Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     written = []
-    picked = _pick_components(seqs, output_kind, fps)
+    if model is not None:
+        cal = infer.calibration_of(model)
+        shown = seqs._replace(sigma=stored_sigmas(seqs, model))
+        what = (f"σ as `imupose predict` outputs it: stored scale {cal.scale:.2f}"
+                + (f" × input novelty (α {cal.novelty.alpha:.2f})" if cal.novelty is not None else ""))
+        factor = 1.0
+    else:
+        shown, factor = seqs, float(sigma_scale)
+        what = f"σ × {sigma_scale:.2f} ({res.get('sigma_scale_source', 'given')})"
+    picked = _pick_components(shown, output_kind, fps)
     if picked is not None:
         name, names, y, mu, sg, n = picked
-        written.append(viz.plot_sigma_bands(np.arange(n) / fps, y, mu, sigma_scale * sg, names,
+        written.append(viz.plot_sigma_bands(np.arange(n) / fps, y, mu, factor * sg, names,
                                             d / "sigma_bands.png", title=f"{name}: prediction ±1σ vs truth"))
-    err, sigma = sequence_errors(seqs)
-    levels, observed = metrics.reliability(err, sigma_scale * sigma)
+    err, sigma = sequence_errors(shown)
+    sigma = factor * sigma
+    levels, observed = metrics.reliability(err, sigma)
+    cov = float(np.mean(np.abs(err) <= sigma))
     written.append(viz.plot_reliability(levels, observed, d / "reliability.png",
-                                        title=f"calibration (ECE {res['ece']:.3f})\nσ × {sigma_scale:.2f} "
-                                              f"({res.get('sigma_scale_source', 'given')})"))
-    written.append(viz.plot_sigma_vs_error(np.degrees(sigma_scale * sigma), np.degrees(err),
-                                           d / "sigma_vs_error.png"))
-    written.append(viz.plot_per_joint_error(res["per_joint_deg"], d / "per_joint_error.png"))
+                                        title=f"calibration: 1σ coverage {cov:.2f}, ECE "
+                                              f"{metrics.ece(err, sigma):.3f}\n{what}"))
+    written.append(viz.plot_sigma_vs_error(np.degrees(sigma), np.degrees(err), d / "sigma_vs_error.png"))
+    written.append(viz.plot_per_joint_error(
+        res["per_joint_deg"], d / "per_joint_error.png", ylabel="MPJAE, geodesic (deg)",
+        title=f"per-joint error: {res.get('split', '')} split, {len(seqs.mean)} sequences, "
+              f"mean {res['mpjae_deg']['all']:.2f} deg"))
+    res["plot_sigma"] = {"what": what, "coverage_1sigma": cov}
     return written
 
 
@@ -425,7 +453,8 @@ def _pipeline(model, bank, split: str = "test", *, val_bank=None, mode: str = "o
               pairs_fn: PairsFn | None = None, sigma_scale: float | None = None, fit_scale: bool = True,
               fallback: tuple[float, str] = (1.0, "none"), novelty: bool = False,
               novelty_alpha: float | None = None, cross_alpha: float | None = None, plots=None,
-              stride: int | None = None, bar_label=None, smooth: bool = False, scale_objective: str = "coverage"):
+              stride: int | None = None, bar_label=None, smooth: bool = False, scale_objective: str = "coverage",
+              plot_sigma: str = "scaled"):
     """`evaluate_model`, plus the fitted input-novelty calibration (scale, InputNovelty) or None.
 
     stride: online mode only, the streaming predictor's stride scheme (`predict_split`). bar_label(split) -> (total
@@ -492,7 +521,8 @@ def _pipeline(model, bank, split: str = "test", *, val_bank=None, mode: str = "o
             res["novelty_cross"] = novelty_metrics(*fit_novelty(val, cross_alpha, scale_objective), seqs)
     if plots:
         res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=kind, fps=sensor_fps,
-                                                    sigma_scale=sigma_scale)]
+                                                    sigma_scale=sigma_scale,
+                                                    model=model if plot_sigma == "stored" else None)]
     return res, seqs, fit
 
 
@@ -501,7 +531,7 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                    seed: int = 0, pairs_fn: PairsFn | None = None, sigma_scale: float | None = None,
                    fit_scale: bool = True, novelty: bool = False, novelty_alpha: float | None = None,
                    cross_alpha: float | None = None, plots=None, smooth: bool = False,
-                   scale_objective: str = "coverage") -> tuple[dict, Sequences]:
+                   scale_objective: str = "coverage", plot_sigma: str = "scaled") -> tuple[dict, Sequences]:
     """The one evaluation pipeline (`imupose evaluate`, the demo, experiments, notebooks): metrics of a model (or
     an ensemble) on one split of a bank object.
 
@@ -537,6 +567,8 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
         (`smooth_sequences`; one model, exp-map outputs).
       scale_objective: how fitted scales are chosen (`novelty.OBJECTIVES`): "coverage" (default: 68.27% of the
         val errors within 1 sigma) or "nll" (Gaussian NLL; over-covers with heavy-tailed errors).
+      plot_sigma: the sigma the plots show: "scaled" (the scale above) or "stored" (the model's stored
+        calibration, as `imupose predict` outputs it; the demo's).
 
     Returns:
       (result dict as `compute_metrics` plus "unscaled", sigma_scale, sigma_scale_source, predict_seconds and
@@ -546,7 +578,7 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
                              mc_samples=mc_samples, fps=fps, perturb=perturb, seed=seed, pairs_fn=pairs_fn,
                              sigma_scale=sigma_scale, fit_scale=fit_scale, novelty=novelty,
                              novelty_alpha=novelty_alpha, cross_alpha=cross_alpha, plots=plots, smooth=smooth,
-                             scale_objective=scale_objective)
+                             scale_objective=scale_objective, plot_sigma=plot_sigma)
     return res, seqs
 
 

@@ -101,8 +101,9 @@ def plot_sigma_vs_error(sigma, err, path, units: str = "deg", seed: int = 0) -> 
     return _save(fig, path)
 
 
-def plot_per_joint_error(per_joint: dict, path, ylabel: str = "MPJAE (deg)") -> pathlib.Path:
-    """Bar chart of per-joint errors ({joint name: value})."""
+def plot_per_joint_error(per_joint: dict, path, ylabel: str = "MPJAE (deg)",
+                         title: str = "per-joint error") -> pathlib.Path:
+    """Bar chart of per-joint errors ({joint name: value}), with a title and the unit on the y axis."""
     names = list(per_joint)
     values = [float(per_joint[n]) for n in names]
     fig = Figure(figsize=(max(5, 0.5 * len(names) + 1.5), 4), layout="constrained")
@@ -111,6 +112,7 @@ def plot_per_joint_error(per_joint: dict, path, ylabel: str = "MPJAE (deg)") -> 
     ax.set_xticks(np.arange(len(names)), [n.replace("_", " ") for n in names], rotation=60, ha="right",
                   fontsize=8)
     ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, path)
 
