@@ -70,6 +70,14 @@ def test_prediction_npz_json_and_bvh_load_as_the_same_motion(tmp_path):
         rotations.so3_log(m.rot[:, skeleton.PREDICTED_JOINTS[3]]))), atol=1e-2)
 
 
+def _has_viser() -> bool:
+    try:
+        import viser  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def _read_pred(npz) -> predict.PosePrediction:
     with np.load(npz) as z:
         return predict.PosePrediction(*(z[k] for k in predict.PosePrediction._fields[:7]), float(z["fps"]))
@@ -81,6 +89,49 @@ def test_joint_colours_follow_sigma_and_unpredicted_joints_are_grey():
     assert tuple(rgb[3]) == view.UNPREDICTED_RGB
     assert rgb[0, 2] > rgb[0, 1] and rgb[2, 0] > 200 and rgb[2, 2] < 100  # viridis: purple -> yellow
     assert "deg" in view.colorbar_html()
+
+
+def test_colour_scale_fits_the_data_and_the_bar_says_which():
+    assert view.data_scale_top(np.linspace(1.0, 2.9, 50)) == 5.0  # in-domain sigmas: 0-5 deg, not 0-20
+    assert view.data_scale_top(np.linspace(1.0, 19.0, 50)) == 20.0
+    assert view.data_scale_top([np.nan]) == view.SIGMA_MAX_DEG
+    def spread(top):
+        low, high = view.sigma_colors([1.0, 2.9], top=top).astype(int)
+        return np.abs(low - high).sum()
+
+    assert spread(5.0) > 2 * spread(view.SIGMA_MAX_DEG)  # 1 and 3 deg differ far more on the fitted scale
+    bar = view.colorbar_html(5.0, "this clip's range")
+    assert "colours 0-5 deg; scale: this clip's range" in bar and "red: truth" not in bar
+    assert "red: truth" in view.colorbar_html(truth=True)
+    assert "no sigma" in view.colorbar_html(sigma=False) and "joint sigma" not in view.colorbar_html(sigma=False)
+
+
+@pytest.mark.skipif(not _has_viser(), reason="the [view] extra (viser) is not installed")
+def test_chart_labels_cursor_and_scale_follow_the_file(tmp_path):
+    npz, m = _prediction_file(tmp_path / "p.npz", low=1.0, high=2.5)
+    plain = tmp_path / "m.bvh"
+    bvh.write_smpl_bvh(m, plain)
+    v = view.Viewer(0)
+    try:
+        v.show(view.load_clip(npz))
+        assert "+-1 sigma" in v._plot.title and v.top == 5.0 and "colours 0-5 deg" in v.colorbar.content
+        assert "red: truth" not in v.colorbar.content
+        v.scale.value = view.SCALES[1]
+        v._set_scale()
+        assert v.top == view.SIGMA_MAX_DEG and "fixed 0-20 deg" in v.colorbar.content
+        v._move_cursor(37, force=True)
+        cur = np.asarray(v._plot.data[-1])
+        assert np.flatnonzero(np.isfinite(cur)).tolist() == [37]  # the current-frame marker
+        assert v._plot.series[-1]["label"] == "current frame"
+    finally:
+        v.stop()
+    v = view.Viewer(0)
+    try:
+        v.show(view.load_clip(plain))
+        assert "sigma" not in v._plot.title and "prediction" not in str(v._plot.series)
+        assert "no sigma" in v.colorbar.content and "red: truth" not in v.colorbar.content
+    finally:
+        v.stop()
 
 
 def test_bad_files_are_one_line_input_errors(tmp_path):
@@ -232,6 +283,8 @@ def test_page_draws_the_skeleton_scrubs_and_colours_by_sigma(browser, tmp_path):
         page = _open(browser, srv.url)
         a = _shot(page)
         assert "frame 0 / 119" in _status(page)
+        assert "red: truth" in _status(page) and "scale: this clip's range" in _status(page)
+        assert "colours 0-20 deg" in _status(page)  # sigma 1..19 deg: the fitted scale tops at 20
         assert _mask(a, VIRIDIS_LOW).sum() > 50, "joints with low sigma are drawn"
         assert _mask(a, VIRIDIS_HIGH).sum() < 10
         assert _mask(a, view.TRUTH_RGB).sum() > 50, "the truth overlay is drawn"

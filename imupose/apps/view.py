@@ -32,6 +32,8 @@ UNPREDICTED_RGB = (150, 150, 150)
 BONES = tuple((p, j) for j, p in enumerate(skeleton.PARENTS) if p >= 0)
 COMPONENTS = ("x", "y", "z")
 MAX_PLAYBACK_FPS = 30.0  # redraws per second while playing (frames are skipped above it)
+INITIAL_CAMERA = (0.9, 1.25, 1.75)  # metres from the pelvis' start: the skeleton fills most of the view
+CURSOR_FPS = 5.0  # chart cursor updates per second while playing (each resends the chart's data)
 
 
 class Clip(NamedTuple):
@@ -147,30 +149,51 @@ def joint_sigma_deg(clip: Clip) -> np.ndarray | None:
     return out
 
 
-def sigma_colors(sig_deg) -> np.ndarray:
-    """(..., 3) uint8 colours of sigmas in degrees (viridis over 0..SIGMA_MAX_DEG; grey where NaN)."""
+SCALES = ("this clip's range", f"fixed 0-{SIGMA_MAX_DEG:g} deg")  # the sigma colour scale choices
+
+
+def sigma_colors(sig_deg, top: float = SIGMA_MAX_DEG) -> np.ndarray:
+    """(..., 3) uint8 colours of sigmas in degrees (viridis over 0..top; grey where NaN)."""
     from matplotlib import colormaps
 
     s = np.asarray(sig_deg, np.float64)
-    rgb = (colormaps[COLORMAP](np.clip(np.nan_to_num(s) / SIGMA_MAX_DEG, 0, 1))[..., :3] * 255).astype(np.uint8)
+    rgb = (colormaps[COLORMAP](np.clip(np.nan_to_num(s) / float(top), 0, 1))[..., :3] * 255).astype(np.uint8)
     rgb[np.isnan(s)] = UNPREDICTED_RGB
     return rgb
 
 
-def colorbar_html() -> str:
-    """An HTML colour bar of the sigma scale with its units."""
+def data_scale_top(sig_deg) -> float:
+    """The top of a colour scale fitted to the data: the 99th percentile of the joint sigmas (degrees), rounded up
+    to 1, 2 or 5 times a power of ten, so that in-domain sigmas (1-3 deg) spread over the colours."""
+    s = np.asarray(sig_deg, np.float64)
+    s = s[np.isfinite(s)]
+    if s.size == 0:
+        return SIGMA_MAX_DEG
+    p = max(float(np.percentile(s, 99)), 0.1)
+    base = 10.0 ** np.floor(np.log10(p))
+    return float(next(m * base for m in (1, 2, 5, 10) if m * base >= p - 1e-9))
+
+
+def colorbar_html(top: float = SIGMA_MAX_DEG, scale: str | None = None, truth: bool = False,
+                  sigma: bool = True) -> str:
+    """An HTML colour bar of the sigma scale (0..top degrees) with its units, which scale it is, and the truth's
+    colour only when a truth is drawn."""
     from matplotlib import colormaps
 
+    truth_note = f'; <span style="color:rgb{TRUTH_RGB}">red: truth</span>' if truth else ""
+    if not sigma:
+        return (f'<div id="imupose-colorbar" style="font-size:12px;padding:4px 0"><b>no sigma</b> in this file '
+                f"(motion only): joints drawn in one colour{truth_note}</div>")
     cmap = colormaps[COLORMAP]
     stops = ", ".join("rgb({},{},{}) {}%".format(*(int(255 * c) for c in cmap(f)[:3]), int(100 * f))
                       for f in np.linspace(0, 1, 6))
-    ticks = "".join(f"<span>{v:g}</span>" for v in np.linspace(0, SIGMA_MAX_DEG, 5)[:-1])
+    ticks = "".join(f"<span>{v:g}</span>" for v in np.linspace(0, top, 5)[:-1])
+    which = f"; scale: {scale}" if scale else ""
     return (f'<div id="imupose-colorbar" style="font-size:12px;padding:4px 0">'
-            f"<b>joint sigma</b> (deg, rms of the 3 exp-map components; grey: not predicted; "
-            f'<span style="color:rgb{TRUTH_RGB}">red: truth</span>)'
+            f"<b>joint sigma</b> (deg, rms of the 3 exp-map components; grey: not predicted{truth_note})"
             f'<div style="height:12px;border-radius:3px;background:linear-gradient(to right, {stops})"></div>'
             f'<div style="display:flex;justify-content:space-between">{ticks}<span>'
-            f"&ge;{SIGMA_MAX_DEG:g}</span></div></div>")
+            f"&ge;{top:g}</span></div><div>colours 0-{top:g} deg{which}</div></div>")
 
 
 def _bones(pos: np.ndarray) -> np.ndarray:
@@ -228,7 +251,7 @@ class Viewer:
         self.world = self.server.scene.add_frame("/world", show_axes=False)
         self.server.scene.add_grid("/world/floor", width=40.0, height=40.0, plane="xz", cell_size=0.5,
                                    section_size=2.5)
-        self.server.initial_camera.position = (1.5, 1.4, 2.4)
+        self.server.initial_camera.position = INITIAL_CAMERA  # close enough that the body fills the view
         self.server.initial_camera.look_at = (0.0, 0.85, 0.0)
         self._lock = threading.Lock()
         self.clip: Clip | None = None
@@ -236,8 +259,12 @@ class Viewer:
         self._pred_nodes = None
         self._truth_nodes = None
         self._plot = None
+        self._plot_data = None
+        self._cursor_at = 0.0
+        self._sig = None
         self.status = self.server.gui.add_markdown("loading...")
-        self.server.gui.add_html(colorbar_html())
+        self.top = SIGMA_MAX_DEG  # the colour scale's top (degrees)
+        self.colorbar = self.server.gui.add_html(colorbar_html(scale=SCALES[1]))
 
     @property
     def url(self) -> str:
@@ -274,6 +301,10 @@ class Viewer:
                                      hint="off: both skeletons stay over the start point")
         self.follow = gui.add_checkbox("follow", initial_value=True, hint="the view follows the pelvis")
         self.frame = gui.add_slider("frame", min=0, max=max(T - 1, 1), step=1, initial_value=0)
+        self.scale = gui.add_dropdown("sigma colours", SCALES, initial_value=SCALES[0],
+                                      hint="the colour scale: fitted to this clip's sigmas, or fixed 0-20 deg")
+        self.scale.on_update(lambda _e: self._set_scale())
+        self._set_scale(render=False)
         names = [skeleton.JOINT_NAMES[j] for j in skeleton.PREDICTED_JOINTS]
         self.joint = gui.add_dropdown("joint", names, initial_value="left_knee")
         self.component = gui.add_dropdown("component", COMPONENTS, initial_value="x")
@@ -289,10 +320,20 @@ class Viewer:
         self.render(0)
         threading.Thread(target=self._player, daemon=True).start()
 
+    def _set_scale(self, render: bool = True) -> None:
+        """Applies the chosen colour scale (`SCALES`) and says which on the colour bar."""
+        fitted = self.scale.value == SCALES[0] and self._sig is not None
+        self.top = data_scale_top(self._sig) if fitted else SIGMA_MAX_DEG
+        what = f"{SCALES[0]} (99th percentile of its joint sigmas)" if fitted else SCALES[1]
+        self.colorbar.content = colorbar_html(self.top, what, truth=self.truth is not None,
+                                              sigma=self._sig is not None)
+        if render:
+            self.render(int(self.frame.value))
+
     def _rgb(self, t: int):
         if self._sig is None:
             return np.broadcast_to(np.array(PRED_BONE_RGB, np.uint8), (24, 3)).copy()
-        return sigma_colors(self._sig[t])
+        return sigma_colors(self._sig[t], self.top)
 
     def _placed(self, c: Clip, t: int) -> np.ndarray:
         pos = c.pos[min(t, len(c.pos) - 1)]
@@ -319,6 +360,21 @@ class Viewer:
             if self._sig is not None:
                 line += f"; mean joint sigma {np.nanmean(self._sig[t]):.1f} deg"
             self.status.content = line
+        self._move_cursor(t)
+
+    def _move_cursor(self, t: int, force: bool = False) -> None:
+        """Moves the chart's current-frame marker to frame t (at most CURSOR_FPS times a second unless forced)."""
+        if self._plot is None or self._plot_data is None:
+            return
+        now = time.monotonic()
+        if not force and now - self._cursor_at < 1.0 / CURSOR_FPS and t != 0:
+            return
+        self._cursor_at = now
+        data = list(self._plot_data)
+        cur = np.full(len(data[0]), np.nan)
+        cur[t] = data[1][t]
+        data[-1] = cur
+        self._plot.data = tuple(data)
 
     def _update_plot(self) -> None:
         c = self.clip
@@ -327,7 +383,8 @@ class Viewer:
         t = np.arange(len(c.pos), dtype=np.float64) / c.fps
         mean = c.angle_deg[:, k, d].astype(np.float64)
         data = [t, mean]
-        series = [{"label": "time (s)"}, {"label": "prediction (deg)", "stroke": "rgb(40,90,200)", "width": 2}]
+        what = "prediction" if c.sigma_deg is not None else "motion"
+        series = [{"label": "time (s)"}, {"label": f"{what} (deg)", "stroke": "rgb(40,90,200)", "width": 2}]
         bands = None
         if c.sigma_deg is not None:
             s = c.sigma_deg[:, k, d].astype(np.float64)
@@ -339,9 +396,21 @@ class Viewer:
             tt = np.clip(np.round(t * self.truth.fps).astype(int), 0, len(self.truth.pos) - 1)
             data.append(self.truth.angle_deg[tt, k, d].astype(np.float64))
             series.append({"label": "truth (deg)", "stroke": f"rgb{TRUTH_RGB}", "width": 1.5})
-        title = f"{self.joint.value} exp-map {self.component.value} (deg), +-1 sigma"
+        title = f"{self.joint.value} exp-map {self.component.value} (deg)" + (
+            ", prediction +-1 sigma" if c.sigma_deg is not None else f", {c.name}")
+        if self.truth is not None:
+            title += " and truth"
+        # the current frame: one large dot on the curve, moved by `render`
+        frame = int(self.frame.value) if hasattr(self, "frame") else 0
+        cur = np.full(len(t), np.nan)
+        cur[min(frame, len(t) - 1)] = mean[min(frame, len(t) - 1)]
+        data.append(cur)
+        series.append({"label": "current frame", "stroke": "rgb(230,120,0)", "width": 0,
+                       "points": {"show": True, "size": 11, "fill": "rgb(230,120,0)"}})
         if self._plot is not None:
             self._plot.remove()
+        self._plot_data = tuple(data)
+        self._cursor_at = 0.0
         self._plot = self.server.gui.add_uplot(tuple(data), tuple(series), title=title, bands=bands, aspect=1.6,
                                               scales={"x": {"time": False}})
 

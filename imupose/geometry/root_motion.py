@@ -3,7 +3,8 @@
 The supporting foot, the one that is lower and slower relative to the pelvis, is held still on the
 ground and the pelvis moves with the leg: each frame the pelvis travels by minus the support foot's
 horizontal displacement relative to the pelvis. The support hands over to the other foot when that one
-becomes lower-and-slower by a margin (hysteresis). The height keeps the lowest foot point on the floor
+becomes lower-and-slower by a margin (hysteresis). While the person stands (both feet down and still relative
+to each other) the pelvis is held still. The height keeps the lowest foot point on the floor
 (y = 0), so flight phases of a run are flattened to ground contact.
 
 The distances are those of the skeleton the rotations are put on (the neutral SMPL template unless
@@ -24,6 +25,16 @@ FOOT_POINTS = ((7, 10), (8, 11))
 # (`experiments/root_motion.py`; a larger speed weight hands over too early in walks, a smaller margin flickers).
 SPEED_WEIGHT = 0.03
 HANDOVER_MARGIN = 0.03
+# Standing: both feet on the floor (their lower points within STAND_HEIGHT_M of each other) and still relative to
+# each other (the horizontal speed of one foot relative to the other, averaged over STAND_WINDOW_S, under
+# STAND_SPEED_MPS) for at least STAND_MIN_S. The pelvis is then held still: otherwise the pose's jitter, fed
+# through the support foot, walks a standing person around (6.3 m of path for 0.30 m net over the first 16 s of
+# the TransPose recording). In a walk one foot swings past the other at about twice the walking speed, so the
+# relative speed stays far above the threshold (tests/test_root_motion.py; drift of experiments/root_motion.py).
+STAND_HEIGHT_M = 0.04
+STAND_SPEED_MPS = 0.3
+STAND_WINDOW_S = 0.5
+STAND_MIN_S = 0.3
 
 
 def joint_positions(rot, offsets=skeleton.OFFSETS, parents=skeleton.PARENTS) -> np.ndarray:
@@ -65,7 +76,42 @@ def support_foot(rel: np.ndarray, fps: float) -> np.ndarray:
     return sup
 
 
-def root_translation(rot, fps: float, *, offsets=skeleton.OFFSETS) -> np.ndarray:
+def _lower_points(rel: np.ndarray) -> np.ndarray:
+    """(T, 2, 3) the lower contact point (ankle or toe) of each leg, from (T, J, 3) pelvis-relative positions."""
+    pts = np.stack([rel[:, list(leg)] for leg in FOOT_POINTS], 1)  # (T, 2 legs, 2 points, 3)
+    low = np.argmin(pts[..., 1], axis=2)
+    return np.take_along_axis(pts, low[..., None, None], axis=2)[:, :, 0]
+
+
+def standing(rel: np.ndarray, fps: float) -> np.ndarray:
+    """(T,) bool: frames where the person stands (both feet down and still relative to each other, see
+    STAND_*), from (T, J, 3) pelvis-relative joint positions."""
+    p = _lower_points(rel)
+    T = len(p)
+    if T < 2:
+        return np.zeros(T, bool)
+    d = p[:, 0] - p[:, 1]  # one foot relative to the other: the pelvis' own sway and turning cancel out
+    h = max(int(round(STAND_WINDOW_S * fps / 2)), 1)
+    a, b = np.clip(np.arange(T) - h, 0, T - 1), np.clip(np.arange(T) + h, 0, T - 1)
+    speed = np.linalg.norm((d[b] - d[a])[:, [0, 2]], axis=-1) * fps / np.maximum(b - a, 1)
+    still = (speed < STAND_SPEED_MPS) & (np.abs(d[:, 1]) < STAND_HEIGHT_M)
+    out = np.zeros(T, bool)
+    need = max(int(round(STAND_MIN_S * fps)), 1)
+    t = 0
+    while t < T:  # runs of `still` frames at least `need` long
+        if still[t]:
+            u = t
+            while u < T and still[u]:
+                u += 1
+            if u - t >= need:
+                out[t:u] = True
+            t = u
+        else:
+            t += 1
+    return out
+
+
+def root_translation(rot, fps: float, *, offsets=skeleton.OFFSETS, hold_standing: bool = True) -> np.ndarray:
     """(T, 3) float32 SMPL `trans` (metres, Y up) that walks the pose over a floor at y = 0.
 
     The pelvis sits at offsets[0] + trans (SMPL semantics, as `skeleton.forward_kinematics`). Frame 0
@@ -77,6 +123,7 @@ def root_translation(rot, fps: float, *, offsets=skeleton.OFFSETS) -> np.ndarray
         heading is needed: with an identity root every step goes the same way).
       fps: frame rate (Hz), for the foot speeds.
       offsets: (24, 3) skeleton offsets in metres (default: the neutral SMPL template).
+      hold_standing: hold the pelvis still (horizontally) on the frames `standing` finds.
     """
     rot = np.asarray(rot, np.float64)
     if rot.ndim != 4 or rot.shape[1:] != (24, 3, 3):
@@ -84,8 +131,12 @@ def root_translation(rot, fps: float, *, offsets=skeleton.OFFSETS) -> np.ndarray
     T = rot.shape[0]
     rel = joint_positions(rot, offsets)
     sup = support_foot(rel, fps)
+    still = standing(rel, fps) if hold_standing else np.zeros(T, bool)
     pelvis = np.zeros((T, 3))
     for t in range(1, T):
+        if still[t]:
+            pelvis[t, [0, 2]] = pelvis[t - 1, [0, 2]]
+            continue
         leg = FOOT_POINTS[sup[t]]
         k = leg[int(np.argmin(rel[t, list(leg), 1]))]
         step = rel[t - 1, k] - rel[t, k]  # the support point stays put: the pelvis moves the other way
