@@ -120,3 +120,44 @@ def test_view_truth_from_a_bank_clip(content_bank):
         view.load_truth(content_bank, "no-such-clip")
     with pytest.raises(InputError):
         view.load_truth(content_bank, "999")
+
+
+def _jittered(rot, deg: float, seed: int = 0) -> np.ndarray:
+    """Local rotations with a random rotation of about `deg` degrees per joint and frame (a predicted pose's jitter)."""
+    from imupose.geometry import rotations as rot_lib
+
+    rng = np.random.default_rng(seed)
+    noise = np.asarray(rot_lib.so3_exp(np.radians(deg) * rng.normal(size=rot.shape[:2] + (3,)).astype(np.float32)))
+    out = np.asarray(rot, np.float64) @ noise.astype(np.float64)
+    out[:, 0] = rot[:, 0]
+    return out
+
+
+def _path(trans) -> tuple[float, float]:
+    h = np.asarray(trans, np.float64)[:, [0, 2]]
+    return float(np.sum(np.linalg.norm(np.diff(h, axis=0), axis=1))), float(np.linalg.norm(h[-1] - h[0]))
+
+
+@pytest.mark.parametrize("kind", ["wave", "raise"])
+def test_a_standing_person_stays_put_despite_pose_jitter(kind):
+    from imupose.simulation import synth
+
+    m = synth.generate(5, kind, 8.0, 30.0)
+    rot = _jittered(m.rot, 2.0)
+    still = root_motion.standing(root_motion.joint_positions(rot), m.fps)
+    assert still.mean() > 0.8, still.mean()
+    free, _ = _path(root_motion.root_translation(rot, m.fps, hold_standing=False))
+    held, net = _path(root_motion.root_translation(rot, m.fps))
+    assert free > 0.5, free  # without the standing state the jitter walks the pelvis around
+    assert held < 0.15 * free and net < 0.1, (held, free, net)
+
+
+def test_standing_is_not_found_in_a_walk_so_its_path_is_unchanged():
+    from imupose.simulation import synth
+
+    m = synth.generate(2, "walk", 8.0, 30.0)
+    rot = _jittered(m.rot, 2.0)
+    assert root_motion.standing(root_motion.joint_positions(rot), m.fps).mean() < 0.05
+    a = root_motion.root_translation(rot, m.fps, hold_standing=False)
+    b = root_motion.root_translation(rot, m.fps)
+    assert _path(b)[1] > 3.0 and _path(b)[0] == pytest.approx(_path(a)[0], rel=0.05)

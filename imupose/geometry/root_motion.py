@@ -28,11 +28,13 @@ HANDOVER_MARGIN = 0.03
 # Standing: both feet on the floor (their lower points within STAND_HEIGHT_M of each other) and still relative to
 # each other (the horizontal speed of one foot relative to the other, averaged over STAND_WINDOW_S, under
 # STAND_SPEED_MPS) for at least STAND_MIN_S. The pelvis is then held still: otherwise the pose's jitter, fed
-# through the support foot, walks a standing person around (6.3 m of path for 0.30 m net over the first 16 s of
-# the TransPose recording). In a walk one foot swings past the other at about twice the walking speed, so the
-# relative speed stays far above the threshold (tests/test_root_motion.py; drift of experiments/root_motion.py).
-STAND_HEIGHT_M = 0.04
-STAND_SPEED_MPS = 0.3
+# through the support foot, walks a standing person around (the TransPose recording: 6.3 m of path for 0.30 m
+# net over its first 16 s, 1.1 m with this). In a walk one foot swings past the other at about twice the walking
+# speed: on the paper6 poses of 16 val walks and runs of the both-sets bank no frame counts as standing below
+# 1.2 m/s (0.5 keeps a 2x margin), on 12 val wave / raise-up clips (standing) every frame does at 0.3-1.2
+# (`tests/test_root_motion.py`; the drift of `experiments/root_motion.py` is unchanged).
+STAND_HEIGHT_M = 0.06
+STAND_SPEED_MPS = 0.5
 STAND_WINDOW_S = 0.5
 STAND_MIN_S = 0.3
 
