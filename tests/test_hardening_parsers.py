@@ -211,8 +211,10 @@ def test_tracebacks_become_one_line(tmp_path, shipped_copy):
 
 
 def test_stream_line_depth(tmp_path):
-    res = run_cli(["predict", "--stream"], cwd=tmp_path, stdin='{"ori": ' + _deep_json() + "}\n")
+    res = run_cli(["predict", "--stream", "--on-error", "stop"], cwd=tmp_path, stdin='{"ori": ' + _deep_json() + "}\n")
     assert_refused(res, "line 1", cmd="predict")
+    res = run_cli(["predict", "--stream"], cwd=tmp_path, stdin='{"ori": ' + _deep_json() + "}\n")
+    assert res["rc"] == 0 and "skipped line 1: JSON nested" in res["stderr"]  # the default: reported, skipped
 
 
 def test_config_ranges_in_process():

@@ -137,9 +137,15 @@ def test_stream_without_the_pelvis_is_one_line(tmp_path, capsys):
     ori = [np.eye(3).tolist()] * 6
     ori[skeleton.ROOT_SENSOR] = None
     src.write_text(json.dumps({"ori": ori}) + "\n")
-    assert cli.main(["predict", "--checkpoint", str(model_dir), "--stream", "--input", str(src)]) == 2
+    # default: the line is reported (line number, reason) and skipped; the stream ends normally
+    assert cli.main(["predict", "--checkpoint", str(model_dir), "--stream", "--input", str(src)]) == 0
     err = capsys.readouterr().err
-    assert "pelvis" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert "skipped line 1: the pelvis sensor is null" in err and "Traceback" not in err
+    # --on-error stop: one error line, exit 2
+    assert cli.main(["predict", "--checkpoint", str(model_dir), "--stream", "--input", str(src),
+                     "--on-error", "stop"]) == 2
+    errors = [x for x in capsys.readouterr().err.splitlines() if "error" in x]
+    assert len(errors) == 1 and "line 1: the pelvis" in errors[0]
 
 
 def test_docs_hold_the_stream_table():

@@ -460,11 +460,10 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
             print(f"imupose predict --stream: live view at {viewer.url}", file=sys.stderr, flush=True)
         if not is_calibrated(loaded):
             print(f"imupose predict --stream: warning: {UNCALIBRATED}", file=sys.stderr, flush=True)
-        past_s, future_s = stream_lib.window_seconds(pred)
-        print(f"imupose predict --stream: window {past_s:.2f} s back, {future_s:.2f} s ahead (model at "
-              f"{rates.model_fps(loaded):g} Hz), stride {pred.stride} frames, M={mc_samples}"
-              + (f"; replaying {replay} ({len(rec.ori)} frames at {rec.fps:g} Hz)" if rec is not None else ""),
-              file=sys.stderr, flush=True)
+        if rec is not None:  # (the window in seconds is on every speed line)
+            print(f"imupose predict --stream: replaying {replay} ({len(rec.ori)} frames at {rec.fps:g} Hz), model "
+                  f"at {rates.model_fps(loaded):g} Hz, stride {pred.stride} frames, M={mc_samples}",
+                  file=sys.stderr, flush=True)
         try:
             if rec is not None:
                 summary = stream_lib.run_stream(loaded, infile=replay_lines(rec, replay_speed), **settings)

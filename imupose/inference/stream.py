@@ -472,7 +472,7 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
         if report_every_s is not None and stats.due():
             say(stats.line())
 
-    lineno = 0
+    lineno, failed = 0, True
     try:
         for lineno, line in enumerate(infile, 1):
             t_read = time.perf_counter()
@@ -506,10 +506,11 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
                 absent[frame] = present
             pending[frame] = (np.array(ori[skeleton.ROOT_SENSOR], np.float32), t_read)
             emit(pred.push(ori, acc))
+        failed = False
     finally:  # the end of the input, or a stop: every buffered pose still goes out
         if pred.frames_received > 0:
             emit(pred.flush())
-        if report_every_s is not None:
+        if report_every_s is not None and (written or not failed):  # an error before any pose: its line alone
             say(stats.line(final=True) + (f"; {skipped} bad lines skipped" if skipped else ""))
     lat = np.asarray(stats.latencies, np.float64)
     elapsed = time.perf_counter() - stats.t0
