@@ -412,8 +412,8 @@ def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: f
     if model is not None:
         cal = infer.calibration_of(model)
         shown = seqs._replace(sigma=stored_sigmas(seqs, model))
-        what = (f"σ as `imupose predict` outputs it: stored scale {cal.scale:.2f}"
-                + (f" × input novelty (α {cal.novelty.alpha:.2f})" if cal.novelty is not None else ""))
+        what = (f"σ as predict outputs: scale {cal.scale:.2f}"  # short: the title is 5 inches wide
+                + (f" × novelty α {cal.novelty.alpha:.2f}" if cal.novelty is not None else " (stored)"))
         factor = 1.0
     else:
         shown, factor = seqs, float(sigma_scale)
