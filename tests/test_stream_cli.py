@@ -171,3 +171,17 @@ def test_view_port_below_1024_or_in_use_is_a_one_line_error(tmp_path, capsys):
         assert cli.main(["view", str(npz), "--port", str(busy)]) == 2
         err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and f"--port {busy}: in use" in err
+
+
+def test_an_uncalibrated_models_output_says_so(small, tmp_path, capsys):
+    model_dir, rec = small
+    out = tmp_path / "p.npz"
+    assert cli.main(["predict", "--checkpoint", str(model_dir), "--input", str(rec), "--out", str(out),
+                     "--mc-samples", "1"]) == 0
+    assert "no stored calibration" in capsys.readouterr().err
+    with np.load(out) as z:
+        assert not bool(z["sigma_calibrated"])
+    assert cli.main(["predict", "--input", str(rec), "--out", str(out), "--mc-samples", "1"]) == 0  # paper6
+    assert "no stored calibration" not in capsys.readouterr().err
+    with np.load(out) as z:
+        assert bool(z["sigma_calibrated"])
