@@ -315,3 +315,13 @@ def test_stored_novelty_widens_streamed_sigma(tiny, frames):
     assert f.max() > 1.5  # the test is not vacuous
     for t in range(T):
         np.testing.assert_allclose(b[t], f[t] * a[t], rtol=1e-5)
+
+
+def test_warm_up_compiles_without_touching_the_stream(tiny, frames):
+    pred = stream.StreamingPredictor(tiny, past=5, future=3, stride=4, mc_samples=1)
+    assert pred.warm_up() > 0
+    traces = pred.num_traces
+    assert pred.frames_received == 0 and pred.buffered == 0
+    out, rest = _stream(pred, frames[:12])
+    assert [r.frame_index for r in out + rest] == list(range(12))
+    assert pred.num_traces == traces  # the real windows reuse the warm-up's compilation

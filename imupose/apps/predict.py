@@ -460,6 +460,7 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
             print(f"imupose predict --stream: live view at {viewer.url}", file=sys.stderr, flush=True)
         if not is_calibrated(loaded):
             print(f"imupose predict --stream: warning: {UNCALIBRATED}", file=sys.stderr, flush=True)
+        pred.warm_up()  # compile before the first frame is read: the first poses then come without that wait
         if rec is not None:  # (the window in seconds is on every speed line)
             print(f"imupose predict --stream: replaying {replay} ({len(rec.ori)} frames at {rec.fps:g} Hz), model "
                   f"at {rates.model_fps(loaded):g} Hz, stride {pred.stride} frames, M={mc_samples}",

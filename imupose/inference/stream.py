@@ -152,6 +152,17 @@ class StreamingPredictor:
         self._closed = False
         self.compute_s_total, self.compute_s_max = 0.0, 0.0
 
+    def warm_up(self) -> float:
+        """Compiles (and runs once) the window function on a dummy window, so that the first real window does not
+        wait for XLA; the stream's state is untouched. Returns the seconds it took."""
+        t0 = time.perf_counter()
+        ori = np.broadcast_to(np.eye(3, dtype=np.float32), (self.window_length, 6, 3, 3)).copy()
+        acc = np.zeros((self.window_length, 6, 3), np.float32) if self.use_acc else None
+        out = self._fn(self.params, ori, acc, np.int32(self.window_length), np.int32(0), self._key,
+                       np.float32(self.calibration.scale), self.calibration.novelty)
+        jax.block_until_ready(out)
+        return time.perf_counter() - t0
+
     @property
     def buffered(self) -> int:
         """Frames held in memory now (never more than past + stride + future)."""
@@ -488,7 +499,7 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
                     raise
                 skipped += 1
                 if skipped <= MAX_LINE_REPORTS:
-                    say(f"skipped {e}" + (f" (further bad lines are only counted)" if skipped == MAX_LINE_REPORTS
+                    say(f"skipped {e}" + (" (further bad lines are only counted)" if skipped == MAX_LINE_REPORTS
                                           else ""))
                 continue
             frame = pred.frames_received

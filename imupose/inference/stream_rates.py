@@ -45,6 +45,10 @@ class ResampledStream:
         self._poses: list[stream.StreamResult] = []  # model poses not yet needed by any input frame, in order
         self._next = 0  # first input frame not yet emitted
 
+    def warm_up(self) -> float:
+        """`StreamingPredictor.warm_up` of the wrapped predictor."""
+        return self.inner.warm_up()
+
     @property
     def frames_received(self) -> int:
         return self._received
