@@ -8,7 +8,7 @@ import numpy as np
 
 from imupose.core import errors, fileio, limits
 from imupose.geometry import rotations_np
-from imupose.io import amass, bvh, retarget
+from imupose.io import amass, bvh, retarget, skeleton_detect
 from imupose.io.motion import Motion
 
 
@@ -19,7 +19,7 @@ def convert(name: str, data: bytes, skeleton, fps: float | None):
         rot, trans, src_fps, skel = m.rot, m.trans, m.fps, "amass"
     else:
         d = bvh.parse_bvh(data, name=name)
-        jm = retarget.resolve(skeleton, d.skeleton.names)
+        jm = skeleton_detect.resolve(skeleton, d)
         rot, trans = retarget.retarget(d, jm)
         src_fps, skel = d.fps, jm.name
     if not (np.all(np.isfinite(rot)) and np.all(np.isfinite(trans))):

@@ -78,7 +78,9 @@ class JointMap:
       name: label (recorded in the bank).
       joints: SMPL joint name -> BVH joint name (missing SMPL joints stay identity).
       rest: "tpose" (zero pose = SMPL T-pose) or "construct" (build it, see module doc).
-      twist: SMPL joint name -> (local axis (3,), world direction (3,)) twist rules.
+      twist: SMPL joint name -> (local axis (3,), world direction (3,)[, local bone axis (3,)]) twist rules: the
+        local axis goes as near the world direction as the bone allows; the bone axis, when given, replaces the
+        bone direction read from the zero pose's joint positions.
       unit: metres per BVH unit, or None to guess from the skeleton size.
       world: (3, 3) rotation from the BVH world to the Y-up SMPL world.
     """
@@ -204,15 +206,44 @@ def load_joint_map(path: str | os.PathLike) -> JointMap:
     twist = {}
     for k, v in d.get("twist", {}).items():
         try:
-            twist[k] = (tuple(float(x) for x in v["local"]), tuple(float(x) for x in v["world"]))
-        except (KeyError, TypeError, ValueError):
-            raise errors.InputError(f"{path}: twist for {k!r} needs 'local' and 'world' 3-vectors") from None
+            rule = (_vec3(v["local"]), _vec3(v["world"]))
+            if v.get("bone") is not None:
+                rule = rule + (_vec3(v["bone"]),)
+            twist[k] = rule
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise errors.InputError(f"{path}: twist for {k!r} needs 'local' and 'world' 3-vectors "
+                                    "(and optionally 'bone')") from None
+        if k not in SMPL:
+            raise errors.InputError(f"{path}: twist for unknown SMPL joint {k!r}")
     rest = d.get("rest", "construct")
     if rest not in ("construct", "tpose"):
         raise errors.InputError(f"{path}: rest must be 'construct' or 'tpose'")
     world = d.get("world", JointMap.world)
     return JointMap(name=d.get("name", os.path.basename(path)), joints=dict(d["joints"]),
                     rest=rest, twist=twist, unit=unit, world=tuple(map(tuple, world)))
+
+
+def _vec3(v) -> tuple:
+    out = tuple(float(x) for x in v)
+    if len(out) != 3 or not all(np.isfinite(out)):
+        raise ValueError("not a 3-vector")
+    return out
+
+
+def joint_map_json(jm: JointMap) -> dict:
+    """A `JointMap` as the JSON object `load_joint_map` reads (for `imupose inspect --write-map`)."""
+    d = {"name": jm.name, "joints": dict(jm.joints), "rest": jm.rest}
+    if jm.unit is not None:
+        d["unit"] = float(jm.unit)
+    if jm.twist:
+        d["twist"] = {}
+        for k, rule in jm.twist.items():
+            r = {"local": [float(x) for x in rule[0]], "world": [float(x) for x in rule[1]]}
+            if len(rule) > 2:
+                r["bone"] = [float(x) for x in rule[2]]
+            d["twist"][k] = r
+    d["world"] = [[float(x) for x in row] for row in jm.world]
+    return d
 
 
 def resolve(skeleton_arg, names) -> JointMap:
@@ -326,7 +357,12 @@ def tpose_reference(sk: bvh_io.BVHSkeleton, jm: JointMap) -> dict[str, np.ndarra
                                     f"{sk.names[j]!r} (zero-length bones)")
         Q = None
         if k in jm.twist:
-            loc, wdir = (np.asarray(v, float) for v in jm.twist[k])
+            loc, wdir = (np.asarray(v, float) for v in jm.twist[k][:2])
+            if len(jm.twist[k]) > 2:  # an explicit bone axis (local), e.g. read off the motion by detection
+                b = _unit(G0[j] @ np.asarray(jm.twist[k][2], float))
+                if b is not None:
+                    bone = b
+                    target = np.asarray(CANONICAL_DIRECTIONS[k], float)
             Fb = _frame(bone, G0[j] @ loc)
             Ft = _frame(target, wdir)
             if Fb is not None and Ft is not None:
