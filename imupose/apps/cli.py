@@ -108,7 +108,7 @@ def _cmd_prepare(a):
 
     summary = bank.prepare(
         a.sources, a.out, fps=a.fps, skeleton=a.skeleton, split=a.split, seed=a.seed,
-        workers=a.workers, progress=not a.json,
+        workers=a.workers, progress=not a.json, on_check_fail=a.on_check_fail,
     )
     for s in summary.get("skipped", []):  # every ignored input is named on stderr, not only in the summary
         print(f"imupose prepare: warning: skipped {s['file']}: {s['reason']}", file=sys.stderr)
@@ -116,6 +116,20 @@ def _cmd_prepare(a):
         _print_json(summary)
     else:
         print(bank.format_summary(summary))
+
+
+def _cmd_inspect(a):
+    from imupose.io import skeleton_report as inspect_lib  # NumPy only
+
+    report = inspect_lib.inspect_file(a.file, skeleton=a.skeleton)
+    if a.write_map:
+        inspect_lib.write_map(report, a.write_map)
+        print(f"imupose inspect: wrote the joint map to {a.write_map} (edit it, then pass --skeleton "
+              f"{a.write_map})", file=sys.stderr)
+    if a.json:
+        _print_json(inspect_lib.as_json(report))
+    else:
+        print(inspect_lib.format_report(report))
 
 
 def _cmd_info(a):
@@ -221,12 +235,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=_fps_or_source, default=60.0,
                    help="target frame rate in Hz, or 'source' to keep the files' capture rate (30 for the Bandai "
                         "sets; all files must share it) (default: %(default)s)")
-    s.add_argument("--skeleton", default="auto", help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file")
+    s.add_argument("--skeleton", default="auto",
+                   help="auto (built-in by joint names, else detected by structure; see `imupose inspect`), "
+                        "bandai|cmu|xsens|smpl, or a joint-map JSON file")
+    s.add_argument("--on-check-fail", default="skip", choices=["skip", "keep"],
+                   help="a file failing the retargeting self-check: skip it or keep it (reported either way)")
     s.add_argument("--split", type=_split, default=(70.0, 20.0, 10.0), help="train,val,test percentages")
     s.add_argument("--seed", type=int, default=0, help="split seed")
     s.add_argument("--workers", type=int, default=0, help="parser processes (0 = one per core)")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
     s.set_defaults(func=_cmd_prepare)
+
+    s = sub.add_parser("inspect", parents=[common], help="the skeleton of a BVH/AMC file: detected joints, joint map, units, up axis, self-check", description="the skeleton of a BVH/AMC file: detected joints, joint map, units, up axis, self-check", formatter_class=_Formatter)
+    s.add_argument("file", help="a .bvh file, or an .amc file with its .asf beside it")
+    s.add_argument("--skeleton", default="auto", help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file")
+    s.add_argument("--write-map", default=None, metavar="MAP.json",
+                   help="write the joint map used to this JSON file, to edit and pass as --skeleton")
+    s.add_argument("--json", action="store_true", help="print the report as JSON")
+    s.set_defaults(func=_cmd_inspect)
 
     s = sub.add_parser("info", parents=[common], help="summary of an existing motion bank", description="summary of an existing motion bank", formatter_class=_Formatter)
     s.add_argument("bank", help="motion bank directory (from `imupose prepare`)")
@@ -313,9 +339,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_predict)
 
-    s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH", description="the pose in 3D in the browser: a prediction, AMASS npz or BVH", formatter_class=_Formatter)
-    s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz or a .bvh")
-    s.add_argument("--truth", default=None, help="overlay: a .bvh or AMASS .npz file, or a motion bank directory (default: none)")
+    s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz, BVH or AMC", description="the pose in 3D in the browser: a prediction, AMASS npz, BVH or AMC", formatter_class=_Formatter)
+    s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz, a .bvh or an .amc (its .asf beside it)")
+    s.add_argument("--truth", default=None, help="overlay: a .bvh, .amc or AMASS .npz file, or a motion bank directory (default: none)")
     s.add_argument("--truth-clip", default=None, help="--truth BANK: clip index or part of its name (default 0)")
     s.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default 0: a free port)")
     s.set_defaults(func=_cmd_view)

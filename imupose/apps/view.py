@@ -88,16 +88,16 @@ def _arrays(path: pathlib.Path) -> dict:
 
 
 def load_clip(path) -> Clip:
-    """A prediction (`imupose predict` .npz/.json), an AMASS-layout .npz, or a BVH file as a `Clip`."""
+    """A prediction (`imupose predict` .npz/.json), an AMASS-layout .npz, or a BVH or AMC file as a `Clip`."""
     p = pathlib.Path(path)
     if not p.is_file():
         raise InputError(f"{p}: file not found")
-    if p.suffix.lower() == ".bvh":
+    if p.suffix.lower() in (".bvh", ".amc"):
         m = mocap.read_motion(p)
         trans = np.zeros((m.num_frames, 3), np.float32) if m.trans is None else m.trans
         return clip_from_rotations(p.name, m.rot, trans, m.fps)
     if p.suffix.lower() not in (".npz", ".json"):
-        raise InputError(f"{p}: expected a prediction (.npz/.json) or a .bvh file")
+        raise InputError(f"{p}: expected a prediction (.npz/.json), a .bvh or an .amc file")
     a = _arrays(p)
     sigma = a.get("sigma")
     if "poses" in a and "trans" in a:
@@ -118,7 +118,7 @@ def load_clip(path) -> Clip:
 
 
 def load_truth(spec, clip: str | None = None) -> Clip:
-    """--truth: a BVH or AMASS .npz file, or a motion bank directory (`clip`: index or name substring)."""
+    """--truth: a BVH, AMC or AMASS .npz file, or a motion bank directory (`clip`: index or name substring)."""
     p = pathlib.Path(spec)
     if p.is_dir():
         b = bank_lib.Bank(p)

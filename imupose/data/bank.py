@@ -37,7 +37,7 @@ import numpy as np
 from imupose.core import errors, fileio, limits, smpl
 from imupose.data.batch import RawBatch
 from imupose.geometry import rotations_np
-from imupose.io import archives, mocap
+from imupose.io import archives, mocap, retarget_check
 from imupose.io.motion import Motion
 
 FORMAT_VERSION = 1
@@ -55,11 +55,14 @@ def _max_angles(q: np.ndarray) -> np.ndarray:
 
 
 def _work(args):
-    name, data, skeleton, fps = args
+    name, data, skeleton, fps, companion, on_check_fail = args
     try:
-        q, trans, src_fps, skel = mocap.convert(name, data, skeleton, fps)
+        q, trans, src_fps, skel, check = mocap.convert_checked(name, data, skeleton, fps, companion)
+        if check is not None and not check.ok and on_check_fail == "skip":
+            return name, check.reason(), None
         q = q.astype(np.float32)
-        return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q))
+        return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q),
+                            None if check is None else check.summary())
     except errors.InputError as e:
         msg = str(e)
         prefix = f"{name}: "
@@ -136,7 +139,7 @@ def split_key(name: str) -> str:
     return os.path.basename(name)
 
 
-def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
+def _cache_key(paths: list[str], fps, skeleton, split, seed, on_check_fail="skip") -> str:
     h = hashlib.sha256()
     files = []
     for p in paths:
@@ -150,6 +153,8 @@ def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
             skel = ["file", hashlib.sha256(f.read()).hexdigest()]
     settings = {"v": FORMAT_VERSION, "files": files, "fps": "source" if fps is None else float(fps), "skeleton": skel,
                 "split": [float(x) for x in split], "seed": int(seed), "flag": FLAG_ANGLE_DEG}
+    if on_check_fail != "skip":  # the default leaves the keys of existing banks as they were
+        settings["on_check_fail"] = on_check_fail
     h.update(json.dumps(settings, sort_keys=True).encode())
     return h.hexdigest()
 
@@ -163,7 +168,7 @@ def _progress(total_hint: int | None, enabled: bool):
 
 
 def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70, 20, 10), seed: int = 0,
-            workers: int = 0, progress: bool = True) -> dict:
+            workers: int = 0, progress: bool = True, on_check_fail: str = "skip") -> dict:
     """Reads mocap files, retargets to SMPL-24, resamples to `fps` and writes a bank to `out`.
 
     Args:
@@ -177,6 +182,9 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
       seed: split seed.
       workers: parser processes; 0 = one per CPU, 1 = in this process.
       progress: show a progress bar on a terminal.
+      on_check_fail: "skip" or "keep" a file that fails the retargeting self-check (`io.retarget_check`); either
+        way it is reported (meta.json "retarget_check"). Skipping happens before the split, so no other clip's
+        split changes.
 
     Returns:
       {"sequences", "frames", "fps", "split": {"train", "val", "test"}, "skipped": [{"file",
@@ -195,7 +203,9 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     if not paths:
         raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
     skel = mocap.check_skeleton(skeleton)
-    key = _cache_key(paths, fps, skeleton, split, seed)
+    if on_check_fail not in ("skip", "keep"):
+        raise errors.InputError(f"--on-check-fail: 'skip' or 'keep', got {on_check_fail!r}")
+    key = _cache_key(paths, fps, skeleton, split, seed, on_check_fail)
     meta_path = os.path.join(out, "meta.json")
     if os.path.isfile(meta_path):
         try:
@@ -211,7 +221,7 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     _remove_stale_temporaries(parent)
     tmp = tempfile.mkdtemp(prefix=f".bank-tmp-{os.getpid()}-", dir=parent)
     try:
-        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress)
+        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, on_check_fail)
         meta["cache_key"] = key
         meta["settings"]["skeleton"] = (os.fspath(skeleton) if isinstance(skeleton, (str, os.PathLike))
                                         else getattr(skeleton, "name", str(skeleton)))
@@ -229,6 +239,10 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary = Bank(out).summary()
+    kept = meta["retarget_check"]["failed_kept"]
+    if progress and kept:
+        print(f"imupose prepare: warning: {len(kept)} sequence(s) failed the retargeting self-check and were kept "
+              f"(--on-check-fail keep; listed in {meta_path})", file=sys.stderr)
     if progress and meta["flagged"]:
         print(f"imupose prepare: {len(meta['flagged'])} sequence(s) have a joint rotated beyond "
               f"{FLAG_ANGLE_DEG:.0f} deg (listed in {meta_path})", file=sys.stderr)
@@ -285,7 +299,7 @@ def _replaceable(out: str) -> bool:
         return False
 
 
-def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
+def _results(members, skel, fps, workers: int, on_check_fail: str = "skip") -> Iterator[tuple]:
     """Yields (name, reason|None, payload|None) in input order, parsing in a process pool."""
     if workers == 0:
         workers = os.cpu_count() or 1
@@ -294,7 +308,7 @@ def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
             if isinstance(m, archives.Skipped):
                 yield m.name, m.reason, None
             else:
-                yield _work((m.name, m.data, skel, fps))
+                yield _work((m.name, m.data, skel, fps, m.companion, on_check_fail))
         return
     # 'spawn': the caller may have initialised JAX (threads), which must never be forked.
     ctx = multiprocessing.get_context("spawn")
@@ -305,7 +319,7 @@ def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
             if isinstance(m, archives.Skipped):
                 pending.append(m)
             else:
-                pending.append(pool.apply_async(_work, ((m.name, m.data, skel, fps),)))
+                pending.append(pool.apply_async(_work, ((m.name, m.data, skel, fps, m.companion, on_check_fail),)))
             while len(pending) > max_inflight or (pending and isinstance(pending[0], archives.Skipped)):
                 yield _resolve(pending.popleft())
         while pending:
@@ -318,24 +332,26 @@ def _resolve(item):
     return item.get()
 
 
-def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
+def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, on_check_fail="skip") -> dict:
     qw = _NpyAppender(os.path.join(tmp, "quat.npy"), np.float32, (24, 4))
     tw = _NpyAppender(os.path.join(tmp, "trans.npy"), np.float32, (3,))
     seqs, skipped, index, maxang = [], [], [], []
     bar = _progress(None, progress)
     try:
-        for name, reason, payload in _results(archives.iter_members(paths), skel, fps, workers):
+        for name, reason, payload in _results(archives.iter_members(paths), skel, fps, workers, on_check_fail):
             if bar is not None:
                 bar.update(1)
             if payload is None:
                 skipped.append({"file": name, "reason": reason})
                 continue
-            q, trans, src_fps, skel_name, ang = payload
+            q, trans, src_fps, skel_name, ang, check = payload
             index.append((qw.rows, q.shape[0]))
             qw.append(q)
             tw.append(trans)
             maxang.append(ang)
             seqs.append({"name": name, "source_fps": src_fps, "skeleton": skel_name})
+            if check is not None:
+                seqs[-1]["retarget_check"] = check
     finally:
         if bar is not None:
             bar.close()
@@ -371,7 +387,18 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
         "sequences": seqs, "skipped": skipped,
         "joint_max_angle_deg": {n: round(float(a), 2) for n, a in zip(smpl.JOINT_NAMES, ang.max(axis=0))},
         "flag_threshold_deg": FLAG_ANGLE_DEG, "flagged": flagged,
+        "retarget_check": _check_report(seqs, skipped, on_check_fail),
     }
+
+
+def _check_report(seqs, skipped, on_check_fail) -> dict:
+    """The self-check's per-file outcome for meta.json (the per-sequence details sit in "sequences")."""
+    return {"on_fail": on_check_fail, "position_tol": retarget_check.POSITION_TOL,
+            "hinge_tol": retarget_check.HINGE_TOL,
+            "checked": sum("retarget_check" in s for s in seqs),
+            "failed_kept": [s["name"] for s in seqs if not s.get("retarget_check", {}).get("ok", True)],
+            "failed_skipped": [s["file"] for s in skipped
+                               if str(s["reason"]).startswith("retarget self-check failed")]}
 
 
 # --- reading banks -----------------------------------------------------------------------------

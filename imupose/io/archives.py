@@ -19,23 +19,28 @@ import zipfile
 from collections.abc import Iterator
 
 from imupose.core import errors, limits
+from imupose.io import asf_amc
 
 PARSE_FACTOR = 5  # peak memory of parsing a member, in multiples of its size (text, tokens, arrays)
 
-MOTION_SUFFIXES = (".bvh", ".npz")
+MOTION_SUFFIXES = (".bvh", ".npz", ".amc")
+SKELETON_SUFFIX = ".asf"  # an AMC's skeleton (see `imupose.io.asf_amc.asf_candidates`)
 _TAR_SUFFIXES = (".tar", ".tar.gz", ".tgz", ".tar.xz", ".txz", ".tar.bz2")
 
 
 @dataclasses.dataclass(frozen=True)
 class Member:
-    """One motion file: a readable name ("archive.tar.xz:data/x.bvh" or a path) and its bytes."""
+    """One motion file: a readable name ("archive.tar.xz:data/x.bvh" or a path) and its bytes; an AMC carries its
+    ASF skeleton as `companion` (name, bytes)."""
 
     name: str
     data: bytes
+    companion: tuple[str, bytes] | None = None
 
     @property
     def kind(self) -> str:
-        return "npz" if self.name.lower().endswith(".npz") else "bvh"
+        low = self.name.lower()
+        return "npz" if low.endswith(".npz") else "amc" if low.endswith(".amc") else "bvh"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +57,7 @@ def is_archive(path: str) -> bool:
 
 
 def is_motion(name: str) -> bool:
-    """A .bvh or .npz file, except AMASS's per-subject `shape.npz` (betas only, no motion)."""
+    """A .bvh, .amc or .npz file, except AMASS's per-subject `shape.npz` (betas only, no motion)."""
     low = name.lower()
     return low.endswith(MOTION_SUFFIXES) and posixpath.basename(low.replace("\\", "/")) != "shape.npz"
 
@@ -88,6 +93,7 @@ def _tar_kind(ti: tarfile.TarInfo) -> str:
 
 def _iter_tar(path: str) -> Iterator[Member | Skipped]:
     total = 0
+    pairing = _AmcPairing()
     try:
         # "r|*": streaming mode, one pass over the (possibly compressed) stream, no seeking.
         with tarfile.open(path, mode="r|*") as tf:
@@ -97,7 +103,7 @@ def _iter_tar(path: str) -> Iterator[Member | Skipped]:
                 if not ti.isfile():
                     yield Skipped(f"{path}:{ti.name}", f"not a regular file (a {_tar_kind(ti)})")
                     continue
-                if not is_motion(ti.name):
+                if not (is_motion(ti.name) or is_skeleton(ti.name)):
                     continue
                 safe = safe_member_name(ti.name)
                 if safe is None:
@@ -109,7 +115,8 @@ def _iter_tar(path: str) -> Iterator[Member | Skipped]:
                     continue
                 total += ti.size
                 f = tf.extractfile(ti)
-                yield Member(f"{path}:{safe}", f.read() if f is not None else b"")
+                yield from pairing.add(path, safe, f.read() if f is not None else b"")
+            yield from pairing.finish(path)
     except (tarfile.TarError, OSError, EOFError) as e:
         yield Skipped(path, f"cannot read archive ({type(e).__name__}: {e})")
     except Exception as e:  # lzma.LZMAError, zlib.error: truncated/corrupt compressed streams
@@ -118,6 +125,7 @@ def _iter_tar(path: str) -> Iterator[Member | Skipped]:
 
 def _iter_zip(path: str) -> Iterator[Member | Skipped]:
     total = 0
+    pairing = _AmcPairing()
     try:
         with zipfile.ZipFile(path) as zf:
             for zi in zf.infolist():
@@ -129,7 +137,7 @@ def _iter_zip(path: str) -> Iterator[Member | Skipped]:
                             0o140000: "socket"}.get(mode, "special member")
                     yield Skipped(f"{path}:{zi.filename}", f"not a regular file (a {kind})")
                     continue
-                if not is_motion(zi.filename):
+                if not (is_motion(zi.filename) or is_skeleton(zi.filename)):
                     continue
                 safe = safe_member_name(zi.filename)
                 if safe is None:
@@ -141,11 +149,61 @@ def _iter_zip(path: str) -> Iterator[Member | Skipped]:
                     continue
                 total += zi.file_size
                 try:
-                    yield Member(f"{path}:{safe}", zf.read(zi))
+                    data = zf.read(zi)
                 except Exception as e:
                     yield Skipped(f"{path}:{safe}", f"cannot read member ({e})")
+                    continue
+                yield from pairing.add(path, safe, data)
+            yield from pairing.finish(path)
     except (zipfile.BadZipFile, OSError) as e:
         yield Skipped(path, f"cannot read archive ({type(e).__name__}: {e})")
+
+
+def is_skeleton(name: str) -> bool:
+    return name.lower().endswith(SKELETON_SUFFIX)
+
+
+class _AmcPairing:
+    """Gives each AMC member of an archive its ASF (`asf_amc.asf_candidates`); an AMC that comes before its ASF in
+    archive order waits (in memory) until the ASF arrives or the archive ends."""
+
+    def __init__(self):
+        self.asfs: dict[str, bytes] = {}
+        self.waiting: list[tuple[str, bytes]] = []
+
+    def add(self, path: str, safe: str, data: bytes) -> Iterator[Member]:
+        if is_skeleton(safe):
+            self.asfs[safe] = data
+            still = []
+            for name, amc in self.waiting:
+                hit = asf_amc.asf_candidates(name, list(self.asfs))
+                if hit is not None and posixpath.basename(hit).lower() == _subject_asf(name):
+                    yield Member(f"{path}:{name}", amc, (f"{path}:{hit}", self.asfs[hit]))
+                else:
+                    still.append((name, amc))
+            self.waiting = still
+        elif safe.lower().endswith(".amc"):
+            hit = asf_amc.asf_candidates(safe, list(self.asfs))
+            if hit is not None and posixpath.basename(hit).lower() == _subject_asf(safe):
+                yield Member(f"{path}:{safe}", data, (f"{path}:{hit}", self.asfs[hit]))
+            else:
+                self.waiting.append((safe, data))
+        else:
+            yield Member(f"{path}:{safe}", data)
+
+    def finish(self, path: str) -> Iterator[Member | Skipped]:
+        for name, amc in self.waiting:
+            hit = asf_amc.asf_candidates(name, list(self.asfs))
+            if hit is None:
+                yield Skipped(f"{path}:{name}", f"no ASF skeleton for this AMC in the archive (expected "
+                                                f"{_subject_asf(name)} beside it)")
+            else:
+                yield Member(f"{path}:{name}", amc, (f"{path}:{hit}", self.asfs[hit]))
+        self.waiting = []
+
+
+def _subject_asf(amc_name: str) -> str:
+    return posixpath.basename(amc_name).split("_", 1)[0].rsplit(".", 1)[0].lower() + ".asf"
 
 
 def _read_file(path: str) -> Member | Skipped:
@@ -153,8 +211,16 @@ def _read_file(path: str) -> Member | Skipped:
         problem = _size_problem(os.path.getsize(path), 0)
         if problem:
             return Skipped(path, f"too large ({problem})")
+        companion = None
+        if path.lower().endswith(".amc"):
+            try:
+                asf = asf_amc.asf_for(path)
+            except errors.InputError as e:
+                return Skipped(path, str(e).removeprefix(f"{path}: "))
+            with open(asf, "rb") as f:
+                companion = (asf, f.read())
         with open(path, "rb") as f:
-            return Member(path, f.read())
+            return Member(path, f.read(), companion)
     except OSError as e:
         return Skipped(path, f"cannot read ({e.strerror or e})")
 
@@ -185,11 +251,11 @@ def list_sources(sources) -> list[str]:
 
 
 def iter_members(sources) -> Iterator[Member | Skipped]:
-    """Yields every motion file (BVH/npz) in `sources` (paths, directories, archives)."""
+    """Yields every motion file (BVH/AMC/npz) in `sources` (paths, directories, archives); an AMC comes with its ASF."""
     for path in list_sources(sources):
         if is_archive(path):
             yield from (_iter_zip(path) if path.lower().endswith(".zip") else _iter_tar(path))
         elif is_motion(path):
             yield _read_file(path)
         else:
-            yield Skipped(path, "not a .bvh, .npz or archive file")
+            yield Skipped(path, "not a .bvh, .amc, .npz or archive file")

@@ -1,4 +1,4 @@
-"""One mocap file (BVH or AMASS npz) -> an SMPL-24 `Motion`: parse, retarget, resample."""
+"""One mocap file (BVH, ASF/AMC or AMASS npz) -> an SMPL-24 `Motion`: parse, retarget, self-check, resample."""
 
 from __future__ import annotations
 
@@ -8,20 +8,37 @@ import numpy as np
 
 from imupose.core import errors, fileio, limits
 from imupose.geometry import rotations_np
-from imupose.io import amass, bvh, retarget, skeleton_detect
+from imupose.io import amass, asf_amc, bvh, retarget, retarget_check, skeleton_detect
 from imupose.io.motion import Motion
 
 
-def convert(name: str, data: bytes, skeleton, fps: float | None):
-    """One member -> (quat (T, 24, 4) float64, trans (T, 3), source fps, skeleton name)."""
+def parse_skeletal(name: str, data: bytes, companion: tuple[str, bytes] | None = None) -> bvh.BVHData:
+    """A BVH member, or an AMC member with its ASF (`companion` = (name, bytes); looked up beside the file on disk
+    when None), as `BVHData`."""
+    if name.lower().endswith(".amc"):
+        if companion is None:
+            asf = asf_amc.asf_for(name)
+            companion = (asf, fileio.read_bytes(asf))
+        return asf_amc.parse_asf_amc(companion[1], data, name=name, asf_name=companion[0])
+    return bvh.parse_bvh(data, name=name)
+
+
+def convert_checked(name: str, data: bytes, skeleton, fps: float | None, companion=None):
+    """One member -> (quat (T, 24, 4) float64, trans (T, 3), source fps, skeleton name, self-check or None).
+
+    The self-check (`retarget_check.check`, on the source frames) runs for skeletal files; AMASS files have none.
+    """
+    check = None
     if name.lower().endswith(".npz"):
         m = amass.read_amass(data, name=name)
         rot, trans, src_fps, skel = m.rot, m.trans, m.fps, "amass"
     else:
-        d = bvh.parse_bvh(data, name=name)
+        d = parse_skeletal(name, data, companion)
         jm = skeleton_detect.resolve(skeleton, d)
         rot, trans = retarget.retarget(d, jm)
         src_fps, skel = d.fps, jm.name
+        if np.all(np.isfinite(rot)):
+            check = retarget_check.check(d, jm, rot)
     if not (np.all(np.isfinite(rot)) and np.all(np.isfinite(trans))):
         raise errors.InputError(f"{name}: NaN values after retargeting")
     q = rotations_np.matrix_to_quat(rot)
@@ -30,7 +47,12 @@ def convert(name: str, data: bytes, skeleton, fps: float | None):
         limits.check_resample(q.shape[0], src_fps, fps, q[0].nbytes + 24, name)
         q = rotations_np.resample_quats(q, src_fps, fps)
         trans = rotations_np.resample_linear(trans, src_fps, fps)
-    return q, trans, float(src_fps), skel
+    return q, trans, float(src_fps), skel, check
+
+
+def convert(name: str, data: bytes, skeleton, fps: float | None, companion=None):
+    """One member -> (quat (T, 24, 4) float64, trans (T, 3), source fps, skeleton name)."""
+    return convert_checked(name, data, skeleton, fps, companion)[:4]
 
 
 def _named(name: str, e: Exception) -> errors.InputError:
@@ -38,14 +60,14 @@ def _named(name: str, e: Exception) -> errors.InputError:
     return errors.InputError(msg if msg.startswith(name) else f"{name}: {msg}")
 
 
-def load_motion(name: str, data: bytes, skeleton="auto", fps: float | None = None) -> Motion:
-    """Reads one BVH/npz file's bytes into a `Motion`, resampled to `fps` when given.
+def load_motion(name: str, data: bytes, skeleton="auto", fps: float | None = None, companion=None) -> Motion:
+    """Reads one BVH/AMC/npz file's bytes into a `Motion`, resampled to `fps` when given.
 
     Raises:
       InputError: any problem with the file (the message starts with `name`).
     """
     try:
-        q, trans, src_fps, _ = convert(name, data, skeleton, fps)
+        q, trans, src_fps, _ = convert(name, data, skeleton, fps, companion)
     except errors.InputError as e:
         raise _named(name, e) from None
     return Motion(rot=rotations_np.quat_to_matrix(q).astype(np.float32), fps=float(fps or src_fps),
@@ -53,8 +75,8 @@ def load_motion(name: str, data: bytes, skeleton="auto", fps: float | None = Non
 
 
 def read_motion(path, skeleton="auto", fps: float | None = None) -> Motion:
-    """Reads a .bvh (retargeted, see `imupose.io.retarget`) or AMASS .npz file as an SMPL-24 `Motion`,
-    resampled to `fps` by slerp when given.
+    """Reads a .bvh or .amc (retargeted, see `imupose.io.retarget`; an AMC's ASF is found beside it, see
+    `imupose.io.asf_amc`) or AMASS .npz file as an SMPL-24 `Motion`, resampled to `fps` by slerp when given.
 
     Raises:
       InputError: unreadable/malformed file, unknown skeleton (the message starts with the path).

@@ -391,19 +391,20 @@ def detect(data: bvh_io.BVHData) -> Detection:
     fwd = _forward(Pw, Gw, sk, limbs["legs"], upv)
     legs = _assign_sides(Pw, limbs["legs"], "hip", fwd, upv, names, notes, "legs")
     arms = _assign_sides(Pw, limbs["arms"], "shoulder", fwd, upv, names, notes, "arms")
-    joints = {k: names[j] for k, j in trunk.items()}
+    found = {k: names[j] for k, j in trunk.items()}
     for side, leg in legs.items():
         for part, j in leg.items():
-            joints[f"{side}_{part}"] = names[j]
+            found[f"{side}_{part}"] = names[j]
     for side, arm in arms.items():
         for part, j in arm.items():
-            joints[f"{side}_{part}"] = names[j]
+            found[f"{side}_{part}"] = names[j]
+    joints = {k: found[k] for k in smpl.JOINT_NAMES if k in found}
     # Units from the body's size in the motion (the zero pose may be folded up).
     mid = Pw[len(Pw) // 2]
     ext = float(np.max(np.linalg.norm(mid[:, None] - mid[None], axis=-1)))
     unit = retarget._guess_unit(np.concatenate([mid[:1], mid[:1] + [[0.0, ext, 0.0]]]))
     wt = tuple(map(tuple, W))
-    base = retarget.JointMap("auto", joints, rest="tpose", unit=unit, world=wt)
+    base = retarget.JointMap("detected", joints, rest="tpose", unit=unit, world=wt)
     idx = {k: sk.index(b) for k, b in joints.items()}
     if _is_tpose(sk, base, idx):
         jm = base
@@ -573,9 +574,6 @@ def _twists(Gw, Pw, idx: dict, notes: list) -> dict:
 def resolve(skeleton, data: bvh_io.BVHData) -> retarget.JointMap:
     """The joint map for a `--skeleton` value and a parsed file: 'auto' detects (built-in or by structure)."""
     if skeleton in (None, "auto"):
-        return detect(data).joint_map
+        jm = builtin_for(data.skeleton.names)  # the common case, without forward kinematics
+        return jm if jm is not None else detect(data).joint_map
     return retarget.resolve(skeleton, data.skeleton.names)
-
-
-def smpl_parent_name(k: str) -> str:
-    return smpl.JOINT_NAMES[smpl.PARENTS[smpl.JOINT_NAMES.index(k)]]
