@@ -490,21 +490,31 @@ def _is_tpose(sk, jm, idx) -> bool:
     return float((P0[idx["left_hip"]] - P0[idx["right_hip"]])[0]) > 0
 
 
-def _hinge(Gw, parent: int, child: int):
-    """Mean flexion axis (unit, in the child's frame = the parent's) of child relative to parent, or None."""
-    R = np.swapaxes(Gw[:, parent], -1, -2) @ Gw[:, child]
-    rv = _rotvec(R)
+def _hinge(Gw, Pw, parent: int, child: int, end: int):
+    """The flexion axis of the joint between `parent` and `child` (a hinge like the knee), as (axis in the parent's
+    frame, axis in the child's frame), signed so that flexion is a positive rotation; None if it never bends.
+
+    The frames' zero-pose offset is unknown, so the axis comes from rotations between frames: relative to the
+    straightest frame (parent and child bones most nearly in line, `end` the joint at the child bone's far end),
+    R(t) = Rrel(t) Rrel(t0)^T turns about the hinge axis in the parent's frame by the flexion since t0.
+    """
+    Rrel = np.swapaxes(Gw[:, parent], -1, -2) @ Gw[:, child]
+    u = _unit(Pw[:, child] - Pw[:, parent])
+    v = _unit(Pw[:, end] - Pw[:, child])
+    bend = np.arccos(np.clip(np.einsum("ti,ti->t", u, v), -1.0, 1.0))
+    t0 = int(np.argmin(bend))
+    rv = _rotvec(Rrel @ np.swapaxes(Rrel[t0], -1, -2))
     ang = np.linalg.norm(rv, axis=-1)
     bent = ang > np.deg2rad(HINGE_MIN_DEG)
     if int(bent.sum()) < HINGE_MIN_FRAMES:
         return None
-    # Principal axis of the bent frames' rotation vectors, signed so the mean bend is positive.
     v = rv[bent]
     _, _, vt = np.linalg.svd(v, full_matrices=False)
     a = vt[0]
     if float(np.sum(v @ a)) < 0:
         a = -a
-    return a
+    a_child = np.mean(np.einsum("tji,j->ti", Rrel, a), axis=0)
+    return a, a_child / np.linalg.norm(a_child)
 
 
 def _median_local(Gw, j: int, world_vecs: np.ndarray):
@@ -525,9 +535,13 @@ def _twists(Gw, Pw, idx: dict, notes: list) -> dict:
         c = retarget._CHAIN_CHILD.get(k)
         while c is not None and c not in idx:
             c = retarget._CHAIN_CHILD.get(c)
-        if c is None:
-            return None
-        return _median_local(Gw, j, Pw[:, idx[c]] - Pw[:, j])
+        if c is not None:
+            return _median_local(Gw, j, Pw[:, idx[c]] - Pw[:, j])
+        p = smpl.JOINT_NAMES[smpl.PARENTS[smpl.JOINT_NAMES.index(k)]]
+        if k in ("head", "left_wrist", "right_wrist") and p in idx:
+            # The end of a chain (eyes, fingers below): the incoming bone, which has the same T-pose direction.
+            return _median_local(Gw, j, Pw[:, j] - Pw[:, idx[p]])
+        return None
 
     def put(k, lateral_local, world_dir):
         if k not in idx or lateral_local is None:
@@ -546,24 +560,24 @@ def _twists(Gw, Pw, idx: dict, notes: list) -> dict:
             put(k, _median_local(Gw, idx[k], lat), (1.0, 0.0, 0.0))
     up = np.broadcast_to([0.0, 1.0, 0.0], (T, 3))
     for side in ("left", "right"):
-        knee = _hinge(Gw, idx[f"{side}_hip"], idx[f"{side}_knee"])
+        knee = _hinge(Gw, Pw, idx[f"{side}_hip"], idx[f"{side}_knee"], idx[f"{side}_ankle"])
         if knee is None:
             notes.append(f"{side} knee never bends {HINGE_MIN_DEG:g} deg: its twist is the zero pose's")
         else:
-            put(f"{side}_hip", knee, (1.0, 0.0, 0.0))
-            put(f"{side}_knee", knee, (1.0, 0.0, 0.0))
-            axis_w = np.einsum("tij,j->ti", Gw[:, idx[f"{side}_knee"]], knee)
+            put(f"{side}_hip", knee[0], (1.0, 0.0, 0.0))
+            put(f"{side}_knee", knee[1], (1.0, 0.0, 0.0))
+            axis_w = np.einsum("tij,j->ti", Gw[:, idx[f"{side}_knee"]], knee[1])
             for k in ("ankle", "foot"):
                 if f"{side}_{k}" in idx:
                     put(f"{side}_{k}", _median_local(Gw, idx[f"{side}_{k}"], axis_w), (1.0, 0.0, 0.0))
         flex = (0.0, -1.0, 0.0) if side == "left" else (0.0, 1.0, 0.0)
-        elbow = _hinge(Gw, idx[f"{side}_shoulder"], idx[f"{side}_elbow"])
+        elbow = _hinge(Gw, Pw, idx[f"{side}_shoulder"], idx[f"{side}_elbow"], idx[f"{side}_wrist"])
         if elbow is None:
             notes.append(f"{side} elbow never bends {HINGE_MIN_DEG:g} deg: its twist is the zero pose's")
         else:
-            put(f"{side}_shoulder", elbow, flex)
-            put(f"{side}_elbow", elbow, flex)
-            axis_w = np.einsum("tij,j->ti", Gw[:, idx[f"{side}_elbow"]], elbow)
+            put(f"{side}_shoulder", elbow[0], flex)
+            put(f"{side}_elbow", elbow[1], flex)
+            axis_w = np.einsum("tij,j->ti", Gw[:, idx[f"{side}_elbow"]], elbow[1])
             if f"{side}_wrist" in idx:
                 put(f"{side}_wrist", _median_local(Gw, idx[f"{side}_wrist"], axis_w), flex)
         if f"{side}_collar" in idx:
