@@ -358,3 +358,38 @@ def write_smpl_bvh(motion, path: str | os.PathLike, *, order: str = "ZXY") -> No
     body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in frame)
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n" + body + "\n")
+
+
+# --- any skeleton -----------------------------------------------------------------------------
+
+
+def format_bvh(data: BVHData, precision: int = 6) -> str:
+    """`data` (any skeleton, e.g. an ASF/AMC read by `imupose.io.asf_amc`) as BVH text; `parse_bvh` reads it back
+    to the same skeleton and values (to `precision` decimals)."""
+    sk = data.skeleton
+    kids = {j: sk.children(j) for j in range(len(sk.names))}
+    lines = ["HIERARCHY"]
+    order: list[int] = []
+
+    def vec(v):
+        return " ".join(f"{x:.{precision}f}" for x in v)
+
+    def emit(j, depth):
+        order.append(j)
+        ind = "\t" * depth
+        lines.append(f"{ind}{'ROOT' if sk.parents[j] < 0 else 'JOINT'} {sk.names[j]}")
+        lines.append(f"{ind}{{")
+        lines.append(f"{ind}\tOFFSET {vec(sk.offsets[j])}")
+        lines.append(f"{ind}\tCHANNELS {len(sk.channels[j])}" + "".join(f" {c}" for c in sk.channels[j]))
+        for c in kids[j]:
+            emit(c, depth + 1)
+        if sk.has_end_site[j]:
+            lines.extend([f"{ind}\tEnd Site", f"{ind}\t{{", f"{ind}\t\tOFFSET {vec(sk.end_sites[j])}", f"{ind}\t}}"])
+        lines.append(f"{ind}}}")
+
+    emit(0, 0)
+    if order != list(range(len(sk.names))):
+        raise ValueError("format_bvh: joints must be in depth-first order (as parse_bvh returns them)")
+    lines += ["MOTION", f"Frames: {data.num_frames}", f"Frame Time: {data.frame_time:.8f}"]
+    lines += [" ".join(f"{v:.{precision}f}" for v in row) for row in data.values]
+    return "\n".join(lines) + "\n"

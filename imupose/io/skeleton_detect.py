@@ -494,27 +494,22 @@ def _hinge(Gw, Pw, parent: int, child: int, end: int):
     """The flexion axis of the joint between `parent` and `child` (a hinge like the knee), as (axis in the parent's
     frame, axis in the child's frame), signed so that flexion is a positive rotation; None if it never bends.
 
-    The frames' zero-pose offset is unknown, so the axis comes from rotations between frames: relative to the
-    straightest frame (parent and child bones most nearly in line, `end` the joint at the child bone's far end),
-    R(t) = Rrel(t) Rrel(t0)^T turns about the hinge axis in the parent's frame by the flexion since t0.
+    Geometric, so a twist about the bones (forearm pronation) and the frames' zero-pose offsets do not enter: in the
+    frames bent more than HINGE_MIN_DEG, the axis is parent bone x child bone (`end` is the joint at the child
+    bone's far end), which points along +x for a knee bending backwards and along -y / +y for a left / right elbow
+    bending forwards, SMPL's flexion axes; the median of its direction in each frame.
     """
-    Rrel = np.swapaxes(Gw[:, parent], -1, -2) @ Gw[:, child]
     u = _unit(Pw[:, child] - Pw[:, parent])
     v = _unit(Pw[:, end] - Pw[:, child])
-    bend = np.arccos(np.clip(np.einsum("ti,ti->t", u, v), -1.0, 1.0))
-    t0 = int(np.argmin(bend))
-    rv = _rotvec(Rrel @ np.swapaxes(Rrel[t0], -1, -2))
-    ang = np.linalg.norm(rv, axis=-1)
-    bent = ang > np.deg2rad(HINGE_MIN_DEG)
+    n = np.cross(u, v)
+    s = np.linalg.norm(n, axis=-1)
+    bent = s > np.sin(np.deg2rad(HINGE_MIN_DEG))
     if int(bent.sum()) < HINGE_MIN_FRAMES:
         return None
-    v = rv[bent]
-    _, _, vt = np.linalg.svd(v, full_matrices=False)
-    a = vt[0]
-    if float(np.sum(v @ a)) < 0:
-        a = -a
-    a_child = np.mean(np.einsum("tji,j->ti", Rrel, a), axis=0)
-    return a, a_child / np.linalg.norm(a_child)
+    aw = n[bent] / s[bent, None]
+    a_parent = np.median(np.einsum("tji,tj->ti", Gw[bent, parent], aw), axis=0)
+    a_child = np.median(np.einsum("tji,tj->ti", Gw[bent, child], aw), axis=0)
+    return a_parent / np.linalg.norm(a_parent), a_child / np.linalg.norm(a_child)
 
 
 def _median_local(Gw, j: int, world_vecs: np.ndarray):
