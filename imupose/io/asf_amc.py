@@ -106,8 +106,8 @@ class ASF:
             elif section == "bonedata":
                 if key == "begin":
                     bone = {"dof": [], "direction": np.zeros(3), "length": 0.0, "axis": np.zeros(3), "order": "XYZ"}
-                elif key == "end":
-                    if bone is None or "name" not in bone:
+                elif key == "end" and bone is not None:
+                    if "name" not in bone:
                         raise _err(name, "malformed ASF: a bone without a name")
                     if bone["name"] in self.bones or bone["name"] == "root":
                         raise _err(name, f"malformed ASF: duplicate bone {bone['name']!r}")
