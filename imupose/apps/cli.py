@@ -237,20 +237,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "sets; all files must share it) (default: %(default)s)")
     s.add_argument("--skeleton", default="auto",
                    help="auto (built-in by joint names, else detected by structure; see `imupose inspect`), "
-                        "bandai|cmu|xsens|smpl, or a joint-map JSON file")
-    s.add_argument("--on-check-fail", default="skip", choices=["skip", "keep"],
-                   help="a file failing the retargeting self-check: skip it or keep it (reported either way)")
+                        "bandai|cmu|xsens|smpl, or a joint-map JSON file (default: %(default)s)")
+    s.add_argument("--on-check-fail", default="auto", choices=["auto", "skip", "keep"],
+                   help="a file failing the retargeting self-check: skip it, keep it, or auto: skip it unless a "
+                        "built-in map (bandai|cmu|xsens|smpl) retargeted it; reported in meta.json either way "
+                        "(default: %(default)s)")
     s.add_argument("--split", type=_split, default=(70.0, 20.0, 10.0), help="train,val,test percentages")
     s.add_argument("--seed", type=int, default=0, help="split seed")
     s.add_argument("--workers", type=int, default=0, help="parser processes (0 = one per core)")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
     s.set_defaults(func=_cmd_prepare)
 
-    s = sub.add_parser("inspect", parents=[common], help="the skeleton of a BVH/AMC file: detected joints, joint map, units, up axis, self-check", description="the skeleton of a BVH/AMC file: detected joints, joint map, units, up axis, self-check", formatter_class=_Formatter)
+    s = sub.add_parser("inspect", parents=[common], help="the skeleton of a BVH/AMC file: joint map, units, up axis, self-check", description="the skeleton of a BVH/AMC file: joint map, units, up axis, self-check", formatter_class=_Formatter)
     s.add_argument("file", help="a .bvh file, or an .amc file with its .asf beside it")
-    s.add_argument("--skeleton", default="auto", help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file")
+    s.add_argument("--skeleton", default="auto",
+                   help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file (default: %(default)s)")
     s.add_argument("--write-map", default=None, metavar="MAP.json",
-                   help="write the joint map used to this JSON file, to edit and pass as --skeleton")
+                   help="write the joint map used to this JSON file, to edit and pass as --skeleton (default: none)")
     s.add_argument("--json", action="store_true", help="print the report as JSON")
     s.set_defaults(func=_cmd_inspect)
 

@@ -55,10 +55,11 @@ def _max_angles(q: np.ndarray) -> np.ndarray:
 
 
 def _work(args):
-    name, data, skeleton, fps, companion, on_check_fail = args
+    name, data, skeleton, fps, *more = args  # + (companion, on_check_fail) from `_results`
+    companion, on_check_fail = (list(more) + [None, "auto"][len(more):])[:2]
     try:
         q, trans, src_fps, skel, check = mocap.convert_checked(name, data, skeleton, fps, companion)
-        if check is not None and not check.ok and on_check_fail == "skip":
+        if check is not None and not check.ok and retarget_check.skips(on_check_fail, skel):
             return name, check.reason(), None
         q = q.astype(np.float32)
         return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q),
@@ -139,7 +140,7 @@ def split_key(name: str) -> str:
     return os.path.basename(name)
 
 
-def _cache_key(paths: list[str], fps, skeleton, split, seed, on_check_fail="skip") -> str:
+def _cache_key(paths: list[str], fps, skeleton, split, seed, on_check_fail="auto") -> str:
     h = hashlib.sha256()
     files = []
     for p in paths:
@@ -153,7 +154,7 @@ def _cache_key(paths: list[str], fps, skeleton, split, seed, on_check_fail="skip
             skel = ["file", hashlib.sha256(f.read()).hexdigest()]
     settings = {"v": FORMAT_VERSION, "files": files, "fps": "source" if fps is None else float(fps), "skeleton": skel,
                 "split": [float(x) for x in split], "seed": int(seed), "flag": FLAG_ANGLE_DEG}
-    if on_check_fail != "skip":  # the default leaves the keys of existing banks as they were
+    if on_check_fail != "auto":  # the default leaves the keys of existing banks as they were
         settings["on_check_fail"] = on_check_fail
     h.update(json.dumps(settings, sort_keys=True).encode())
     return h.hexdigest()
@@ -168,7 +169,7 @@ def _progress(total_hint: int | None, enabled: bool):
 
 
 def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70, 20, 10), seed: int = 0,
-            workers: int = 0, progress: bool = True, on_check_fail: str = "skip") -> dict:
+            workers: int = 0, progress: bool = True, on_check_fail: str = "auto") -> dict:
     """Reads mocap files, retargets to SMPL-24, resamples to `fps` and writes a bank to `out`.
 
     Args:
@@ -182,9 +183,10 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
       seed: split seed.
       workers: parser processes; 0 = one per CPU, 1 = in this process.
       progress: show a progress bar on a terminal.
-      on_check_fail: "skip" or "keep" a file that fails the retargeting self-check (`io.retarget_check`); either
-        way it is reported (meta.json "retarget_check"). Skipping happens before the split, so no other clip's
-        split changes.
+      on_check_fail: what to do with a file that fails the retargeting self-check (`io.retarget_check`): "skip",
+        "keep", or "auto" (skip it when its joint map was detected by structure or given by the user, keep it
+        when a built-in map retargeted it, so the banks of built-in skeletons stay as they were); either way it is
+        reported (meta.json "retarget_check"). Skipping happens before the split is assigned.
 
     Returns:
       {"sequences", "frames", "fps", "split": {"train", "val", "test"}, "skipped": [{"file",
@@ -203,8 +205,8 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     if not paths:
         raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
     skel = mocap.check_skeleton(skeleton)
-    if on_check_fail not in ("skip", "keep"):
-        raise errors.InputError(f"--on-check-fail: 'skip' or 'keep', got {on_check_fail!r}")
+    if on_check_fail not in retarget_check.POLICIES:
+        raise errors.InputError(f"--on-check-fail: one of {', '.join(retarget_check.POLICIES)}, got {on_check_fail!r}")
     key = _cache_key(paths, fps, skeleton, split, seed, on_check_fail)
     meta_path = os.path.join(out, "meta.json")
     if os.path.isfile(meta_path):
@@ -242,7 +244,7 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     kept = meta["retarget_check"]["failed_kept"]
     if progress and kept:
         print(f"imupose prepare: warning: {len(kept)} sequence(s) failed the retargeting self-check and were kept "
-              f"(--on-check-fail keep; listed in {meta_path})", file=sys.stderr)
+              f"(listed in {meta_path})", file=sys.stderr)
     if progress and meta["flagged"]:
         print(f"imupose prepare: {len(meta['flagged'])} sequence(s) have a joint rotated beyond "
               f"{FLAG_ANGLE_DEG:.0f} deg (listed in {meta_path})", file=sys.stderr)
@@ -299,7 +301,7 @@ def _replaceable(out: str) -> bool:
         return False
 
 
-def _results(members, skel, fps, workers: int, on_check_fail: str = "skip") -> Iterator[tuple]:
+def _results(members, skel, fps, workers: int, on_check_fail: str = "auto") -> Iterator[tuple]:
     """Yields (name, reason|None, payload|None) in input order, parsing in a process pool."""
     if workers == 0:
         workers = os.cpu_count() or 1
@@ -332,7 +334,7 @@ def _resolve(item):
     return item.get()
 
 
-def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, on_check_fail="skip") -> dict:
+def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, on_check_fail="auto") -> dict:
     qw = _NpyAppender(os.path.join(tmp, "quat.npy"), np.float32, (24, 4))
     tw = _NpyAppender(os.path.join(tmp, "trans.npy"), np.float32, (3,))
     seqs, skipped, index, maxang = [], [], [], []

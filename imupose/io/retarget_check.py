@@ -31,6 +31,7 @@ SIDE_TOL = 0.2  # a hip or collar lies at least this share of its length on its 
 HINGE_TOL = 0.5  # median cosine between the bend axis and the anatomical axis
 HINGE_BENT_DEG = 20.0
 HINGE_MIN_FRAMES = 5
+POLICIES = ("auto", "skip", "keep")
 _HINGES = {"left_knee": (1.0, 0.0, 0.0), "right_knee": (1.0, 0.0, 0.0),
            "left_elbow": (0.0, -1.0, 0.0), "right_elbow": (0.0, 1.0, 0.0)}
 _BRANCH = {"left_hip", "right_hip"}  # off the pelvis: only their side is tested
@@ -136,3 +137,11 @@ def _height(Pw, idx) -> float:
     legs = max(seg("left_hip", "left_knee") + seg("left_knee", "left_ankle"),
                seg("right_hip", "right_knee") + seg("right_knee", "right_ankle"))
     return top + legs
+
+
+def skips(policy: str, skeleton_name: str) -> bool:
+    """Whether a file retargeted with the map `skeleton_name` is skipped when it fails, under `policy` ("auto" skips
+    detected and user maps and keeps the built-in ones, whose retargeting was checked by eye)."""
+    if policy == "auto":
+        return skeleton_name.removesuffix("-prefixed") not in retarget.BUILTIN
+    return policy == "skip"
