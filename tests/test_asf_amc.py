@@ -197,3 +197,24 @@ def test_asf_amc_sample_prepares_and_views(shared_data, tmp_path):
     truth = view.load_truth(s / "11_01.amc")
     assert truth.sigma_deg is None and truth.fps == 120.0
     json.dumps(b.meta)  # meta.json stays plain JSON
+
+
+@pytest.mark.slow
+def test_viewer_builds_the_amc_scene_with_a_bvh_truth(shared_data, tmp_path):
+    """`imupose view 11_01.amc --truth 11_01.bvh`, headless: the scene is built and frames render (no browser)."""
+    pytest.importorskip("viser")
+    from imupose.apps import view
+
+    s = _sample(shared_data)
+    d = asf_amc.read_asf_amc(s / "11_01.amc")
+    (tmp_path / "11_01.bvh").write_text(bvh.format_bvh(d, precision=8))
+    clip, truth = view.load_clip(s / "11_01.amc"), view.load_truth(tmp_path / "11_01.bvh")
+    viewer = view.Viewer(0)
+    try:
+        viewer.show(clip, truth)
+        for t in (0, 300, 596):
+            viewer.render(t)
+            assert f"frame {t} / 596" in viewer.status.content
+        np.testing.assert_allclose(viewer._placed(clip, 300), viewer._placed(truth, 300), atol=1e-4)
+    finally:
+        viewer.stop()
