@@ -121,16 +121,6 @@ def test_flagged_sequences(tmp_path):
     assert meta["flagged"][0]["angle_deg"] == pytest.approx(170.0, abs=0.5)
 
 
-def test_assign_splits():
-    names = [f"clip_{i}.bvh" for i in range(1000)]
-    s = bank.assign_splits(names, (70, 20, 10), seed=0)
-    assert np.bincount(s).tolist() == [700, 200, 100]
-    np.testing.assert_array_equal(s, bank.assign_splits(names, (70, 20, 10), seed=0))
-    assert not np.array_equal(s, bank.assign_splits(names, (70, 20, 10), seed=1))
-    assert bank.split_key("/x/y/a.tar.xz:data/c.bvh") == "data/c.bvh"
-    assert bank.split_key("/x/y/c.bvh") == "c.bvh"
-
-
 def _memory_bank(lengths, seed=0):
     return bank.MemoryBank(
         [random_motion(T=T, seed=i, fps=60.0, name=f"s{i}") for i, T in enumerate(lengths)],

@@ -108,7 +108,7 @@ def _cmd_prepare(a):
 
     summary = bank.prepare(
         a.sources, a.out, fps=a.fps, skeleton=a.skeleton, split=a.split, seed=a.seed,
-        workers=a.workers, progress=not a.json,
+        workers=a.workers, progress=not a.json, splits_from=a.splits_from,
     )
     for s in summary.get("skipped", []):  # every ignored input is named on stderr, not only in the summary
         print(f"imupose prepare: warning: skipped {s['file']}: {s['reason']}", file=sys.stderr)
@@ -224,6 +224,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--skeleton", default="auto", help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file")
     s.add_argument("--split", type=_split, default=(70.0, 20.0, 10.0), help="train,val,test percentages")
     s.add_argument("--seed", type=int, default=0, help="split seed")
+    s.add_argument("--splits-from", default="default", metavar="BANK|FILE|default|none",
+                   help="clips keep the split recorded in this bank or splits file (new clips get the per-name rule, "
+                        "which never moves a clip when others are added); 'default': the shipped models' training "
+                        "bank (Bandai ds1+ds2) at the default split and seed; 'none': the rule only")
     s.add_argument("--workers", type=int, default=0, help="parser processes (0 = one per core)")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
     s.set_defaults(func=_cmd_prepare)

@@ -35,13 +35,14 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 
 from imupose.core import errors, fileio, limits, smpl
+from imupose.data import splits as splits_lib
 from imupose.data.batch import RawBatch
+from imupose.data.splits import SPLITS, assign_splits, split_key  # noqa: F401 (re-exported)
 from imupose.geometry import rotations_np
 from imupose.io import archives, mocap
 from imupose.io.motion import Motion
 
 FORMAT_VERSION = 1
-SPLITS = ("train", "val", "test")
 FLAG_ANGLE_DEG = 150.0  # exp-map outputs want joint angles well inside +-180 deg (Appendix B)
 
 
@@ -102,41 +103,30 @@ class _NpyAppender:
 # --- prepare -----------------------------------------------------------------------------------
 
 
-def _split_weights(split) -> np.ndarray:
-    w = np.asarray(split, np.float64)
-    if w.shape != (3,) or np.any(w < 0) or w.sum() <= 0:
-        raise errors.InputError(f"split must be three non-negative weights, got {split!r}")
-    return w / w.sum()
+DEFAULT_SPLITS = "default"
 
 
-def assign_splits(names: Sequence[str], split=(70, 20, 10), seed: int = 0) -> np.ndarray:
-    """(S,) int8 split ids (0 train, 1 val, 2 test), by sequence.
-
-    Sequences are ordered by a seeded hash of their names and cut in proportion, so the result
-    depends only on (names, seed, split) and a sequence keeps its split when others are added.
-    """
-    w = _split_weights(split)
-    S = len(names)
-    keys = [hashlib.sha1(f"{seed}\0{n}".encode()).hexdigest() for n in names]
-    order = sorted(range(S), key=lambda i: keys[i])
-    n_train = int(round(S * w[0]))
-    n_val = int(round(S * (w[0] + w[1]))) - n_train
-    out = np.full(S, 2, np.int8)
-    for r, i in enumerate(order):
-        out[i] = 0 if r < n_train else (1 if r < n_train + n_val else 2)
-    return out
+def _recorded_splits(splits_from, split, seed) -> dict[str, str]:
+    """{split key: split} that `prepare` keeps (see its `splits_from`)."""
+    if splits_from is None or (isinstance(splits_from, str) and splits_from.lower() == "none"):
+        return {}
+    default = (np.allclose(splits_lib.split_weights(split), splits_lib.split_weights(splits_lib.DEFAULT_WEIGHTS))
+               and int(seed) == 0)
+    rec = splits_lib.shipped_splits() if default else {}
+    if not (isinstance(splits_from, str) and splits_from == DEFAULT_SPLITS):
+        rec.update(splits_lib.read_splits(splits_from))
+    return rec
 
 
-def split_key(name: str) -> str:
-    """The part of a sequence name that decides its split: the member path inside an archive, or
-    the file's base name, so moving the data elsewhere keeps the split."""
-    head, sep, tail = name.rpartition(":")
+def source_label(name: str) -> str:
+    """A sequence's source, from its bank name: the archive's file name, else the folder holding the file."""
+    head, sep, _ = name.rpartition(":")
     if sep and archives.is_archive(head):
-        return tail
-    return os.path.basename(name)
+        return os.path.basename(head)
+    return os.path.basename(os.path.dirname(name)) or "."
 
 
-def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
+def _cache_key(paths: list[str], fps, skeleton, split, seed, recorded=None) -> str:
     h = hashlib.sha256()
     files = []
     for p in paths:
@@ -150,6 +140,8 @@ def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
             skel = ["file", hashlib.sha256(f.read()).hexdigest()]
     settings = {"v": FORMAT_VERSION, "files": files, "fps": "source" if fps is None else float(fps), "skeleton": skel,
                 "split": [float(x) for x in split], "seed": int(seed), "flag": FLAG_ANGLE_DEG}
+    if recorded:  # banks built before recorded splits keep their key when nothing was recorded
+        settings["recorded_splits"] = hashlib.sha256(json.dumps(recorded, sort_keys=True).encode()).hexdigest()
     h.update(json.dumps(settings, sort_keys=True).encode())
     return h.hexdigest()
 
@@ -163,7 +155,7 @@ def _progress(total_hint: int | None, enabled: bool):
 
 
 def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70, 20, 10), seed: int = 0,
-            workers: int = 0, progress: bool = True) -> dict:
+            workers: int = 0, progress: bool = True, splits_from=DEFAULT_SPLITS) -> dict:
     """Reads mocap files, retargets to SMPL-24, resamples to `fps` and writes a bank to `out`.
 
     Args:
@@ -173,8 +165,11 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         capture rate; 30 Hz for the Bandai sets), which all files must then share. The default stays 60 Hz
         so that existing banks and commands keep their meaning.
       skeleton: "auto" | "bandai" | "xsens" | "cmu" | "smpl" | joint map JSON path.
-      split: train/val/test weights (by sequence; see `assign_splits`).
+      split: train/val/test weights (by sequence; see `imupose.data.splits`).
       seed: split seed.
+      splits_from: recorded splits that clips keep (`imupose.data.splits`): "default" (the shipped models' training
+        bank, at the default split and seed; none otherwise), "none", or a bank / splits file (used together with
+        the default record). New clips get the per-name rule, which never moves a clip when others are added.
       workers: parser processes; 0 = one per CPU, 1 = in this process.
       progress: show a progress bar on a terminal.
 
@@ -189,13 +184,14 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         fps = None
     elif not (isinstance(fps, (int, float)) and math.isfinite(fps) and 0 < fps <= 10000):
         raise errors.InputError(f"--fps: must be > 0 and <= 10000 or 'source', got {fps}")
-    _split_weights(split)
+    splits_lib.split_weights(split)
+    recorded = _recorded_splits(splits_from, split, seed)
     out = os.fspath(out)
     paths = archives.list_sources(sources)
     if not paths:
         raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
     skel = mocap.check_skeleton(skeleton)
-    key = _cache_key(paths, fps, skeleton, split, seed)
+    key = _cache_key(paths, fps, skeleton, split, seed, recorded)
     meta_path = os.path.join(out, "meta.json")
     if os.path.isfile(meta_path):
         try:
@@ -211,7 +207,8 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     _remove_stale_temporaries(parent)
     tmp = tempfile.mkdtemp(prefix=f".bank-tmp-{os.getpid()}-", dir=parent)
     try:
-        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress)
+        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded)
+        meta["settings"]["splits_from"] = str(os.fspath(splits_from)) if splits_from is not None else "none"
         meta["cache_key"] = key
         meta["settings"]["skeleton"] = (os.fspath(skeleton) if isinstance(skeleton, (str, os.PathLike))
                                         else getattr(skeleton, "name", str(skeleton)))
@@ -318,7 +315,7 @@ def _resolve(item):
     return item.get()
 
 
-def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
+def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded=None) -> dict:
     qw = _NpyAppender(os.path.join(tmp, "quat.npy"), np.float32, (24, 4))
     tw = _NpyAppender(os.path.join(tmp, "trans.npy"), np.float32, (3,))
     seqs, skipped, index, maxang = [], [], [], []
@@ -335,7 +332,7 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
             qw.append(q)
             tw.append(trans)
             maxang.append(ang)
-            seqs.append({"name": name, "source_fps": src_fps, "skeleton": skel_name})
+            seqs.append({"name": name, "source": source_label(name), "source_fps": src_fps, "skeleton": skel_name})
     finally:
         if bar is not None:
             bar.close()
@@ -352,7 +349,7 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
                                     "Hz); give one with --fps")
         fps = rates[0]
     names = [s["name"] for s in seqs]
-    split_ids = assign_splits([split_key(n) for n in names], split, seed)
+    split_ids, n_recorded = splits_lib.resolve_splits(names, split, seed, recorded)
     np.save(os.path.join(tmp, "index.npy"), np.asarray(index, np.int64).reshape(-1, 2))
     np.save(os.path.join(tmp, "split.npy"), split_ids)
     ang = np.stack(maxang).astype(np.float32)
@@ -367,7 +364,7 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
     return {
         "format": "imupose-bank", "version": FORMAT_VERSION, "fps": float(fps),
         "settings": {"split": [float(x) for x in split], "seed": int(seed), "fps": float(fps),
-                     "sources": [os.path.abspath(p) for p in paths]},
+                     "sources": [os.path.abspath(p) for p in paths], "recorded_splits_used": n_recorded},
         "sequences": seqs, "skipped": skipped,
         "joint_max_angle_deg": {n: round(float(a), 2) for n, a in zip(smpl.JOINT_NAMES, ang.max(axis=0))},
         "flag_threshold_deg": FLAG_ANGLE_DEG, "flagged": flagged,
