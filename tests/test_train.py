@@ -138,7 +138,27 @@ def test_per_epoch_eval_and_early_stopping(cfg, tmp_path, capsys):
     # Without a terminal (no progress bar) each evaluation still prints one progress line to stderr.
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("[train] ")]
     assert [ln.split(" (")[0] for ln in lines] == ["[train] step 2", "[train] step 4"]
-    assert all("val loss" in ln and ln.endswith("best step 2") for ln in lines)
+    assert all("val loss" in ln and ln.endswith("best step 2 (on val MPJAE)") for ln in lines)
+
+
+@pytest.mark.parametrize("select_on", ["val_mpjae", "val_loss"])
+def test_best_step_follows_select_on(cfg, tmp_path, monkeypatch, select_on):
+    """Val loss keeps falling (sigma shrinks) while val MPJAE turns up after step 4: the best step, the kept
+    checkpoint follow `train.select_on`; the log has both measures."""
+    script = iter([{"val_loss": -1.0, "mpjae_deg": 9.0}, {"val_loss": -2.0, "mpjae_deg": 5.0},
+                   {"val_loss": -3.0, "mpjae_deg": 6.0}, {"val_loss": -4.0, "mpjae_deg": 7.0}])
+    monkeypatch.setattr(step_lib, "evaluate", lambda *a, **k: dict(next(script)))
+    c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, eval_every=2, max_steps=8, select_on=select_on))
+    res = train.train_and_evaluate(c, tmp_path, FakeSource(c, n_train=7))
+    want = 4 if select_on == "val_mpjae" else 8
+    assert res["best_step"] == want and res["select_on"] == select_on
+    assert res["best_val_loss"] == (-2.0 if want == 4 else -4.0)
+    with checkpoint.open_manager(tmp_path, read_only=True) as mngr:
+        assert mngr.best_step() == want
+    evals = [json.loads(s) for s in (tmp_path / "metrics.jsonl").read_text().splitlines() if '"eval"' in s]
+    assert [r["val_mpjae_deg"] for r in evals] == [9.0, 5.0, 6.0, 7.0]
+    with pytest.raises(ValueError, match="select_on"):
+        configs.get_config("tiny", ["train.select_on=val_accuracy"])
 
 
 def test_eval_line_says_budget_speed_and_accuracy():
@@ -146,7 +166,7 @@ def test_eval_line_says_budget_speed_and_accuracy():
               "val_mpjae_deg": 6.8012}
     assert train.eval_line(record, 1000, 95) == (
         "[train] step 1000 (epoch 5) 12.8 of 95 min, 2.43 steps/s: val loss -2.848e+04, val MPJAE 6.80 deg; "
-        "best step 1000")
+        "best step 1000 (on val MPJAE)")
     del record["val_mpjae_deg"]
     assert train.eval_line(record, 0).startswith("[train] step 1000 (epoch 5) 12.8 min, 2.43 steps/s: val loss")
 

@@ -136,8 +136,9 @@ def _cmd_train(a):
 
     result = train.run_training(cfg, workdir=a.workdir, data=a.data, init_from=a.init_from,
                                 continue_from=a.continue_from)
-    print(f"training finished: best step {result['best_step']}, val loss {result['best_val_loss']:.4f}; "
-          f"checkpoints in {result['workdir']}")
+    on = "val MPJAE" if result.get("select_on") == "val_mpjae" else "val loss"
+    print(f"training finished: best step {result['best_step']} (on {on}: {result['best_score']:.4g}), val loss there "
+          f"{result['best_val_loss']:.4f}; checkpoints in {result['workdir']}")
 
 
 def _cmd_evaluate(a):

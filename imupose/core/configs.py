@@ -79,6 +79,10 @@ class TrainConfig:
     eval_every: int = 0  # steps between evaluations; 0 = once per epoch
     aux_weight: float = 1.0  # weight of the auxiliary rate-reconstruction loss
     seed: int = 0
+    # The best step, kept and exported, and early stopping's measure: "val_mpjae" (mean geodesic joint angle error;
+    # sigma is rescaled by the calibration afterwards) or "val_loss" (Gaussian NLL, which rises when sigma shrinks
+    # even while the error still falls)
+    select_on: str = "val_mpjae"
 
 
 @_static_dataclass
@@ -216,7 +220,8 @@ _RANGES = {
     "posture_deg": (0.0, 45.0, True),
 }
 _CHOICES = {"input_kind": ("paper6", "zhou6", "pitchroll3", "rotmat9"),
-            "output_kind": ("expmap", "zhou6", "rotmat9"), "matmul_dtype": ("float32", "bfloat16")}
+            "output_kind": ("expmap", "zhou6", "rotmat9"), "matmul_dtype": ("float32", "bfloat16"),
+            "select_on": ("val_mpjae", "val_loss")}
 
 
 def _check_value(obj, name: str, value, key: str) -> None:

@@ -60,19 +60,20 @@ class LoadedModel(NamedTuple):
     meta: dict
 
 
-def _val_loss(m) -> float:
-    return m["val_loss"]
+def _score(m) -> float:
+    """The selection measure a step was saved with (`train.select_on`); val_loss for steps saved before it."""
+    return m.get("score", m["val_loss"])
 
 
 def manager_options(*, read_only: bool = False) -> ocp.CheckpointManagerOptions:
-    """Options of the conventions' recipe: best_fn on val_loss, LatestN(1) united with BestN(1)."""
+    """Options of the conventions' recipe: best_fn on the selection score, LatestN(1) united with BestN(1)."""
     policy = ocp.checkpoint_managers.AnyPreservationPolicy([
         ocp.checkpoint_managers.LatestN(1),
-        ocp.checkpoint_managers.BestN(get_metric_fn=_val_loss, reverse=True, n=1),
+        ocp.checkpoint_managers.BestN(get_metric_fn=_score, reverse=True, n=1),
     ])
     extra = {"save_interval_steps": 0, "create": False} if read_only else {}
     return ocp.CheckpointManagerOptions(
-        best_fn=_val_loss, best_mode="min", preservation_policy=policy, read_only=read_only, **extra,
+        best_fn=_score, best_mode="min", preservation_policy=policy, read_only=read_only, **extra,
     )
 
 
@@ -161,14 +162,17 @@ def finite_or_big(v: float) -> float:
     return v if math.isfinite(v) else 1e30
 
 
-def save(mngr: ocp.CheckpointManager, step: int, state, meta: dict, val_loss: float) -> None:
+def save(mngr: ocp.CheckpointManager, step: int, state, meta: dict, val_loss: float, score: float | None = None,
+         val_mpjae_deg: float | None = None) -> None:
     """Saves the TrainState (a host copy, so donated device buffers can be reused) and the meta JSON, waits
-    for Orbax to commit the step and writes its integrity manifest (`MANIFEST`)."""
+    for Orbax to commit the step and writes its integrity manifest (`MANIFEST`). `score` (lower is better; default
+    val_loss) picks the best step."""
     host_state = jax.device_get(state)
     mngr.save(
         step,
         args=ocp.args.Composite(state=ocp.args.StandardSave(host_state), meta=ocp.args.JsonSave(meta)),
-        metrics={"val_loss": finite_or_big(val_loss)},
+        metrics={"val_loss": finite_or_big(val_loss), "score": finite_or_big(val_loss if score is None else score),
+                 **({} if val_mpjae_deg is None else {"val_mpjae_deg": finite_or_big(val_mpjae_deg)})},
     )
     mngr.wait_until_finished()
     d = step_dir(mngr, step)

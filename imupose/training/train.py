@@ -38,7 +38,8 @@ class _Progress:
 
     epoch: int = 0
     batch_in_epoch: int = 0
-    best_val_loss: float = math.inf
+    best_val_loss: float = math.inf  # the val loss at best_step
+    best_score: float = math.inf  # train.select_on at best_step
     best_step: int = -1
     bad_evals: int = 0
     evals: int = 0
@@ -51,6 +52,7 @@ def _meta(cfg: configs.Config, step: int, p: _Progress, num_batches: int) -> dic
     return {
         "step": step, "epoch": epoch, "batch_in_epoch": b,
         "best_val_loss": checkpoint.finite_or_big(p.best_val_loss), "best_step": p.best_step,
+        "best_score": checkpoint.finite_or_big(p.best_score), "select_on": cfg.train.select_on,
         "bad_evals": p.bad_evals, "evals": p.evals, "config": configs.to_dict(cfg),
         **checkpoint.encoding_info(cfg),
     }
@@ -60,6 +62,7 @@ def _progress_from_meta(meta: dict) -> _Progress:
     return _Progress(
         epoch=int(meta["epoch"]), batch_in_epoch=int(meta["batch_in_epoch"]),
         best_val_loss=float(meta["best_val_loss"]), best_step=int(meta["best_step"]),
+        best_score=float(meta.get("best_score", meta["best_val_loss"])),
         bad_evals=int(meta["bad_evals"]), evals=int(meta.get("evals", 0)),
     )
 
@@ -148,16 +151,27 @@ def _progress_bar(total: int | None, initial: int):
     return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, leave=True)
 
 
-def eval_line(record: dict, best_step: int, max_minutes: float = 0.0) -> str:
+SELECT_ON = {"val_mpjae": "mpjae_deg", "val_loss": "val_loss"}  # train.select_on -> the evaluation's key
+
+
+def selection_score(metrics: dict, select_on: str) -> float:
+    """The value `train.select_on` picks the best step by (lower is better) from one evaluation's metrics."""
+    if select_on not in SELECT_ON:
+        raise InputError(f"train.select_on: choose {' or '.join(SELECT_ON)}, got {select_on!r}")
+    return float(metrics[SELECT_ON[select_on]])
+
+
+def eval_line(record: dict, best_step: int, max_minutes: float = 0.0, select_on: str = "val_mpjae") -> str:
     """One line of progress per evaluation, e.g. "[train] step 1000 (epoch 5) 12.8 of 95 min, 2.43 steps/s:
-    val loss -2.848e+04, val MPJAE 6.80 deg; best step 1000". time_s counts from this run's start, as
-    `train.max_minutes` does."""
+    val loss -2.848e+04, val MPJAE 6.80 deg; best step 1000 (on val MPJAE)". time_s counts from this run's start,
+    as `train.max_minutes` does."""
     minutes = f"{record['time_s'] / 60:.1f}" + (f" of {max_minutes:g}" if max_minutes else "")
     val = f"val loss {record['val_loss']:.4g}"
     if "val_mpjae_deg" in record:
         val += f", val MPJAE {record['val_mpjae_deg']:.2f} deg"
     return (f"[train] step {record['step']} (epoch {record['epoch']}) {minutes} min, "
-            f"{record['steps_per_s']:.2f} steps/s: {val}; best step {best_step}")
+            f"{record['steps_per_s']:.2f} steps/s: {val}; best step {best_step} "
+            f"(on {select_on.replace('val_mpjae', 'val MPJAE').replace('val_loss', 'val loss')})")
 
 
 def _report(bar, line: str) -> None:
@@ -247,8 +261,9 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
             nonlocal last, last_saved, t_last, step_last
             last = step_lib.evaluate(step_lib.eval_fn(eval_cfg), state.params, val_batches, cfg)
             p.evals += 1
-            if last["val_loss"] < p.best_val_loss:
-                p.best_val_loss, p.best_step, p.bad_evals = last["val_loss"], step, 0
+            score = selection_score(last, tc.select_on)
+            if score < p.best_score:
+                p.best_score, p.best_val_loss, p.best_step, p.bad_evals = score, last["val_loss"], step, 0
             else:
                 p.bad_evals += 1
             now = time.monotonic()
@@ -262,8 +277,9 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
             }
             t_last, step_last = now, step
             mlog.write(record)
-            _report(bar, eval_line(record, p.best_step, tc.max_minutes))
-            checkpoint.save(mngr, step, state, _meta(cfg, step, p, num_batches), last["val_loss"])
+            _report(bar, eval_line(record, p.best_step, tc.max_minutes, tc.select_on))
+            checkpoint.save(mngr, step, state, _meta(cfg, step, p, num_batches), last["val_loss"], score,
+                            last["mpjae_deg"])
             last_saved = step
             return p.bad_evals >= tc.patience
 
@@ -330,7 +346,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
         last = {"val_loss": p.best_val_loss}
     epochs = p.epoch + (1 if p.batch_in_epoch >= num_batches else 0)
     return {
-        "best_step": best_step, "best_val_loss": p.best_val_loss, "workdir": str(workdir), "steps": step,
+        "best_step": best_step, "best_val_loss": p.best_val_loss, "best_score": p.best_score,
+        "select_on": tc.select_on, "workdir": str(workdir), "steps": step,
         "epochs": epochs, "stop_reason": stop, "last": last, "state": state,
     }
 
