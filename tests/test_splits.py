@@ -76,19 +76,7 @@ def test_archive_names_keep_their_split_as_sets_are_added(member_names):
     cmu = [got[splits.split_key(n)] for n in ds3]
     assert set(cmu) == {"train", "val", "test"}
     # the old sorted cut moved clips: adding ds1 to ds2 changed ds2 clips' splits (the bug this fixes)
-    assert any(got[k] != v for k, v in _by_key(ds2, _sorted_cut(ds2)).items())
-
-
-def _sorted_cut(names, w=(0.7, 0.2, 0.1)):
-    import hashlib
-
-    keys = [splits.split_key(n) for n in names]
-    order = sorted(range(len(keys)), key=lambda i: hashlib.sha1(f"0\0{keys[i]}".encode()).hexdigest())
-    n_train, n_val = round(len(keys) * w[0]), round(len(keys) * (w[0] + w[1])) - round(len(keys) * w[0])
-    out = np.full(len(keys), 2, np.int8)
-    for r, i in enumerate(order):
-        out[i] = 0 if r < n_train else (1 if r < n_train + n_val else 2)
-    return out
+    assert any(got[k] != v for k, v in _by_key(ds2, splits.cut_splits([splits.split_key(n) for n in ds2])).items())
 
 
 def _write_clips(folder, names, T=4):

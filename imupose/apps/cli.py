@@ -149,6 +149,7 @@ def _cmd_evaluate(a):
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
         seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride, smooth=a.smooth,
         sigma_calibration=a.sigma_calibration, precision=a.precision, scale_objective=a.scale_objective,
+        strict=a.strict,
     )
 
 
@@ -286,6 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how the fitted sigma scales are chosen: coverage (68.27%% of the val errors within 1 "
                         "sigma) or nll (Gaussian NLL, which over-covers when errors are heavy-tailed)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
+    s.add_argument("--strict", action="store_true",
+                   help="refuse when a clip of the split is among those the model trained or selected on (its "
+                        "clips.json), or when the model has no such record (default: warn)")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording", description="pose + sigma from a sensor recording", formatter_class=_Formatter)

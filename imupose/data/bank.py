@@ -496,7 +496,7 @@ class MemoryBank(_BankBase):
         if len(set(self.names)) != len(self.names):
             self.names = [f"{i}:{n}" for i, n in enumerate(self.names)]
         self.lengths = np.array([m.num_frames for m in self.motions], np.int64)
-        self.split_ids = assign_splits(self.names, split, seed)
+        self.split_ids = splits_lib.cut_splits(self.names, split, seed)
         self.skipped = []
 
     def frames(self, i, start=0, stop=None):

@@ -69,6 +69,21 @@ def assign_splits(names: Sequence[str], split=DEFAULT_WEIGHTS, seed: int = 0) ->
     return _assign(list(names), split, seed, {})
 
 
+def cut_splits(names: Sequence[str], split=DEFAULT_WEIGHTS, seed: int = 0) -> np.ndarray:
+    """(S,) int8 split ids in exact proportion: names ordered by their seeded hash and cut (imupose <= 0.1's rule for
+    every bank). Adding names moves others, so only in-memory sets use it (`bank.MemoryBank`: procedural motion,
+    tests), where the proportions of a few clips matter more than stability."""
+    w = split_weights(split)
+    S = len(names)
+    order = np.argsort([name_hash(n, seed) for n in names], kind="stable")
+    n_train = int(round(S * w[0]))
+    n_val = int(round(S * (w[0] + w[1]))) - n_train
+    out = np.full(S, 2, np.int8)
+    out[order[:n_train]] = 0
+    out[order[n_train:n_train + n_val]] = 1
+    return out
+
+
 def _assign(keys: list[str], split, seed: int, recorded: Mapping[str, str]) -> np.ndarray:
     w = split_weights(split)
     u = np.array([name_hash(k, seed) for k in keys], np.float64)

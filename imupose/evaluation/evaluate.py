@@ -16,13 +16,15 @@ import numpy as np
 
 from imupose.core import fileio, progress
 from imupose.core.errors import InputError
-from imupose.data import pipeline as data_lib, subsets
+from imupose.data import bank as bank_lib, pipeline as data_lib, subsets
+from imupose.data import splits as splits_lib
 from imupose.evaluation import metrics
 from imupose.evaluation import plots as viz
 from imupose.geometry import features, rate, rotations, skeleton
 from imupose.inference import loading, novelty, rates, smoothing, strided
 from imupose.inference import mc_dropout as infer
 from imupose.training import checkpoint as ckpt_lib
+from imupose.training import clip_record
 
 # Joints shown in the sigma-band plot (paper, Figs. 7-10 show limbs and head).
 PLOT_JOINTS = ("left_shoulder", "right_elbow", "left_knee", "head")
@@ -215,7 +217,13 @@ def stored_metrics(seqs: Sequences, model) -> dict:
         out.update(alpha=float(cal.novelty.alpha), distance_median=float(np.median(d)),
                    distance_p90=float(np.percentile(d, 90)))
     sig = (f * sigma).astype(np.float32)
-    return {**out, "sigma_mean_deg": float(np.degrees(sig.mean())), **metrics.uncertainty_metrics(err, sig)}
+    return {**out, "sigma_mean_deg": float(np.degrees(sig.mean())), **metrics.uncertainty_metrics(err, sig),
+            "coverage_1sigma_per_joint": per_joint(metrics.coverage_per_joint(err, sig))}
+
+
+def per_joint(values) -> dict:
+    """{SMPL joint name: value} of (15,) values in the order of the predicted joints."""
+    return {skeleton.JOINT_NAMES[j]: float(v) for j, v in zip(skeleton.PREDICTED_JOINTS, values)}
 
 
 # Why a value of an evaluation result can be null (JSON has no NaN): by the key's name, else the generic reason.
@@ -243,6 +251,22 @@ def per_dataset_metrics(seqs: Sequences, model, *, output_kind: str, fps: float,
         res["unscaled"] = metrics.uncertainty_metrics(*sequence_errors(sub))
         res["stored"] = stored_metrics(sub, model)
         out[ds] = res
+    return out
+
+
+def per_source_metrics(seqs: Sequences, model, *, output_kind: str, fps: float, sigma_scale: float = 1.0) -> dict:
+    """{source: metrics} of predictions on a bank built from several sources (its archives or folders,
+    `bank.source_label`), each as `compute_metrics` with `sigma_scale` plus "stored" (sigma as `imupose predict`
+    outputs it, with each joint's own coverage); {} when there is one source."""
+    labels = [bank_lib.source_label(n) for n in seqs.names]
+    if len(set(labels)) < 2:
+        return {}
+    out = {}
+    for src in sorted(set(labels)):
+        sub = select(seqs, [i for i, lab in enumerate(labels) if lab == src])
+        res = compute_metrics(sub, output_kind=output_kind, fps=fps, sigma_scale=sigma_scale)
+        res["stored"] = None if is_ensemble(model) else stored_metrics(sub, model)
+        out[src] = res
     return out
 
 
@@ -309,6 +333,7 @@ def compute_metrics(seqs: Sequences, *, output_kind: str, fps: float, sigma_scal
     wsum = max(w.sum(), 1.0)
     err, sigma = mean - y, _cat(seqs.sigma)
     unc = metrics.uncertainty_metrics(err, sigma_scale * sigma)
+    unc["coverage_1sigma_per_joint"] = per_joint(metrics.coverage_per_joint(err, sigma_scale * sigma))
     return {
         "mpjae_deg": {k: acc[k] for k in ("distal", "tracking", "other", "all")},
         "per_joint_deg": acc["per_joint"],
@@ -367,7 +392,32 @@ def format_table(res: dict) -> str:
     if nov:
         lines.append(f"{'  input distance':<28}median {nov['distance_median']:.2f}, p90 {nov['distance_p90']:.2f} "
                      "(1 = a typical val frame)")
+    lines += _joint_and_source_lines(res)
     return "\n".join(lines)
+
+
+def _joint_and_source_lines(res: dict) -> list[str]:
+    """The table's per-joint 1-sigma coverage (stored calibration where there is one) and per-source rows."""
+    st = res.get("stored") or {}
+    which, per = ("stored", st["coverage_1sigma_per_joint"]) if st.get("coverage_1sigma_per_joint") else (
+        "scaled", res.get("coverage_1sigma_per_joint"))
+    lines = []
+    if per:
+        cells = [f"{n} {v:.2f}" for n, v in per.items()]
+        lines += ["", f"1-sigma coverage per joint ({which}):"]
+        lines += ["  " + ", ".join(cells[i:i + 5]) for i in range(0, len(cells), 5)]
+    srcs = res.get("per_source") or {}
+    if srcs:
+        lines += ["", f"{'per source':<28}{'clips':>6}{'distal':>9}{'tracking':>10}{'other':>9}{'1σ stored':>11}"
+                      f"{'worst joint':>24}"]
+        for name, r in srcs.items():
+            m, st = r["mpjae_deg"], r.get("stored") or {}
+            pj = st.get("coverage_1sigma_per_joint") or {}
+            worst = min(pj.items(), key=lambda kv: kv[1]) if pj else None
+            lines.append(f"{'  ' + name[:26]:<28}{r['sequences']:>6}{m['distal']:>9.2f}{m['tracking']:>10.2f}"
+                         f"{m['other']:>9.2f}{_cell(st.get('coverage_1sigma'))[-9:]:>11}"
+                         + (f"{worst[0] + ' ' + format(worst[1], '.2f'):>24}" if worst else ""))
+    return lines
 
 
 def _pick_components(seqs: Sequences, output_kind: str, fps: float):
@@ -484,6 +534,7 @@ def _pipeline(model, bank, split: str = "test", *, val_bank=None, mode: str = "o
                smooth=bool(smooth))
     # The sigma `imupose predict` outputs (the model's stored calibration); ensembles have none.
     res["stored"] = None if is_ensemble(model) else stored_metrics(seqs, model)
+    res["per_source"] = per_source_metrics(seqs, model, output_kind=kind, fps=sensor_fps, sigma_scale=sigma_scale)
     fit = None
     if novelty and val is not None:
         fit = fit_novelty(val, novelty_alpha, scale_objective)
@@ -553,11 +604,38 @@ def evaluate_model(model, bank, split: str = "test", *, val_bank=None, mode: str
 SIGMA_CALIBRATIONS = ("val", "stored")
 
 
+def check_contamination(loaded, bank, split: str, *, strict: bool = False, data=None) -> dict:
+    """Compares the clips of a bank split with those the model trained and selected on (`clip_record`); warns, or
+    with `strict` raises an `InputError`, when any is among them (or, with `strict`, when the model has no record).
+
+    Returns:
+      {"checked" (bool: the model has a record), "fingerprint", "clips", "overlap" (count), "examples" (up to 5)}.
+    """
+    rec = clip_record.read(loaded.meta.get("path", "")) if loaded.meta.get("path") else None
+    names = [bank.names[i] for i in bank.split(split)]
+    leaked = clip_record.overlap(rec, names)
+    where = f"{data or 'the bank'} {split} split"
+    if rec is None:
+        msg = (f"{loaded.meta.get('path', 'the model')}: no {clip_record.RECORD} (the clips it trained on), so the "
+               f"{where} cannot be checked for clips it saw")
+        if strict:
+            raise InputError(msg + "; --strict refuses")
+    elif leaked:
+        msg = (f"{len(leaked)} of the {len(names)} clips of the {where} are among those this model trained or "
+               f"selected on (e.g. {', '.join(splits_lib.split_key(n) for n in leaked[:3])}): its scores there are "
+               "optimistic")
+        if strict:
+            raise InputError(msg + "; --strict refuses")
+        warnings.warn(msg, stacklevel=2)
+    return {"checked": rec is not None, "fingerprint": (rec or {}).get("fingerprint"), "clips": len(names),
+            "overlap": len(leaked), "examples": [splits_lib.split_key(n) for n in leaked[:5]]}
+
+
 def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", window=None, mc_samples=20,
                  fps=None, perturb="none", json_out=None, plots=None, seed=0, *, novelty_alpha=None,
                  store_scale: bool = True, quiet: bool = False, window_seconds=None, stride=None,
                  smooth: bool = False, sigma_calibration: str = "val", precision: str | None = None,
-                 scale_objective: str = "coverage") -> dict:
+                 scale_objective: str = "coverage", strict: bool = False) -> dict:
     """`imupose evaluate`: `evaluate_model` of a checkpoint on a bank split; prints a table, writes JSON and
     plots, stores the calibration; returns the result.
 
@@ -588,6 +666,8 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         it; nothing is stored).
       precision: inference matmul precision (`loading.load_model`); None = the model's own.
       scale_objective: how the fitted scales are chosen, as in `evaluate_model`.
+      strict: refuse (`InputError`) when a clip of the evaluated split is among those the model trained or selected
+        on (its `clips.json`, `training.clip_record`), or when the model has no such record; without it, warn.
     """
     ckpt_name = checkpoint
     if data is None:
@@ -613,6 +693,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     bank = data_lib.open_bank(data)
     if not bank.split(split):
         raise InputError(f"{data}: the {split} split is empty")
+    contamination = check_contamination(loaded, bank, split, strict=strict, data=data)
     if smooth and (mode != "offline" or cfg.data.output_kind != "expmap"):
         raise InputError("--smooth: offline mode and an exp-map model only")
     m_fps = rates.model_fps(loaded)
@@ -648,7 +729,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         **({"stride": int(stride)} if stride is not None else {}), mc_samples=int(mc_samples),
         bank_fps=float(bank.fps), model_fps=m_fps, window_seconds=[w / m_fps for w in window],
         output_kind=cfg.data.output_kind, sigma_scale_previous=stored, sigma_scale_saved_to=saved,
-        sigma_calibration=sigma_calibration, precision=cfg.model.matmul_dtype,
+        sigma_calibration=sigma_calibration, precision=cfg.model.matmul_dtype, contamination=contamination,
         units={"mpjae": "deg", "jerk": "deg/s^3 (exp-map components)", "nll": "nats per component (radians)",
                "ause": "deg", "sigma": "deg"},
     )

@@ -169,6 +169,14 @@ def coverage(err, sigma, k: float = 1.0, mask=None) -> float:
     return float(np.mean(np.abs(e) <= k * s))
 
 
+def coverage_per_joint(err, sigma, k: float = 1.0, joints: int = 15) -> np.ndarray:
+    """(joints,) each joint's own coverage: the fraction of its components (all of its output columns, over all
+    frames) with |err| <= k sigma. err, sigma: (N, joints * C) in the same units."""
+    e = np.abs(np.asarray(err, np.float64)).reshape(len(err), joints, -1)
+    s = np.asarray(sigma, np.float64).reshape(len(sigma), joints, -1)
+    return np.mean(e <= k * s, axis=(0, 2))
+
+
 def gaussian_nll(err, sigma, mask=None) -> float:
     """Mean Gaussian negative log-likelihood per component, in nats.
 

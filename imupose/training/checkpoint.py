@@ -23,6 +23,7 @@ from imupose.core import configs, fileio, limits, manifest, npz
 from imupose.core.errors import InputError
 from imupose.core.version import __version__
 from imupose.network import model
+from imupose.training import clip_record
 from imupose.training import state as state_lib
 
 # Layout of a training workdir:
@@ -609,5 +610,8 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
     src_cal = pathlib.Path(loaded.meta["path"]) / "calibration.json"
     if src_cal.is_file() and src_cal.resolve() != (out / "calibration.json").resolve():
         shutil.copyfile(src_cal, out / "calibration.json")
+    src_clips = pathlib.Path(loaded.meta["path"]) / clip_record.RECORD  # the clips it trained and selected on
+    if src_clips.is_file() and src_clips.resolve() != (out / clip_record.RECORD).resolve():
+        shutil.copyfile(src_clips, out / clip_record.RECORD)
     manifest.write_model_manifest(out)
     return out

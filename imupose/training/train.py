@@ -23,7 +23,7 @@ from tqdm import tqdm
 from imupose.core import configs, limits
 from imupose.core.errors import InputError
 from imupose.data import pipeline as data_lib
-from imupose.training import checkpoint, continuation, parallel, workdir_lock
+from imupose.training import checkpoint, clip_record, continuation, parallel, workdir_lock
 from imupose.training import state as state_lib
 from imupose.training import step as step_lib
 
@@ -249,6 +249,9 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
         elif init_from is not None:
             state = _init_params_from(state, init_from)
         checkpoint.write_run_files(workdir, cfg)
+        ref = continue_from if continue_from is not None else init_from
+        clip_record.record_training(workdir, getattr(source, "bank", None),
+                                    inherit_from=None if ref is None else checkpoint.resolve(ref))
         step = int(state.step)
         last_saved = latest if latest is not None else -1
         t_start = time.monotonic()
