@@ -29,7 +29,7 @@ from imupose.io import archives
 
 SPLITS = ("train", "val", "test")
 SPLITS_FORMAT = "imupose-splits-v1"
-SHIPPED_SPLITS = os.path.join(os.path.dirname(__file__), "splits_bandai_both30.json")
+SHIPPED_SPLITS = os.path.join(os.path.dirname(__file__), "splits_shipped.json")
 DEFAULT_WEIGHTS = (70.0, 20.0, 10.0)
 
 
