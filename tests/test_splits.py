@@ -67,14 +67,18 @@ def test_archive_names_keep_their_split_as_sets_are_added(member_names):
         runs = [_by_key(ns, splits.resolve_splits(ns, recorded=recorded)[0]) for ns in (ds2, ds2 + ds1, ds2 + ds1 + ds3)]
         for small, big in zip(runs, runs[1:]):
             assert all(big[k] == v for k, v in small.items())
-    # the record is the shipped models' bank: all 3,067 Bandai clips, 294 of ds2 in test; CMU names are new
+    # the record: the shipped models' bank (all 3,067 Bandai clips, 294 of ds2 in test) and the CMU takes
+    # (subject 69 by the rule; the held-out people 60, 61 and 94 all in test)
     rec = splits.shipped_splits()
     ids, n_rec = splits.resolve_splits(ds2 + ds1 + ds3, recorded=rec)
-    assert n_rec == 3067
+    assert n_rec == 3067 + 107
     got = _by_key(ds2 + ds1 + ds3, ids)
     assert sum(1 for k in got if "dataset-2_" in k and got[k] == "test") == 294
-    cmu = [got[splits.split_key(n)] for n in ds3]
-    assert set(cmu) == {"train", "val", "test"}
+    s69 = {got[splits.split_key(n)] for n in ds3 if "/subject69_" in n}
+    held = {got[splits.split_key(n)] for n in ds3 if "/subject69_" not in n}
+    assert s69 == {"train", "val", "test"} and held == {"test"}
+    by_rule = splits.assign_splits([splits.split_key(n) for n in ds3 if "/subject69_" in n])
+    assert [got[splits.split_key(n)] for n in ds3 if "/subject69_" in n] == [splits.SPLITS[i] for i in by_rule]
     # the old sorted cut moved clips: adding ds1 to ds2 changed ds2 clips' splits (the bug this fixes)
     assert any(got[k] != v for k, v in _by_key(ds2, splits.cut_splits([splits.split_key(n) for n in ds2])).items())
 
