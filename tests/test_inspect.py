@@ -90,14 +90,13 @@ def test_prepare_skips_or_keeps_a_file_failing_the_check_without_moving_other_sp
     assert not b2.meta["sequences"][3]["retarget_check"]["ok"]
     assert b2.meta["sequences"][0]["retarget_check"]["ok"]
     np.testing.assert_array_equal(b1.frames(0), b2.frames(0))
-    # The skipped file is dropped before the split is assigned (bank._write_bank), so with a per-name split rule no
-    # other clip moves; see test_skipping_a_clip_moves_no_other_split.
+    split1 = {x["name"]: x["split"] for x in b1.meta["sequences"]}
+    split2 = {x["name"]: x["split"] for x in b2.meta["sequences"]}
+    assert all(split2[n] == sp for n, sp in split1.items())  # skipping take_3 moved no other clip
 
 
-@pytest.mark.xfail(strict=True, reason="today's assign_splits cuts a hash order in proportion, so dropping one clip "
-                                       "can move others; the per-name rule the integrator is landing fixes it "
-                                       "(remove this mark then)")
 def test_skipping_a_clip_moves_no_other_split():
+    """The self-check drops a file before the splits are assigned; the per-name rule then moves no other clip."""
     names = [f"take_{i}.bvh" for i in range(40)]
     full = dict(zip(names, bank.assign_splits(names)))
     for drop in range(40):

@@ -108,7 +108,7 @@ def _cmd_prepare(a):
 
     summary = bank.prepare(
         a.sources, a.out, fps=a.fps, skeleton=a.skeleton, split=a.split, seed=a.seed,
-        workers=a.workers, progress=not a.json, on_check_fail=a.on_check_fail,
+        workers=a.workers, progress=not a.json, splits_from=a.splits_from, on_check_fail=a.on_check_fail,
     )
     for s in summary.get("skipped", []):  # every ignored input is named on stderr, not only in the summary
         print(f"imupose prepare: warning: skipped {s['file']}: {s['reason']}", file=sys.stderr)
@@ -150,8 +150,9 @@ def _cmd_train(a):
 
     result = train.run_training(cfg, workdir=a.workdir, data=a.data, init_from=a.init_from,
                                 continue_from=a.continue_from)
-    print(f"training finished: best step {result['best_step']}, val loss {result['best_val_loss']:.4f}; "
-          f"checkpoints in {result['workdir']}")
+    on = "val MPJAE" if result.get("select_on") == "val_mpjae" else "val loss"
+    print(f"training finished: best step {result['best_step']} (on {on}: {result['best_score']:.4g}), val loss there "
+          f"{result['best_val_loss']:.4f}; checkpoints in {result['workdir']}")
 
 
 def _cmd_evaluate(a):
@@ -162,6 +163,7 @@ def _cmd_evaluate(a):
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
         seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride, smooth=a.smooth,
         sigma_calibration=a.sigma_calibration, precision=a.precision, scale_objective=a.scale_objective,
+        strict=a.strict,
     )
 
 
@@ -244,6 +246,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: %(default)s)")
     s.add_argument("--split", type=_split, default=(70.0, 20.0, 10.0), help="train,val,test percentages")
     s.add_argument("--seed", type=int, default=0, help="split seed")
+    s.add_argument("--splits-from", default="default", metavar="BANK|FILE|default|none",
+                   help="clips keep the split recorded in this bank or splits file (new clips get the per-name rule, "
+                        "which never moves a clip when others are added); 'default': the shipped models' training "
+                        "bank (Bandai ds1+ds2) at the default split and seed; 'none': the rule only")
     s.add_argument("--workers", type=int, default=0, help="parser processes (0 = one per core)")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
     s.set_defaults(func=_cmd_prepare)
@@ -310,6 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how the fitted sigma scales are chosen: coverage (68.27%% of the val errors within 1 "
                         "sigma) or nll (Gaussian NLL, which over-covers when errors are heavy-tailed)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
+    s.add_argument("--strict", action="store_true",
+                   help="refuse when a clip of the split is among those the model trained or selected on (its "
+                        "clips.json), or when the model has no such record (default: warn)")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording", description="pose + sigma from a sensor recording", formatter_class=_Formatter)
