@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 import pytest
-
 from helpers import families
+
 from imupose.apps import cli
 from imupose.core import errors
 from imupose.data import bank
@@ -37,7 +37,8 @@ def test_inspect_unknown_structure_is_a_one_line_error(tmp_path, capsys):
     p = tmp_path / "stick.bvh"
     p.write_text("HIERARCHY\nROOT A\n{\nOFFSET 0 0 0\nCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation "
                  "Yrotation\nJOINT B\n{\nOFFSET 0 10 0\nCHANNELS 3 Zrotation Xrotation Yrotation\nEnd Site\n{\n"
-                 "OFFSET 0 10 0\n}\n}\n}\nMOTION\nFrames: 2\nFrame Time: 0.033333\n" + "0 " * 9 + "\n" + "0 " * 9 + "\n")
+                 "OFFSET 0 10 0\n}\n}\n}\nMOTION\nFrames: 2\nFrame Time: 0.033333\n"
+                 + ("0 " * 9 + "\n") * 2)
     assert cli.main(["inspect", str(p)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cannot detect the skeleton" in err and "--write-map" in err

@@ -5,8 +5,8 @@ import tarfile
 
 import numpy as np
 import pytest
-
 from helpers import families
+
 from imupose.core import errors, smpl
 from imupose.geometry import rotations_np
 from imupose.io import bvh, mocap, retarget, retarget_check, skeleton_detect
@@ -115,7 +115,7 @@ def test_sides_from_the_motion_when_names_say_nothing(known):
     ren = {n: f"J{i}" for i, (n, _, _, _) in enumerate(joints)}
     joints = [(ren[n], ren.get(p) if p else None, k, o) for n, p, k, o in joints]
     text = families.family_bvh("neuron", known, joints=joints)
-    d, det, rot, _ = _auto(text)
+    _, det, rot, _ = _auto(text)
     assert det.joint_map.joints["left_knee"] == ren["LeftLeg"]
     assert det.joint_map.joints["right_elbow"] == ren["RightForeArm"]
     assert _angle(rot[:, BODY], families.family_motion(known, "neuron")[:, BODY]).max() < 1e-4
@@ -245,7 +245,7 @@ def test_builtin_banks_stay_bit_identical(shared_data):
     for name, data in _ds2_members(shared_data, 3):
         d = bvh.parse_bvh(data, name=name)
         old_rot, old_trans = retarget.retarget(d, retarget.detect(d.skeleton.names))  # main's code path
-        q, trans, src_fps, skel, check = mocap.convert_checked(name, data, "auto", 60.0)
+        q, trans, _, skel, check = mocap.convert_checked(name, data, "auto", 60.0)
         old_q = rotations_np.resample_quats(rotations_np.matrix_to_quat(old_rot), d.fps, 60.0)
         old_t = rotations_np.resample_linear(np.asarray(old_trans, np.float64), d.fps, 60.0)
         assert skel == "bandai" and check.ok

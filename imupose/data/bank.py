@@ -68,7 +68,7 @@ def _work(args):
     except errors.InputError as e:
         msg = str(e)
         prefix = f"{name}: "
-        return name, (msg[len(prefix):] if msg.startswith(prefix) else msg), None
+        return name, (msg.removeprefix(prefix)), None
     except Exception as e:  # a bug or an odd file: skip it with the reason, never crash the run
         return name, f"{type(e).__name__}: {e}", None
 

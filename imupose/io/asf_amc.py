@@ -168,7 +168,8 @@ class ASF:
         return _euler(np.deg2rad(ang) if self.deg else ang, order)
 
 
-def parse_asf_amc(asf_data, amc_data, name: str = "<amc>", asf_name: str = "<asf>", fps: float = AMC_FPS) -> bvh.BVHData:
+def parse_asf_amc(asf_data, amc_data, name: str = "<amc>", asf_name: str = "<asf>",
+                  fps: float = AMC_FPS) -> bvh.BVHData:
     """ASF + AMC bytes -> a `BVHData` (joints = "root" + the ASF bones, centimetres, ZXY Euler channels).
 
     Raises:

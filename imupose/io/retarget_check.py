@@ -75,7 +75,7 @@ def check(data, jm: retarget.JointMap, rot: np.ndarray) -> CheckResult:
     sk = data.skeleton
     rot = np.asarray(rot, np.float64)
     W = np.asarray(jm.world, float)
-    G, P = retarget._fk(data.local_rotations(), data.translations(), sk.parents)
+    _, P = retarget._fk(data.local_rotations(), data.translations(), sk.parents)
     Pw = P @ W.T
     idx = {k: sk.index(b) for k, b in jm.joints.items() if b in sk.names}
     D = _smpl_globals(rot)
@@ -131,7 +131,9 @@ def check(data, jm: retarget.JointMap, rot: np.ndarray) -> CheckResult:
 def _height(Pw, idx) -> float:
     """Pelvis to head plus the longer leg (hip-knee-ankle), median over the frames; a rough body height."""
     def seg(a, b):
-        return float(np.median(np.linalg.norm(Pw[:, idx[a]] - Pw[:, idx[b]], axis=-1))) if a in idx and b in idx else 0.0
+        if a not in idx or b not in idx:
+            return 0.0
+        return float(np.median(np.linalg.norm(Pw[:, idx[a]] - Pw[:, idx[b]], axis=-1)))
 
     top = max(seg("pelvis", k) for k in ("head", "neck", "spine3"))
     legs = max(seg("left_hip", "left_knee") + seg("left_knee", "left_ankle"),

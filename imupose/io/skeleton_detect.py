@@ -53,9 +53,9 @@ HINGE_MIN_DEG = 15.0  # frames with a knee/elbow bent at least this much define 
 HINGE_MIN_FRAMES = 5
 ROUTE = ("pass --skeleton FILE with a joint map JSON (`imupose inspect FILE --write-map map.json` writes one to "
          "edit; see docs/retargeting.md)")
-_TWIST_NAME = re.compile(r"twist|roll", re.I)
-_HEAD_NAME = re.compile(r"head", re.I)
-_NOT_HEAD = re.compile(r"end|top|nub|site|tip|eye|jaw", re.I)
+_TWIST_NAME = re.compile(r"twist|roll", re.IGNORECASE)
+_HEAD_NAME = re.compile(r"head", re.IGNORECASE)
+_NOT_HEAD = re.compile(r"end|top|nub|site|tip|eye|jaw", re.IGNORECASE)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,17 +95,18 @@ def builtin_for(names) -> retarget.JointMap | None:
 def side_from_name(name: str) -> str | None:
     """'left' / 'right' from naming conventions (LeftArm, lShldr, L_Hip, thigh_l, Arm.L, mixamorig:LeftArm)."""
     n = strip_namespace(name)
-    if re.match(r"(left|lft)", n, re.I) or re.search(r"(left)$", n, re.I):
+    if re.match(r"(left|lft)", n, re.IGNORECASE) or re.search(r"(left)$", n, re.IGNORECASE):
         return "left"
-    if re.match(r"(right|rgt)", n, re.I) or re.search(r"(right)$", n, re.I):
+    if re.match(r"(right|rgt)", n, re.IGNORECASE) or re.search(r"(right)$", n, re.IGNORECASE):
         return "right"
     if re.match(r"l(?=[A-Z_.\- ])|L(?=[a-z]*[_.\- ]|[A-Z])", n) or re.search(r"[_.\- ][lL]$", n):
         return "left"
     if re.match(r"r(?=[A-Z_.\- ])|R(?=[a-z]*[_.\- ]|[A-Z])", n) or re.search(r"[_.\- ][rR]$", n):
         return "right"
-    if re.match(r"l[a-z]", n) and not re.match(r"(lower|low|leg|lip|lid)", n, re.I):  # ASF: lfemur, lhumerus
+    # ASF: lfemur, lhumerus, rradius
+    if re.match(r"l[a-z]", n) and not re.match(r"(lower|low|leg|lip|lid)", n, re.IGNORECASE):
         return "left"
-    if re.match(r"r[a-z]", n) and not re.match(r"(root|ring|rib)", n, re.I):
+    if re.match(r"r[a-z]", n) and not re.match(r"(root|ring|rib)", n, re.IGNORECASE):
         return "right"
     return None
 

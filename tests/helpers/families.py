@@ -193,11 +193,12 @@ def family_bvh(family: str, m: Motion, *, unit=0.01, prefix="", bind_seed=None, 
         lines.append(f"{ind}{{")
         lines.append(f"{ind}  OFFSET {off[n][0]:.9f} {off[n][1]:.9f} {off[n][2]:.9f}")
         chans = "Zrotation Xrotation Yrotation"
-        lines.append(f"{ind}  CHANNELS {'6 Xposition Yposition Zposition ' + chans if parent[n] is None else '3 ' + chans}")
+        head = "6 Xposition Yposition Zposition " if parent[n] is None else "3 "
+        lines.append(f"{ind}  CHANNELS {head}{chans}")
         for c in kids.get(n, []):
             emit(c, depth + 1)
         if not kids.get(n):
-            e = Qi[n].T @ _end_site(smpl.JOINT_NAMES[follows[n]], [o for j, _, _, o in joints if j == n][0]) / unit
+            e = Qi[n].T @ _end_site(smpl.JOINT_NAMES[follows[n]], next(o for j, _, _, o in joints if j == n)) / unit
             lines.extend([f"{ind}  End Site", f"{ind}  {{", f"{ind}    OFFSET {e[0]:.9f} {e[1]:.9f} {e[2]:.9f}",
                           f"{ind}  }}"])
         lines.append(f"{ind}}}")
