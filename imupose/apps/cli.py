@@ -162,6 +162,14 @@ def _cmd_predict(a):
     )
 
 
+def _cmd_doctor(a):
+    from imupose.apps import doctor  # lazy: CLI start-up imports no JAX
+
+    return doctor.run_doctor(a.recording, format=a.format, sensor_map=a.sensor_map, calibration=a.calibration,
+                             fps=a.fps, fixes=a.fix, write_fixed=a.write_fixed, json_out=a.json,
+                             checkpoint=None if a.no_model else a.checkpoint)
+
+
 def _cmd_view(a):
     from imupose.apps import view  # lazy: CLI start-up imports no JAX
 
@@ -313,6 +321,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_predict)
 
+    s = sub.add_parser("doctor", parents=[common], help="what is wrong with a recording: timing, conventions, sensor order, units, heading; names the fix (exit 3: problems found)", description="what is wrong with a recording: timing, conventions, sensor order, units, heading; names the fix. Exit status 0: nothing wrong, 3: problems found, 2: bad input", formatter_class=_Formatter)
+    s.add_argument("recording", help="recording file, any format predict reads")
+    s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
+    s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...), for mvnx and xsens files "
+                        "(default: the file's own labels)")
+    s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate` (default: none; the body-frame checks of raw recordings need one)")
+    s.add_argument("--fps", type=float, default=None, help="sample rate in Hz where the format has none (default: the file's)")
+    s.add_argument("--fix", action="append", default=[], metavar="NAME",
+                   help="apply a fix a report named before checking (repeatable, in order; e.g. xyzw, transpose, "
+                        "up+z, mirror-x, swap-forearms, swap-head-pelvis, acc-g, interpolate-held)")
+    s.add_argument("--write-fixed", default=None, metavar="OUT.npz",
+                   help="write the recording after --fix as npz (the plain layout `imupose predict` reads)")
+    s.add_argument("--checkpoint", default="paper6", help="model whose input distance is supporting evidence")
+    s.add_argument("--no-model", action="store_true", help="physical checks only (no model is loaded)")
+    s.add_argument("--json", action="store_true", help="print the report as JSON")
+    s.set_defaults(func=_cmd_doctor)
+
     s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH", description="the pose in 3D in the browser: a prediction, AMASS npz or BVH", formatter_class=_Formatter)
     s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz or a .bvh")
     s.add_argument("--truth", default=None, help="overlay: a .bvh or AMASS .npz file, or a motion bank directory (default: none)")
@@ -346,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.formatwarning = lambda message, *_a, **_k: f"imupose {args.command}: warning: {message}\n"
     try:
         check_numbers(args)
-        args.func(args)
+        status = args.func(args)
     except KeyboardInterrupt as e:
         # Ctrl-C (or SIGTERM during training, see train.Interrupted): exit 128 + signal number, as a shell does.
         if args.debug:
@@ -370,7 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         warnings.formatwarning = old_format
-    return 0
+    # A command's own status passes through (`doctor`: 3 = problems found); the others return data or None.
+    return status if isinstance(status, int) and not isinstance(status, bool) else 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,152 @@
+"""`imupose doctor RECORDING`: finds what is wrong with a recording (timing, conventions, sensor order, units,
+heading, calibration pose) and names the fix; exit status 0 nothing wrong, 3 problems found (2: bad input).
+
+The physical checks are `imupose.io.conventions`; this module reads the recording as `imupose predict` does, applies
+`--calibration` and `--fix` names, adds the model's input-novelty distance as supporting evidence (never as the
+deciding cue: paper6's inputs are relative to the pelvis and blind to whole-body rotations, and a swap of symmetric
+sensors can stay in-distribution), and prints the report (text, or JSON with `--json`).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+import warnings
+
+import numpy as np
+
+from imupose.core import fileio
+from imupose.core.errors import InputError
+from imupose.io import conventions, formats, recording
+
+EXIT_OK, EXIT_PROBLEMS = 0, 3
+
+
+def read(input, format="auto", sensor_map=None, calibration=None, fps=None):
+    """(Recording, notes): the recording as `predict` reads it (calibration applied), and the reader's warnings
+    (orientations re-orthonormalised, quaternions normalised, arrays ignored) as notes."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rec = formats.read_recording(input, format, sensor_map=sensor_map, fps=fps)
+        if calibration is not None:
+            from imupose.io import sensor_calibration as cal
+
+            rec = cal.apply(cal.load(calibration), rec)
+    notes = [conventions.Finding("reading", False, f"the reader fixed up the input: {w.message}",
+                                 fix="fix your exporter (unit quaternions, orthonormal matrices)") for w in caught]
+    return rec, notes
+
+
+def input_distance(loaded, rec) -> float:
+    """Median input-novelty distance of the recording's frames (1 = a typical calibration frame), NaN without a
+    novelty calibration."""
+    from imupose.geometry import features
+    from imupose.inference import novelty, rates
+
+    nov = loaded.meta.get("novelty")
+    if nov is None:
+        return float("nan")
+    cfg = loaded.config
+    ori, acc = rates.sensors_to_model_rate(np.asarray(rec.ori, np.float32), rec.acc if cfg.data.use_acc else None,
+                                           rec.fps, rates.model_fps(loaded))
+    if cfg.data.use_acc and acc is None:
+        return float("nan")
+    x = features.model_inputs(np.asarray(ori)[None], cfg.data, rates.model_fps(loaded),
+                              acc=None if acc is None else np.asarray(acc)[None])
+    return float(np.median(np.asarray(novelty.distance(nov, np.asarray(x)[0]))))
+
+
+def _model_evidence(checkpoint, rec, findings) -> list[conventions.Finding]:
+    """Adds the input distance after each named fix to the findings; one note with the recording's own."""
+    from imupose.inference import loading
+
+    loaded = loading.load_model(checkpoint)
+    d0 = input_distance(loaded, rec)
+    for f in findings:
+        if f.fixes and rec.calibrated:
+            f.evidence["input_distance_after_fix"] = {
+                name: round(input_distance(loaded, _apply(rec, name.split("+"))), 3) for name in f.fixes}
+            f.evidence["input_distance_as_is"] = round(d0, 3)
+    return [conventions.Finding(
+        "model", False, f"{checkpoint} input distance: median {d0:.2f} (1 = a typical calibration frame; information "
+        f"for the sigma, not a problem; supporting evidence only)", {"checkpoint": str(checkpoint),
+                                                                       "input_distance_median": round(d0, 3)})]
+
+
+def _apply(rec, names):
+    for n in names:
+        rec = conventions.apply_fix(rec, n)
+    return rec
+
+
+def format_report(name: str, rec, findings) -> str:
+    problems = [f for f in findings if f.problem]
+    lines = [f"imupose doctor: {name}: {rec.num_frames} frames at {rec.fps:g} Hz ({rec.num_frames / rec.fps:.1f} s), "
+             f"{'calibrated' if rec.calibrated else 'raw'} orientations"
+             + ("" if rec.acc is None else f", accelerations ({rec.acc_frame})")]
+    for f in findings:
+        tag = "CANNOT TELL" if f.cannot_tell else "PROBLEM" if f.problem else "ok"
+        lines.append(f"[{tag}] {f.check}: {f.message}")
+        if f.problem and f.fix:
+            lines.append(f"    fix: {f.fix}")
+        d = f.evidence.get("input_distance_after_fix")
+        if d:
+            lines.append(f"    input distance (supporting evidence): {f.evidence['input_distance_as_is']:.2f} as is; "
+                         + ", ".join(f"{v:.2f} after --fix {k}" for k, v in d.items()))
+    lines.append(f"{len(problems)} problem(s) found" if problems else "nothing wrong found")
+    return "\n".join(lines)
+
+
+def run_doctor(input, format="auto", sensor_map=None, calibration=None, fps=None, fixes=(), write_fixed=None,
+               json_out=False, checkpoint="paper6", out=None) -> int:
+    """`imupose doctor`: the report on stdout (text, or JSON with `json_out`); returns the exit status.
+
+    fixes: names of `conventions.FIXES` applied in order before the checks (to try the fix a report named);
+    write_fixed: an .npz path: the recording after `fixes` in the plain npz layout, for `imupose predict`;
+    checkpoint: the model whose input-novelty distance is reported as supporting evidence (None: no model).
+
+    Returns:
+      0 when nothing is wrong, 3 when any check found a problem.
+
+    Raises:
+      InputError: an unreadable recording (also NaN/inf values, which the readers refuse with the frames named),
+        an unknown fix name, a --write-fixed path that is not .npz.
+    """
+    for name in fixes:
+        if name not in conventions.FIXES:
+            raise InputError(f"--fix: unknown fix {name!r}; choose from {', '.join(sorted(conventions.FIXES))}")
+    if write_fixed is not None and pathlib.Path(write_fixed).suffix.lower() != ".npz":
+        raise InputError(f"--write-fixed {write_fixed}: must be an .npz file")
+    rec, notes = read(input, format, sensor_map, calibration, fps)
+    rec = _apply(rec, fixes)
+    findings = notes + conventions.examine(rec)
+    if checkpoint is not None:
+        findings += _model_evidence(checkpoint, rec, findings)
+    name = pathlib.Path(str(input)).name
+    if fixes:
+        name += " with --fix " + " --fix ".join(fixes)
+    if write_fixed is not None:
+        def write(tmp):
+            with open(tmp, "wb") as f:  # a file object: np.savez would add .npz to the temporary name
+                recording.write_npz(f, rec)
+
+        fileio.atomic_write(pathlib.Path(write_fixed), write)
+        print(f"imupose doctor: wrote {write_fixed}", file=sys.stderr)
+    status = EXIT_PROBLEMS if any(f.problem for f in findings) else EXIT_OK
+    stream = sys.stdout if out is None else out
+    if json_out:
+        stream.write(json.dumps({"recording": str(input), "fixes_applied": list(fixes), "frames": rec.num_frames,
+                                 "fps": rec.fps, "status": status, "problems": sum(f.problem for f in findings),
+                                 "findings": [f.to_dict() for f in findings]}, indent=2, default=_plain) + "\n")
+    else:
+        stream.write(format_report(name, rec, findings) + "\n")
+    return status
+
+
+def _plain(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
