@@ -158,7 +158,7 @@ def _cmd_predict(a):
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
         sensor_map=a.sensor_map, seed=a.seed, stride=a.stride, window_seconds=a.window_seconds, fps=a.fps,
-        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision,
+        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision, vmc=a.vmc,
     )
 
 
@@ -318,6 +318,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--view", action="store_true",
                    help="--stream: also show the poses live in the browser viewer (needs the [view] extra)")
     s.add_argument("--port", type=int, default=0, help="--view: viewer port on 127.0.0.1 (default 0: a free port)")
+    s.add_argument("--vmc", nargs="?", const="127.0.0.1:39539", default=None, metavar="HOST:PORT",
+                   help="--stream: also send every pose over the VMC protocol (OSC/UDP) to VSeeFace, Warudo, EVMC4U "
+                        "or VMC4B (needs the [vmc] extra; HOST:PORT default 127.0.0.1:39539; default: off)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_predict)
 

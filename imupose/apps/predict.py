@@ -272,7 +272,7 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
 def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=None,
                 mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
                 stride=None, *, window_seconds=None, fps=None, view=False, port=0,
-                smooth=False, precision=None) -> PosePrediction | dict:
+                smooth=False, precision=None, vmc=None) -> PosePrediction | dict:
     """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
 
     The output has one pose per input frame, at the recording's rate: a model trained at another rate gets the
@@ -284,15 +284,19 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     `precision` overrides the model's matmul precision (`loading.load_model`; "bfloat16" is faster on CPUs with bf16
     matrix units). With `smooth` (files only), the offline result is smoothed (`smooth_prediction`). With `view` (stream only),
     the poses are also drawn live in the browser viewer (`imupose.apps.view`, on
-    127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM.
+    127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM. With `vmc` ("HOST:PORT", stream
+    only) every pose is also sent over the VMC protocol (`imupose.apps.vmc`, needs python-osc).
     """
     if smooth and stream:
         raise InputError("--smooth: offline only (the smoother needs the whole recording); not with --stream")
     if view and not stream:
         raise InputError("--view: only with --stream (for a file, run `imupose view OUT.npz` on the output)")
+    if vmc is not None and not stream:
+        raise InputError("--vmc: only with --stream (live output)")
     if stream:
         return _run_stream(checkpoint, input, window, 4 if mc_samples is None else mc_samples, seed,
-                           calibration, stride, window_seconds, fps, view=view, port=port, precision=precision)
+                           calibration, stride, window_seconds, fps, view=view, port=port, precision=precision,
+                           sinks=_sinks(vmc))
     mc_samples = 20 if mc_samples is None else mc_samples
     if input is None or input == "-":
         raise InputError("--input: a recording file is required")
@@ -357,8 +361,30 @@ def novelty_summary(input_distance) -> str:
     return line
 
 
+def _sinks(vmc) -> list:
+    """The live outputs a stream sends every pose to, besides stdout: `on_result(result, root, latency_s)` callables
+    (`--vmc`: `imupose.apps.vmc.VmcSender`)."""
+    if vmc is None:
+        return []
+    from imupose.apps import vmc as vmc_lib  # lazy: python-osc loads only with --vmc
+
+    return [vmc_lib.VmcSender(vmc)]
+
+
+def _fan_out(sinks: list):
+    """One `on_result` callable for several sinks (None for none)."""
+    sinks = [s for s in sinks if s is not None]
+    if len(sinks) <= 1:
+        return sinks[0] if sinks else None
+
+    def on_result(result, root, latency_s):
+        for s in sinks:
+            s(result, root, latency_s)
+    return on_result
+
+
 def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride, window_seconds=None,
-                fps=None, view=False, port=0, precision=None) -> dict:
+                fps=None, view=False, port=0, precision=None, sinks=()) -> dict:
     import sys
 
     infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
@@ -377,7 +403,8 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
         pred = stream_rates.make_stream(loaded, fps=fps, past=window[0], future=window[1], stride=stride,
                                         mc_samples=mc_samples, key=jax.random.key(seed))
         settings = dict(outfile=sys.stdout, mc_samples=mc_samples, seed=seed, calibration=calibration,
-                        predictor=pred, on_result=None if viewer is None else viewer.live_pose)
+                        predictor=pred,
+                        on_result=_fan_out([None if viewer is None else viewer.live_pose, *sinks]))
         if viewer is not None:
             viewer.live_start(float(fps or rates.model_fps(loaded)))
             print(f"imupose predict --stream: live view at {viewer.url}", file=sys.stderr, flush=True)
