@@ -138,12 +138,12 @@ def test_write_fixed_and_json(clean, tmp_path, capsys):
 def test_cli_exit_status_and_model_evidence(clean, tmp_path):
     path, rec = clean
     run = [sys.executable, "-m", "imupose", "doctor"]
-    r = subprocess.run(run + [str(path)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(run + [str(path)], check=False, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "nothing wrong found" in r.stdout and "input distance: median" in r.stdout
     bad = _npz(tmp_path, CORRUPTIONS["head_pelvis_swapped"][0](rec), "hp")
-    r = subprocess.run(run + [str(bad)], capture_output=True, text=True, timeout=300)
+    r = subprocess.run(run + [str(bad)], check=False, capture_output=True, text=True, timeout=300)
     assert r.returncode == 3 and "--fix swap-head-pelvis" in r.stdout, r.stdout + r.stderr
     assert "input distance (supporting evidence)" in r.stdout
-    r = subprocess.run(run + [str(tmp_path / "missing.npz")], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(run + [str(tmp_path / "missing.npz")], check=False, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1

@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 
 pytest.importorskip("pythonosc", reason="the [vmc] extra (python-osc) is not installed")
-from pythonosc import dispatcher, osc_server  # noqa: E402
+from pythonosc import dispatcher, osc_server
 
-from imupose.apps import vmc  # noqa: E402
-from imupose.core import configs  # noqa: E402
-from imupose.core.errors import InputError  # noqa: E402
-from imupose.inference import stream  # noqa: E402
-from imupose.network import model  # noqa: E402
-from imupose.simulation import sensors, synth  # noqa: E402
+from imupose.apps import vmc
+from imupose.core import configs
+from imupose.core.errors import InputError
+from imupose.inference import stream
+from imupose.network import model
+from imupose.simulation import sensors, synth
 
 # Unity humanoid hierarchy of the bones VMC sends (child -> parent), written out independently of the sender.
 PARENT = {"Hips": None, "Spine": "Hips", "Chest": "Spine", "UpperChest": "Chest", "Neck": "UpperChest",
@@ -175,7 +175,7 @@ def test_predict_stream_vmc_from_stdin_lines(tmp_path):
     rx = Receiver()
     env = dict(os.environ)
     r = subprocess.run([sys.executable, "-m", "imupose", "predict", "--stream", "--fps", "60", "--mc-samples", "1",
-                        "--vmc", f"127.0.0.1:{rx.port}"], input=lines, capture_output=True, text=True, env=env,
+                        "--vmc", f"127.0.0.1:{rx.port}"], check=False, input=lines, capture_output=True, text=True, env=env,
                        timeout=300)
     assert r.returncode == 0, r.stderr
     frames = rx.wait(n)

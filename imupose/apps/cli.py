@@ -324,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_predict)
 
-    s = sub.add_parser("doctor", parents=[common], help="what is wrong with a recording: timing, conventions, sensor order, units, heading; names the fix (exit 3: problems found)", description="what is wrong with a recording: timing, conventions, sensor order, units, heading; names the fix. Exit status 0: nothing wrong, 3: problems found, 2: bad input", formatter_class=_Formatter)
+    s = sub.add_parser("doctor", parents=[common], help="what is wrong with a recording, and the fix (exit 3: problems found)", description="what is wrong with a recording, and the fix (exit 3: problems found)", formatter_class=_Formatter)
     s.add_argument("recording", help="recording file, any format predict reads")
     s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
     s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...), for mvnx and xsens files "
@@ -335,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="apply a fix a report named before checking (repeatable, in order; e.g. xyzw, transpose, "
                         "up+z, mirror-x, swap-forearms, swap-head-pelvis, acc-g, interpolate-held)")
     s.add_argument("--write-fixed", default=None, metavar="OUT.npz",
-                   help="write the recording after --fix as npz (the plain layout `imupose predict` reads)")
+                   help="write the recording after --fix as npz (the plain layout `imupose predict` reads; default: none)")
     s.add_argument("--checkpoint", default="paper6", help="model whose input distance is supporting evidence")
     s.add_argument("--no-model", action="store_true", help="physical checks only (no model is loaded)")
     s.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -181,18 +181,26 @@ def _interpolate_held(rec: Recording) -> Recording:
 FIXES: dict[str, tuple[Callable[[Recording], Recording], str]] = {
     "xyzw": (_xyzw, "the quaternions are x, y, z, w (scalar last): reorder them to w, x, y, z"),
     "transpose": (_transpose, "the matrices are R_sensor_world: use their transposes (R_world_sensor = R^T)"),
-    "mirror-x": (lambda r: _world(r, MIRROR_X), "the world frame is left-handed: mirror it (R -> M R M, acc -> M acc, "
-                                                "M = diag(-1, 1, 1))"),
+    "mirror-x": (lambda r: _world(r, MIRROR_X), ("the world frame is left-handed: mirror it (R -> M R M, "
+                                                 "acc -> M acc, M = diag(-1, 1, 1))")),
     "swap-forearms": (_swap(L_ARM, R_ARM), "swap the left and right forearm sensors"),
     "swap-lower-legs": (_swap(L_LEG, R_LEG), "swap the left and right lower-leg sensors"),
     "swap-head-pelvis": (_swap(HEAD, PELVIS), "swap the head and pelvis sensors"),
     "acc-g": (_acc_scale, "the accelerations are in g: multiply them by 9.81 (m/s^2)"),
-    "acc-remove-gravity": (_acc_remove_gravity, "the world-frame accelerations include gravity: subtract "
-                                                "(0, 9.81, 0)"),
+    "acc-remove-gravity": (_acc_remove_gravity, ("the world-frame accelerations include gravity: subtract "
+                                                 "(0, 9.81, 0)")),
     "interpolate-held": (_interpolate_held, "interpolate across the held (repeated) frames"),
 }
+
+
+def _up_fix(axis: str) -> Callable[[Recording], Recording]:
+    def fix(rec: Recording) -> Recording:
+        return _world(rec, _axis_to_y(axis))
+    return fix
+
+
 for _ax in ("+x", "-x", "+z", "-z", "-y"):
-    FIXES[f"up{_ax}"] = ((lambda a: lambda r: _world(r, _axis_to_y(a)))(_ax),
+    FIXES[f"up{_ax}"] = (_up_fix(_ax),
                          f"the world's up is {_ax.upper()}: rotate the world so that it is +Y (R -> C R, acc -> C acc)")
 
 
@@ -233,7 +241,7 @@ def spine_kinematics(ori: np.ndarray, acc: np.ndarray, fps: float) -> tuple[floa
     d = SPINE_LENGTH * (ori[:, PELVIS, :, 1] + ori[:, HEAD, :, 1]) / 2
     dd = np.gradient(np.gradient(d, 1 / fps, axis=0), 1 / fps, axis=0)
     rel = acc[:, HEAD].astype(np.float64) - acc[:, PELVIS]
-    n = max(int(round(0.1 * fps)), 1)
+    n = max(round(0.1 * fps), 1)
     dd, rel = _smooth(dd, n), _smooth(rel, n)
     den = float(np.sqrt((dd * dd).sum() * (rel * rel).sum()))
     if den == 0:
@@ -499,7 +507,7 @@ def heading(rec: Recording) -> list[Finding]:
 
 def start_pose(rec: Recording, seconds: float = 1.0) -> list[Finding]:
     """Whether the recording starts in a still T-pose or I-pose that `imupose calibrate --pose` could use."""
-    n = max(int(round(seconds * rec.fps)), 2)
+    n = max(round(seconds * rec.fps), 2)
     if rec.num_frames < n + 1:
         return [Finding("start_pose", False, f"shorter than {seconds:g} s: no calibration pose to look for")]
     sp = angular_speed(rec.ori[: n + 1], rec.fps)
