@@ -147,3 +147,50 @@ def test_cli_exit_status_and_model_evidence(clean, tmp_path):
     assert "input distance (supporting evidence)" in r.stdout
     r = subprocess.run(run + [str(tmp_path / "missing.npz")], check=False, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1
+
+
+def _raw_with_imu(holds: bool):
+    """A raw recording (R_inertial_sensor = the virtual sensors' world orientations) with gyroscopes and
+    accelerometer readings in sensor axes. holds: eight poses of a varied motion, each held still for 0.5 s (gravity
+    is then the only acceleration, seen in eight orientations per sensor); else a smooth 3 s walk (for the gyros)."""
+    from imupose.simulation import sensors, synth
+
+    if holds:
+        rot = np.repeat(np.asarray(synth.generate(2, "mixed", 4.0, 60.0).rot)[::30][:8], 30, axis=0)
+    else:
+        rot = np.asarray(synth.generate(2, "walk", 3.0, 60.0).rot)
+    imu = sensors.synthesize(rot, 60.0)
+    ori, acc_w = np.asarray(imu.ori, np.float64), np.asarray(imu.acc, np.float64)  # acc: gravity included, world
+    w = conventions.body_rates(ori, 60.0)
+    gyro = np.concatenate([w[:1], (w[1:] + w[:-1]) / 2, w[-1:]])  # rates at the frames (central differences)
+    f = np.einsum("tsji,tsj->tsi", ori, acc_w)  # specific force in sensor axes
+    return recording.Recording(ori=ori, fps=60.0, gyro=gyro, acc=f, acc_frame="sensor", calibrated=False)
+
+
+def _corrupt(rec, corrupt):
+    if corrupt == "transpose":
+        return dataclasses.replace(rec, ori=np.swapaxes(rec.ori, -1, -2))
+    if corrupt == "xyzw":
+        q = np.roll(rotations_np.matrix_to_quat(rec.ori), -1, axis=-1)
+        return dataclasses.replace(rec, ori=rotations_np.quat_to_matrix(q))
+    return rec
+
+
+@pytest.mark.parametrize("corrupt", ["none", "transpose", "xyzw"])
+def test_raw_recording_gyro_and_gravity_name_the_convention(corrupt):
+    walk, holds = (_corrupt(_raw_with_imu(h), corrupt) for h in (False, True))
+    found = conventions.gyro_convention(walk) + conventions.gravity_convention(holds)
+    assert [f.check for f in found] == ["gyro_convention", "gravity_convention"]
+    for f in found:
+        assert f.problem == (corrupt != "none"), f.message
+        assert f.fixes == ([] if corrupt == "none" else [corrupt]), f.message
+    acc = {f.check: f for f in conventions.accelerations(holds)}["accelerations"]
+    assert not acc.problem and "9.8" in acc.message, acc.message  # m/s^2, gravity included, at rest
+
+
+def test_arms_and_legs_exchanged_are_found(clean):
+    _path, rec = clean
+    o = [2, 3, 0, 1, 4, 5]
+    bad = dataclasses.replace(rec, ori=rec.ori[:, o], acc=rec.acc[:, o])
+    problems = [f for f in conventions.examine(bad) if f.problem]
+    assert [(f.check, f.fixes) for f in problems] == [("orientation", ["swap-arms-legs"])]

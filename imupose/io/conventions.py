@@ -56,6 +56,7 @@ LEG_DOWN_MIN = 0.5  # mean cos of a lower leg's bone to the pelvis's down
 HEADING_MAX_DEG = 45.0  # |heading of head or lower legs relative to the pelvis| above this: disagreement
 DRIFT_MAX_DEG_PER_MIN = 20.0
 STILL_DEG_S = 20.0  # angular speed below which a sensor is still
+GRAVITY_SPREAD_MAX = 5.0  # deg: gravity's direction in a raw sensor's world over its still moments
 
 
 @dataclasses.dataclass
@@ -186,6 +187,8 @@ FIXES: dict[str, tuple[Callable[[Recording], Recording], str]] = {
     "swap-forearms": (_swap(L_ARM, R_ARM), "swap the left and right forearm sensors"),
     "swap-lower-legs": (_swap(L_LEG, R_LEG), "swap the left and right lower-leg sensors"),
     "swap-head-pelvis": (_swap(HEAD, PELVIS), "swap the head and pelvis sensors"),
+    "swap-arms-legs": (lambda r: _swap(R_ARM, R_LEG)(_swap(L_ARM, L_LEG)(r)),
+                       "swap each forearm sensor with the lower-leg sensor of its side"),
     "acc-g": (_acc_scale, "the accelerations are in g: multiply them by 9.81 (m/s^2)"),
     "acc-remove-gravity": (_acc_remove_gravity, ("the world-frame accelerations include gravity: subtract "
                                                  "(0, 9.81, 0)")),
@@ -346,7 +349,7 @@ def _orientation_failures(rec: Recording) -> dict[str, str]:
 
 
 ORIENTATION_FIXES = ("xyzw", "transpose", "up+z", "up-z", "up+x", "up-x", "up-y", "mirror-x", "swap-forearms",
-                     "swap-head-pelvis")
+                     "swap-head-pelvis", "swap-arms-legs")
 # Fixes the cues cannot tell apart, and why (checked when several fixes pass).
 _WHY = {frozenset({"mirror-x", "swap-forearms"}): (
     "a mirrored (left-handed) world and swapped forearm sensors look the same to every cue here: physics is "
@@ -452,26 +455,33 @@ def _still_frames(rec: Recording) -> np.ndarray:
 
 def gravity_convention(rec: Recording) -> list[Finding]:
     """Raw recordings with accelerometer readings: R versus R^T and the quaternion order from whether R f (the
-    specific force in the inertial frame) stays one direction (up) at rest."""
+    specific force turned into the world) stays one direction (up) over the still moments, in whatever orientation
+    each sensor had then (a sensor still: turning under `STILL_DEG_S`, |f| within 5% of its median). Needs still
+    moments in several orientations: one still pose fits any convention."""
     if rec.calibrated or rec.acc is None or rec.acc_frame != "sensor":
         return []
-    still = _still_frames(rec)
-    if still.sum() < 10:
-        return [Finding("gravity_convention", False, "too few still frames to check R against gravity")]
-    f = rec.acc[still].astype(np.float64)
+    f = rec.acc.astype(np.float64)
+    mag = np.linalg.norm(f, axis=-1)
+    speed = angular_speed(rec.ori, rec.fps)
+    speed = np.concatenate([speed[:1], np.maximum(speed[1:], speed[:-1]), speed[-1:]])  # (T, S), both neighbours
+    quiet = (np.abs(mag - np.median(mag, axis=0)) < 0.05 * np.median(mag, axis=0)) & (speed < STILL_DEG_S)
+    if quiet.sum(axis=0).min() < 10:
+        return [Finding("gravity_convention", False, "too few quiet frames to check R against gravity")]
     scores = {}
     for name in ("as-is", "transpose", "xyzw"):
-        R = rec.ori[still] if name == "as-is" else apply_fix(rec, name).ori[still]
-        g = np.einsum("tsij,tsj->tsi", R.astype(np.float64), f)
+        R = (rec if name == "as-is" else apply_fix(rec, name)).ori.astype(np.float64)
+        g = np.einsum("tsij,tsj->tsi", R, f)
         g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9)
-        scores[name] = float(np.mean(np.linalg.norm(g.mean(0), axis=-1)))
-    best = max(scores, key=scores.get)
-    ev = {"gravity_consistency": {k: round(v, 3) for k, v in scores.items()}}
-    if best == "as-is" or scores["as-is"] > 0.95:
-        return [Finding("gravity_convention", False, "gravity stays one direction in the sensors' world frames: R "
-                        "maps sensor to world", ev)]
-    return [Finding("gravity_convention", True, f"gravity in the sensors' world frames is consistent only with "
-                    f"`--fix {best}` ({scores[best]:.2f} against {scores['as-is']:.2f} as read)", ev,
+        # spread: the angle whose cosine is the mean resultant length of the unit gravity directions, per sensor
+        res = np.mean([np.linalg.norm(g[quiet[:, s], s].mean(0)) for s in range(f.shape[1])])
+        scores[name] = float(np.degrees(np.arccos(min(res, 1.0))))
+    best = min(scores, key=scores.get)
+    ev = {"gravity_spread_deg": {k: round(v, 2) for k, v in scores.items()}}
+    if best == "as-is" or scores["as-is"] < GRAVITY_SPREAD_MAX or scores[best] > 0.5 * scores["as-is"]:
+        return [Finding("gravity_convention", False, f"gravity stays one direction in the sensors' world frames "
+                        f"(spread {scores['as-is']:.1f} deg over the still moments): R maps sensor to world", ev)]
+    return [Finding("gravity_convention", True, f"gravity in the sensors' world frames stays one direction only with "
+                    f"`--fix {best}` (spread {scores[best]:.1f} deg against {scores['as-is']:.1f} as read)", ev,
                     FIXES[best][1] + f" (`--fix {best}`)", [best])]
 
 
@@ -536,12 +546,63 @@ def start_pose(rec: Recording, seconds: float = 1.0) -> list[Finding]:
                     f"could use it", ev)]
 
 
-CHECKS = (timing, orientation, gravity_convention, accelerations, heading, start_pose)
+def body_rates(ori: np.ndarray, fps: float) -> np.ndarray:
+    """(T - 1, S, 3) angular velocity in each sensor's own axes (rad/s) from consecutive orientations:
+    log(R_t^T R_t+1) * fps, what a gyroscope in those axes measures."""
+    rel = np.einsum("tsji,tsjk->tsik", ori[:-1].astype(np.float64), ori[1:].astype(np.float64))
+    q = rotations_np.matrix_to_quat(rel)
+    s = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    ang = 2 * np.arctan2(s, q[..., :1])
+    return np.where(s > 1e-12, q[..., 1:] / np.maximum(s, 1e-12) * ang, 2 * q[..., 1:]) * fps
+
+
+def gyro_fit(ori: np.ndarray, gyro: np.ndarray, fps: float) -> np.ndarray:
+    """(S,) share of each gyroscope's signal explained by the orientations' body rates (1 - residual / signal):
+    about 1 when R maps sensor axes to the world, much less for R^T (whose rates are the world-frame ones, negated)
+    or another quaternion order. Raw orientations only: a calibrated segment's axes differ from its sensor's."""
+    w_r = body_rates(ori, fps)
+    w_g = (gyro[:-1].astype(np.float64) + gyro[1:]) / 2
+    res = np.sum((w_r - w_g) ** 2, axis=(0, 2))
+    return 1 - res / np.maximum(np.sum(w_g ** 2, axis=(0, 2)), 1e-12)
+
+
+GYRO_FIT_MIN = 0.8
+
+
+def gyro_convention(rec: Recording) -> list[Finding]:
+    """With gyroscopes: R versus R^T and the quaternion order from how well the orientations' own rotation rates
+    match the gyroscopes (`gyro_fit`)."""
+    if rec.gyro is None or rec.num_frames < 10:
+        return []
+    if rec.calibrated:
+        return [Finding("gyro_convention", False, "gyroscopes not compared: calibrated segment axes differ from the "
+                        "sensors' own by the mounting (the check runs on raw recordings)")]
+    scores = {name: float(np.median(gyro_fit(rec.ori if name == "as-is" else apply_fix(rec, name).ori, rec.gyro,
+                                             rec.fps))) for name in ("as-is", "transpose", "xyzw")}
+    ev = {"gyro_fit": {k: round(v, 3) for k, v in scores.items()}}
+    best = max(scores, key=scores.get)
+    if scores["as-is"] >= GYRO_FIT_MIN or best == "as-is":
+        return [Finding("gyro_convention", False, f"the orientations turn as the gyroscopes say (fit "
+                        f"{scores['as-is']:.2f}, median over sensors)", ev)]
+    if scores[best] < GYRO_FIT_MIN:
+        return [Finding("gyro_convention", True, f"the orientations do not turn as the gyroscopes say (fit "
+                        f"{scores['as-is']:.2f}; {best}: {scores[best]:.2f}): check the gyroscope units (rad/s) and "
+                        f"axes", ev, "gyroscopes in rad/s, in the sensor's own axes")]
+    return [Finding("gyro_convention", True, f"the orientations turn as the gyroscopes say only after `--fix {best}` "
+                    f"(fit {scores[best]:.2f} against {scores['as-is']:.2f} as read)", ev,
+                    FIXES[best][1] + f" (`--fix {best}`)", [best])]
+
+
+CHECKS = (timing, orientation, gravity_convention, gyro_convention, accelerations, heading, start_pose)
 
 
 def examine(rec: Recording) -> list[Finding]:
-    """Every check on `rec`, in report order."""
+    """Every check on `rec`, in report order. The heading check reads the body frames, so it waits for a failed
+    orientation check to be fixed first (its result would only echo that problem)."""
     out = []
     for check in CHECKS:
+        if check is heading and any(f.problem for f in out if f.check in ("orientation", "gyro_convention")):
+            out.append(Finding("heading", False, "not checked: fix the orientation problem first"))
+            continue
         out += check(rec)
     return out
