@@ -83,6 +83,8 @@ def test_clean_recording_reports_nothing_wrong(clean):
     _path, rec = clean
     findings = conventions.examine(rec)
     assert not [f for f in findings if f.problem], [f.message for f in findings if f.problem]
+    up = conventions.up_axes(rec.ori)
+    assert up.shape == (rec.num_frames, 2, 3) and np.allclose(up[:, 0], rec.ori[:, 5, :, 1])  # pelvis, then head
     checks = {f.check for f in findings}
     assert {"timing", "dropouts", "orientation", "accelerations", "heading", "start_pose"} <= checks
 
@@ -98,6 +100,8 @@ def test_corruption_named_and_fix_restores_clean(clean, tmp_path, name, capsys):
     assert [f.check for f in problems] == [check], [f.message for f in problems]
     assert sorted(problems[0].fixes) == sorted(fixes) and problems[0].cannot_tell == cannot_tell
     assert ("CANNOT TELL" in text) == cannot_tell and f"--fix {apply}" in text
+    for named in problems[0].fixes:  # every named fix applies (the model evidence applies each)
+        assert conventions.apply_fix(formats.read_recording(path), named).num_frames == rec.num_frames
     status, text = _run(path, apply, capsys=capsys)
     assert status == doctor.EXIT_OK and "nothing wrong found" in text, text
 

@@ -57,21 +57,55 @@ def input_distance(loaded, rec) -> float:
     return float(np.median(np.asarray(novelty.distance(nov, np.asarray(x)[0]))))
 
 
+BACKWARD_DEG = 10.0  # a knee or elbow bent this far the wrong way is implausible
+
+
+def plausibility(loaded, rec) -> dict:
+    """How plausible the model's pose for the recording is (one dropout pass, offline), as shares of frames:
+    knees and elbows bent backwards by more than `BACKWARD_DEG` (knee flexion is +x of the knee's local axes, elbow
+    flexion -y for the left and +y for the right), and the lowest foot at least 0.6 m below the pelvis in the world
+    (the body upright, feet on the floor)."""
+    from imupose.apps import predict
+    from imupose.core.smpl import JOINT_INDEX
+    from imupose.geometry import skeleton
+
+    if loaded.config.data.use_acc and rec.acc is None:
+        return {}
+    pred = predict.predict_recording(loaded, np.asarray(rec.ori, np.float32), rec.fps, acc=rec.acc, mc_samples=1)
+    deg = np.degrees(np.asarray(pred.pose, np.float64))
+    j = JOINT_INDEX
+    back = BACKWARD_DEG
+    knees = (deg[:, j["left_knee"], 0] < -back) | (deg[:, j["right_knee"], 0] < -back)
+    elbows = (deg[:, j["left_elbow"], 1] > back) | (deg[:, j["right_elbow"], 1] < -back)
+    _, pos = skeleton.forward_kinematics(np.asarray(predict.global_pose(pred), np.float32))
+    pos = np.asarray(pos)
+    feet = np.minimum(pos[:, j["left_ankle"], 1], pos[:, j["right_ankle"], 1])
+    upright = feet < pos[:, 0, 1] - 0.6
+    return {"knees_backwards": round(float(knees.mean()), 3), "elbows_backwards": round(float(elbows.mean()), 3),
+            "feet_below_pelvis": round(float(upright.mean()), 3)}
+
+
 def _model_evidence(checkpoint, rec, findings) -> list[conventions.Finding]:
-    """Adds the input distance after each named fix to the findings; one note with the recording's own."""
+    """Adds the input distance and pose plausibility after each named fix to the findings; one note with the
+    recording's own. Supporting evidence only: the findings' problems and fixes come from the physical checks."""
     from imupose.inference import loading
 
     loaded = loading.load_model(checkpoint)
-    d0 = input_distance(loaded, rec)
+    d0, p0 = input_distance(loaded, rec), plausibility(loaded, rec)
     for f in findings:
         if f.fixes and rec.calibrated:
-            f.evidence["input_distance_after_fix"] = {
-                name: round(input_distance(loaded, _apply(rec, name.split("+"))), 3) for name in f.fixes}
+            fixed = {name: conventions.apply_fix(rec, name) for name in f.fixes}
+            f.evidence["input_distance_after_fix"] = {n: round(input_distance(loaded, r), 3) for n, r in fixed.items()}
             f.evidence["input_distance_as_is"] = round(d0, 3)
+            f.evidence["plausibility_after_fix"] = {n: plausibility(loaded, r) for n, r in fixed.items()}
+            f.evidence["plausibility_as_is"] = p0
+    pl = "" if not p0 else (f"; predicted pose: knees bent backwards in {100 * p0['knees_backwards']:.0f}% of frames, "
+                            f"elbows in {100 * p0['elbows_backwards']:.0f}%, feet 0.6 m below the pelvis in "
+                            f"{100 * p0['feet_below_pelvis']:.0f}%")
     return [conventions.Finding(
         "model", False, f"{checkpoint} input distance: median {d0:.2f} (1 = a typical calibration frame; information "
-        f"for the sigma, not a problem; supporting evidence only)", {"checkpoint": str(checkpoint),
-                                                                       "input_distance_median": round(d0, 3)})]
+        f"for the sigma, not a problem){pl}; supporting evidence only",
+        {"checkpoint": str(checkpoint), "input_distance_median": round(d0, 3), "plausibility": p0})]
 
 
 def _apply(rec, names):
@@ -94,6 +128,13 @@ def format_report(name: str, rec, findings) -> str:
         if d:
             lines.append(f"    input distance (supporting evidence): {f.evidence['input_distance_as_is']:.2f} as is; "
                          + ", ".join(f"{v:.2f} after --fix {k}" for k, v in d.items()))
+        p = f.evidence.get("plausibility_after_fix")
+        if p and f.evidence.get("plausibility_as_is"):
+            def share(x):
+                return (f"knees/elbows backwards {100 * x['knees_backwards']:.0f}%/{100 * x['elbows_backwards']:.0f}%, "
+                        f"feet below pelvis {100 * x['feet_below_pelvis']:.0f}%")
+            lines.append(f"    predicted pose (supporting evidence): {share(f.evidence['plausibility_as_is'])} as is; "
+                         + "; ".join(f"{share(v)} after --fix {k}" for k, v in p.items() if v))
     lines.append(f"{len(problems)} problem(s) found" if problems else "nothing wrong found")
     return "\n".join(lines)
 

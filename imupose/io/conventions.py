@@ -74,7 +74,7 @@ class Finding:
     message: str
     evidence: dict = dataclasses.field(default_factory=dict)
     fix: str = ""
-    fixes: list[str] = dataclasses.field(default_factory=list)
+    fixes: list[str] = dataclasses.field(default_factory=list)  # "a,b": fix a, then b
     cannot_tell: bool = False
 
     def to_dict(self) -> dict:
@@ -208,8 +208,11 @@ for _ax in ("+x", "-x", "+z", "-z", "-y"):
 
 
 def apply_fix(rec: Recording, name: str) -> Recording:
-    """`rec` with the fix `name` (a key of `FIXES`) applied; raises KeyError for an unknown name."""
-    return FIXES[name][0](rec)
+    """`rec` with the fix `name` applied: a key of `FIXES`, or several joined by "," (a finding's `fixes` entry for
+    a pair, applied in order); raises KeyError for an unknown name."""
+    for n in name.split(","):
+        rec = FIXES[n][0](rec)
+    return rec
 
 
 # ------------------------------------------------------------------------------------------------ measurements
@@ -228,7 +231,7 @@ def _smooth(x: np.ndarray, n: int) -> np.ndarray:
 
 def up_axes(ori: np.ndarray) -> np.ndarray:
     """(T, 2, 3): the world direction of the pelvis's and the head's up axis (segment +Y) per frame."""
-    return ori[:, [PELVIS, HEAD], :, 1].astype(np.float64)
+    return np.stack([ori[:, PELVIS, :, 1], ori[:, HEAD, :, 1]], axis=1).astype(np.float64)
 
 
 def spine_kinematics(ori: np.ndarray, acc: np.ndarray, fps: float) -> tuple[float, float]:
@@ -381,7 +384,7 @@ def orientation(rec: Recording) -> list[Finding]:
         ups = [f for f in ORIENTATION_FIXES if f.startswith("up")]
         pairs = [(a, u) for a in ("xyzw", "transpose", "mirror-x", "swap-forearms", "swap-head-pelvis") for u in ups]
         passing = [c for c in pairs if not _orientation_failures(_apply_all(rec, c))]
-    names = ["+".join(c) for c in passing]
+    names = [",".join(c) for c in passing]
     why = "; ".join(fail.values())
     if not passing:
         return [Finding("orientation", True, f"the orientations fail physical checks and no single convention fix "
@@ -390,10 +393,10 @@ def orientation(rec: Recording) -> list[Finding]:
                         "(docs/own_sensors.md, 'When it does not work')")]
     texts = "; or ".join(" and ".join(FIXES[f][1] for f in c) + f" (`--fix {' --fix '.join(c)}`)" for c in passing)
     if len(passing) == 1:
-        return [Finding("orientation", True, f"{why}. Explained by: {texts}", ev, texts, names)]
+        return [Finding("orientation", True, f"{why}. One fix explains it (below)", ev, texts, names)]
     reason = _WHY.get(frozenset(names), "several fixes pass the same checks")
-    return [Finding("orientation", True, f"{why}. Cannot tell which of these it is: {texts}. Why: {reason}", ev,
-                    texts, names, cannot_tell=True)]
+    return [Finding("orientation", True, f"{why}. Cannot tell which of {len(passing)} fixes it is (below): {reason}",
+                    ev, texts, names, cannot_tell=True)]
 
 
 def _apply_all(rec: Recording, names) -> Recording:
@@ -418,7 +421,7 @@ def accelerations(rec: Recording) -> list[Finding]:
         if 0.5 < np.linalg.norm(m) < 1.5 and m[1] > 0.8 * np.linalg.norm(m):
             return [Finding("accelerations", True, f"the world-frame accelerations average {m[1]:.2f} up: gravity "
                             f"included and in g", ev, "multiply by 9.81 and subtract gravity "
-                            "(`--fix acc-g --fix acc-remove-gravity`)", ["acc-g+acc-remove-gravity"])]
+                            "(`--fix acc-g --fix acc-remove-gravity`)", ["acc-g,acc-remove-gravity"])]
         k, corr = spine_kinematics(rec.ori, acc, rec.fps)
         ev.update(spine_scale=round(k, 3), spine_correlation=round(corr, 3))
         if corr >= SPINE_CORR_MIN and SPINE_SCALE_G[0] <= k <= SPINE_SCALE_G[1] and ev["p95_magnitude"] < 3.0:
