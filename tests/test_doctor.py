@@ -154,21 +154,22 @@ def test_cli_exit_status_and_model_evidence(clean, tmp_path):
 
 
 def _raw_with_imu(holds: bool):
-    """A raw recording (R_inertial_sensor = the virtual sensors' world orientations) with gyroscopes and
-    accelerometer readings in sensor axes. holds: eight poses of a varied motion, each held still for 0.5 s (gravity
-    is then the only acceleration, seen in eight orientations per sensor); else a smooth 3 s walk (for the gyros)."""
-    from imupose.simulation import sensors, synth
-
+    """A raw recording (R_inertial_sensor) with gyroscopes and accelerometer readings in sensor axes, made in NumPy.
+    holds: eight random orientations per sensor, each held still for 0.5 s (gravity is then the only acceleration,
+    seen in eight orientations); else 3 s of smooth turning about changing axes (for the gyros)."""
+    rng = np.random.default_rng(0)
+    T, fps = 180, 60.0
     if holds:
-        rot = np.repeat(np.asarray(synth.generate(2, "mixed", 4.0, 60.0).rot)[::30][:8], 30, axis=0)
+        ori = np.repeat(rotations_np.axis_angle_to_matrix(rng.normal(0, 1.0, (8, 6, 3))), 30, axis=0)
     else:
-        rot = np.asarray(synth.generate(2, "walk", 3.0, 60.0).rot)
-    imu = sensors.synthesize(rot, 60.0)
-    ori, acc_w = np.asarray(imu.ori, np.float64), np.asarray(imu.acc, np.float64)  # acc: gravity included, world
-    w = conventions.body_rates(ori, 60.0)
+        t = np.arange(T)[:, None, None] / fps
+        a, b, ph = rng.normal(0, 1.0, (1, 6, 3)), rng.normal(0, 0.6, (1, 6, 3)), rng.uniform(0, 6, (1, 6, 1))
+        ori = np.einsum("tsij,tsjk->tsik", rotations_np.axis_angle_to_matrix(a * np.sin(2 * np.pi * t + ph)),
+                        rotations_np.axis_angle_to_matrix(b * t))
+    w = conventions.body_rates(ori, fps)
     gyro = np.concatenate([w[:1], (w[1:] + w[:-1]) / 2, w[-1:]])  # rates at the frames (central differences)
-    f = np.einsum("tsji,tsj->tsi", ori, acc_w)  # specific force in sensor axes
-    return recording.Recording(ori=ori, fps=60.0, gyro=gyro, acc=f, acc_frame="sensor", calibrated=False)
+    f = np.einsum("tsji,j->tsi", ori, [0.0, 9.81, 0.0])  # at rest: +9.81 up in the world, in sensor axes
+    return recording.Recording(ori=ori, fps=fps, gyro=gyro, acc=f, acc_frame="sensor", calibrated=False)
 
 
 def _corrupt(rec, corrupt):

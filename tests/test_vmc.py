@@ -44,7 +44,7 @@ class Receiver:
         d.map("/VMC/Ext/Root/Pos", lambda _a, name, *v: self._cur.__setitem__("__root__", np.array(v, float)))
         d.map("/VMC/Ext/OK", lambda _a, *v: self.ok.append(v))
         d.map("/VMC/Ext/T", self._end)
-        self.server = osc_server.ThreadingOSCUDPServer(("127.0.0.1", 0), d)
+        self.server = osc_server.BlockingOSCUDPServer(("127.0.0.1", 0), d)  # one thread: bundles in order
         self.port = self.server.server_address[1]
         self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
         self.thread.start()
@@ -53,7 +53,7 @@ class Receiver:
         self.frames.append((t, self._cur))
         self._cur = {}
 
-    def wait(self, n, timeout=10.0):
+    def wait(self, n, timeout=30.0):
         end = time.time() + timeout
         while len(self.frames) < n and time.time() < end:
             time.sleep(0.02)
@@ -144,6 +144,7 @@ def test_parse_address():
         vmc.parse_address("host:port")
 
 
+@pytest.mark.slow  # compiles the tiny model's window: ~30 s on the shared 2-core machine
 def test_streamed_clip_sends_every_bone_of_every_pose():
     cfg = configs.get_config("tiny")
     params = model.init(jax.random.key(0), cfg.model)
