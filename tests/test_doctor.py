@@ -199,3 +199,19 @@ def test_arms_and_legs_exchanged_are_found(clean):
     bad = dataclasses.replace(rec, ori=rec.ori[:, o], acc=rec.acc[:, o])
     problems = [f for f in conventions.examine(bad) if f.problem]
     assert [(f.check, f.fixes) for f in problems] == [("orientation", ["swap-arms-legs"])]
+
+
+def test_non_finite_frames_are_reported_and_held(clean, tmp_path, capsys):
+    _path, rec = clean
+    ori = rec.ori.copy()
+    ori[100:103, 2] = np.nan
+    p = tmp_path / "nan.npz"
+    np.savez(p, ori=ori, acc=rec.acc, fps=rec.fps)
+    fixed = tmp_path / "held.npz"
+    assert doctor.run_doctor(p, checkpoint=None, write_fixed=fixed) == doctor.EXIT_PROBLEMS
+    text = capsys.readouterr().out
+    assert "[PROBLEM] non_finite: 3 frame(s) with NaN or inf values (ori: 3), first at frame 100" in text
+    held = formats.read_recording(fixed)
+    np.testing.assert_array_equal(held.ori[100:103], np.repeat(rec.ori[99:100], 3, axis=0))
+    with pytest.raises(InputError, match="NaN or inf"):  # predict still refuses the file itself
+        formats.read_recording(p)

@@ -26,16 +26,55 @@ EXIT_OK, EXIT_PROBLEMS = 0, 3
 def read(input, format="auto", sensor_map=None, calibration=None, fps=None):
     """(Recording, notes): the recording as `predict` reads it (calibration applied), and the reader's warnings
     (orientations re-orthonormalised, quaternions normalised, arrays ignored) as notes."""
+    notes = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        rec = formats.read_recording(input, format, sensor_map=sensor_map, fps=fps)
+        try:
+            rec = formats.read_recording(input, format, sensor_map=sensor_map, fps=fps)
+        except InputError as e:
+            if "NaN or inf" not in str(e) or pathlib.Path(str(input)).suffix.lower() != ".npz":
+                raise
+            rec, finding = _read_non_finite(input, format, fps)
+            notes.append(finding)
         if calibration is not None:
             from imupose.io import sensor_calibration as cal
 
             rec = cal.apply(cal.load(calibration), rec)
-    notes = [conventions.Finding("reading", False, f"the reader fixed up the input: {w.message}",
-                                 fix="fix your exporter (unit quaternions, orthonormal matrices)") for w in caught]
+    notes += [conventions.Finding("reading", False, f"the reader fixed up the input: {w.message}",
+                                  fix="fix your exporter (unit quaternions, orthonormal matrices)") for w in caught]
     return rec, notes
+
+
+def _read_non_finite(path, format, fps):
+    """(Recording, Finding) for an npz with NaN or inf values: each bad frame held from the last good one (the
+    first good one for leading frames), so the other checks still run; the finding names the frames."""
+    import tempfile
+
+    data = dict(recording.load_npz_arrays(path))
+    keys = [k for k in ("ori", "quat", "acc", "gyro", "mag") if k in data and np.issubdtype(data[k].dtype, np.number)]
+    T = len(data[keys[0]])
+    bad = np.zeros(T, bool)
+    per = {}
+    for k in keys:
+        b = ~np.isfinite(data[k].reshape(len(data[k]), -1)).all(axis=1)
+        per[k], bad = int(b.sum()), bad | b
+    good = np.flatnonzero(~bad)
+    if good.size == 0:
+        raise InputError(f"{path}: every frame has NaN or inf values")
+    src = good[np.clip(np.searchsorted(good, np.arange(T), side="right") - 1, 0, None)]  # last good frame
+    src = np.where(np.arange(T) < good[0], good[0], src)
+    for k in keys:
+        data[k] = data[k][src]
+    with tempfile.TemporaryDirectory() as tmp:
+        fixed = pathlib.Path(tmp) / pathlib.Path(str(path)).name
+        np.savez(fixed, **data)
+        rec = formats.read_recording(fixed, format, fps=fps)
+    frames = np.flatnonzero(bad)
+    what = ", ".join(f"{k}: {n}" for k, n in per.items() if n)
+    return rec, conventions.Finding(
+        "non_finite", True, f"{frames.size} frame(s) with NaN or inf values ({what}), first at frame {int(frames[0])}; "
+        f"the checks below ran with each held from the frame before", {"frames": frames[:100].tolist()},
+        "drop or interpolate those frames in your exporter; `--write-fixed OUT.npz` writes the held copy")
 
 
 def input_distance(loaded, rec) -> float:
@@ -151,8 +190,8 @@ def run_doctor(input, format="auto", sensor_map=None, calibration=None, fps=None
       0 when nothing is wrong, 3 when any check found a problem.
 
     Raises:
-      InputError: an unreadable recording (also NaN/inf values, which the readers refuse with the frames named),
-        an unknown fix name, a --write-fixed path that is not .npz.
+      InputError: an unreadable recording (also NaN/inf values outside npz files, which the readers refuse with
+        the frames named; in an npz they are a finding), an unknown fix name, a --write-fixed path that is not .npz.
     """
     for name in fixes:
         if name not in conventions.FIXES:
