@@ -174,8 +174,16 @@ def _cmd_predict(a):
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
         sensor_map=a.sensor_map, seed=a.seed, stride=a.stride, window_seconds=a.window_seconds, fps=a.fps,
-        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision,
+        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision, vmc=a.vmc,
     )
+
+
+def _cmd_doctor(a):
+    from imupose.apps import doctor  # lazy: CLI start-up imports no JAX
+
+    return doctor.run_doctor(a.recording, format=a.format, sensor_map=a.sensor_map, calibration=a.calibration,
+                             fps=a.fps, fixes=a.fix, write_fixed=a.write_fixed, json_out=a.json,
+                             checkpoint=None if a.no_model else a.checkpoint)
 
 
 def _cmd_view(a):
@@ -348,8 +356,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--view", action="store_true",
                    help="--stream: also show the poses live in the browser viewer (needs the [view] extra)")
     s.add_argument("--port", type=int, default=0, help="--view: viewer port on 127.0.0.1 (default 0: a free port)")
+    s.add_argument("--vmc", nargs="?", const="127.0.0.1:39539", default=None, metavar="HOST:PORT",
+                   help="--stream: also send every pose over the VMC protocol (OSC/UDP) to VSeeFace, Warudo, EVMC4U "
+                        "or VMC4B (needs the [vmc] extra; HOST:PORT default 127.0.0.1:39539; default: off)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_predict)
+
+    s = sub.add_parser("doctor", parents=[common], help="what is wrong with a recording, and the fix (exit 3: problems found)", description="what is wrong with a recording, and the fix (exit 3: problems found)", formatter_class=_Formatter)
+    s.add_argument("recording", help="recording file, any format predict reads")
+    s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
+    s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...), for mvnx and xsens files "
+                        "(default: the file's own labels)")
+    s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate` (default: none; the body-frame checks of raw recordings need one)")
+    s.add_argument("--fps", type=float, default=None, help="sample rate in Hz where the format has none (default: the file's)")
+    s.add_argument("--fix", action="append", default=[], metavar="NAME",
+                   help="apply a fix a report named before checking (repeatable, in order; e.g. xyzw, transpose, "
+                        "up+z, mirror-x, swap-forearms, swap-head-pelvis, acc-g, interpolate-held)")
+    s.add_argument("--write-fixed", default=None, metavar="OUT.npz",
+                   help="write the recording after --fix as npz (the plain layout `imupose predict` reads; default: none)")
+    s.add_argument("--checkpoint", default="paper6", help="model whose input distance is supporting evidence")
+    s.add_argument("--no-model", action="store_true", help="physical checks only (no model is loaded)")
+    s.add_argument("--json", action="store_true", help="print the report as JSON")
+    s.set_defaults(func=_cmd_doctor)
 
     s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz, BVH or AMC", description="the pose in 3D in the browser: a prediction, AMASS npz, BVH or AMC", formatter_class=_Formatter)
     s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz, a .bvh or an .amc (its .asf beside it)")
@@ -384,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.formatwarning = lambda message, *_a, **_k: f"imupose {args.command}: warning: {message}\n"
     try:
         check_numbers(args)
-        args.func(args)
+        status = args.func(args)
     except KeyboardInterrupt as e:
         # Ctrl-C (or SIGTERM during training, see train.Interrupted): exit 128 + signal number, as a shell does.
         if args.debug:
@@ -408,7 +436,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         warnings.formatwarning = old_format
-    return 0
+    # A command's own status passes through (`doctor`: 3 = problems found); the others return data or None.
+    return status if isinstance(status, int) and not isinstance(status, bool) else 0
 
 
 if __name__ == "__main__":
