@@ -391,7 +391,7 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
         if viewer is not None:
             print("imupose predict --stream: stream ended; the viewer stays up (Ctrl-C to stop)", file=sys.stderr,
                   flush=True)
-            view_lib.wait_for_signal()
+            view_lib.wait_for_signal(check=viewer.check_alive)
     finally:
         if viewer is not None:
             viewer.stop()

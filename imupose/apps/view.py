@@ -9,7 +9,6 @@ exp-map component its angle with the +-1 sigma band over time; `--truth` overlay
 
 from __future__ import annotations
 
-import json
 import pathlib
 import signal
 import sys
@@ -19,6 +18,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from imupose.apps import view_server
+from imupose.core import fileio
 from imupose.core.errors import InputError
 from imupose.data import bank as bank_lib
 from imupose.geometry import root_motion, rotations, skeleton
@@ -32,6 +33,7 @@ UNPREDICTED_RGB = (150, 150, 150)
 BONES = tuple((p, j) for j, p in enumerate(skeleton.PARENTS) if p >= 0)
 COMPONENTS = ("x", "y", "z")
 MAX_PLAYBACK_FPS = 30.0  # redraws per second while playing (frames are skipped above it)
+MIN_FPS, MAX_FPS = 1e-3, 10000.0  # frame rates the viewer accepts in a file (the CLI's --fps goes to 10000)
 
 
 class Clip(NamedTuple):
@@ -71,12 +73,7 @@ def clip_from_rotations(name: str, rot, trans, fps: float, sigma=None) -> Clip:
 
 def _arrays(path: pathlib.Path) -> dict:
     if path.suffix.lower() == ".json":
-        try:
-            obj = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
-            raise InputError(f"{path}: cannot read as JSON ({e})") from None
-        if not isinstance(obj, dict):
-            raise InputError(f"{path}: not a prediction JSON object")
+        obj = fileio.read_json(path, "a prediction JSON object", expect=dict)  # size and depth limits
         return {k: (v if k in ("gender", "info", "units", "joint_names") else np.asarray(v)) for k, v in obj.items()}
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -90,8 +87,7 @@ def _arrays(path: pathlib.Path) -> dict:
 def load_clip(path) -> Clip:
     """A prediction (`imupose predict` .npz/.json), an AMASS-layout .npz, or a BVH file as a `Clip`."""
     p = pathlib.Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: file not found")
+    fileio.check_regular_file(p)
     if p.suffix.lower() == ".bvh":
         m = mocap.read_motion(p)
         trans = np.zeros((m.num_frames, 3), np.float32) if m.trans is None else m.trans
@@ -101,11 +97,13 @@ def load_clip(path) -> Clip:
     a = _arrays(p)
     sigma = a.get("sigma")
     if "poses" in a and "trans" in a:
-        fps = float(np.asarray(a.get("mocap_framerate", a.get("fps", 0.0))).reshape(-1)[0])
+        fps = _clip_fps(a.get("mocap_framerate", a.get("fps")), p)
         m = amass.motion_from_arrays(a["poses"], a["trans"], fps, p.name)
         rot, trans = m.rot, m.trans
     elif "pose" in a and "root" in a and "fps" in a:  # a prediction written before the AMASS keys
-        fps = float(np.asarray(a["fps"]).reshape(-1)[0])
+        fps = _clip_fps(a["fps"], p)
+        if np.ndim(a["pose"]) < 1 or len(a["pose"]) == 0:
+            raise InputError(f"{p}: the prediction has no frames")
         rot = np.array(rotations.so3_exp(np.asarray(a["pose"], np.float32)), np.float32)
         rot[:, 0] = np.asarray(rotations.so3_exp(np.asarray(a["root"], np.float32)))
         trans = root_motion.root_translation(rot, fps)
@@ -114,7 +112,20 @@ def load_clip(path) -> Clip:
                          f"and 'fps'; keys: {', '.join(sorted(a)) or 'none'})")
     if sigma is not None and np.shape(sigma)[1:] != (15, 3):
         sigma = None
+    if len(rot) == 0:
+        raise InputError(f"{p}: the motion has no frames")
     return clip_from_rotations(p.name, rot, trans, fps, sigma)
+
+
+def _clip_fps(value, p: pathlib.Path) -> float:
+    """The frame rate stored in a prediction or AMASS file: one number in [MIN_FPS, MAX_FPS]."""
+    arr = np.asarray(value) if value is not None else np.zeros(0)
+    if arr.size != 1 or arr.dtype.kind not in "iuf":
+        raise InputError(f"{p}: fps must be one number, got {arr.size} value(s) of dtype {arr.dtype}")
+    fps = float(arr.reshape(-1)[0])
+    if not (np.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        raise InputError(f"{p}: fps {fps:g} is outside the viewer's range [{MIN_FPS:g}, {MAX_FPS:g}] Hz")
+    return fps
 
 
 def load_truth(spec, clip: str | None = None) -> Clip:
@@ -182,10 +193,11 @@ class Viewer:
     """A viser server with the skeleton scene and the controls; `show(clip, truth)` or `live_*` for streams."""
 
     def __init__(self, port: int = 0, title: str = "imupose"):
-        viser = _viser()
+        _viser()
         if not 0 <= int(port) <= 65535:
             raise InputError(f"--port: expected 0..65535, got {port}")
-        self.server = viser.ViserServer(host="127.0.0.1", port=int(port), label=title, verbose=False)
+        # Only the viewer's own page may connect (403 for other origins); a failing server thread is an error.
+        self.server, self._failure = view_server.start(int(port), title)
         self.server.scene.set_up_direction("+y")
         # Everything under /world, which `render` shifts so the camera follows the prediction's pelvis.
         self.world = self.server.scene.add_frame("/world", show_axes=False)
@@ -309,7 +321,7 @@ class Viewer:
                                               scales={"x": {"time": False}})
 
     def _player(self) -> None:
-        period = 1.0 / min(self.clip.fps, MAX_PLAYBACK_FPS)
+        period = 1.0 / min(max(self.clip.fps, 1.0), MAX_PLAYBACK_FPS)  # at most 1 s between redraws
         step = max(1, int(round(self.clip.fps * period)))
         while True:
             time.sleep(period)
@@ -347,12 +359,19 @@ class Viewer:
                                    f"{result.latency_frames} later frames at {self.live_fps:g} Hz), mean joint sigma {np.nanmean(sig):.1f} deg, "
                                    f"confidence {result.confidence:.2f}")
 
+    def check_alive(self) -> None:
+        """Raises `InputError` if the server thread has failed or ended."""
+        view_server.check_alive(self.server, self._failure)
+
     def stop(self) -> None:
+        self._failure.close()
         self.server.stop()
 
 
-def wait_for_signal(stop_event: threading.Event | None = None) -> int:
-    """Blocks until SIGINT or SIGTERM (or `stop_event`); returns the signal number (0 for the event)."""
+def wait_for_signal(stop_event: threading.Event | None = None, check=None) -> int:
+    """Blocks until SIGINT or SIGTERM (or `stop_event`); returns the signal number (0 for the event).
+
+    `check`: None, or a callable run every 0.2 s that raises to end the wait (`Viewer.check_alive`)."""
     got = {"sig": 0}
     ev = stop_event or threading.Event()
 
@@ -363,7 +382,8 @@ def wait_for_signal(stop_event: threading.Event | None = None) -> int:
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         while not ev.wait(0.2):
-            pass
+            if check is not None:
+                check()
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -382,7 +402,7 @@ def run_view(path, truth=None, truth_clip=None, port: int = 0) -> int:
     try:
         viewer.show(clip, ref)
         announce(viewer, f"{clip.name} ({len(clip.pos)} frames)")
-        wait_for_signal()
+        wait_for_signal(check=viewer.check_alive)
     finally:
         viewer.stop()
     print("imupose view: stopped", file=sys.stderr)

@@ -4,16 +4,42 @@ from __future__ import annotations
 
 import os
 import pathlib
+import stat
 import tempfile
 from collections.abc import Callable
 
 from imupose.core import limits
 from imupose.core.errors import InputError
 
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def check_regular_file(path, what: str = "file", *, missing: str = "file not found") -> os.stat_result:
+    """The `os.stat` of `path` if it is a regular file (after symlinks), else an `InputError` naming it and what
+    it is: inputs are read from regular files only, so a FIFO or a device (`/dev/zero`) is refused before it is
+    read, not read until memory runs out.
+
+    Raises:
+      InputError: missing ("file not found"), unreadable, or not a regular file (a directory, FIFO, device).
+    """
+    where = os.fspath(path)
+    try:
+        st = os.stat(where)
+    except FileNotFoundError as e:
+        raise InputError(f"{where}: {missing or f'cannot read ({e.strerror})'}") from None
+    except OSError as e:
+        raise InputError(f"{where}: cannot read ({e.strerror or e})") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = next((k for test, k in _KINDS if test(st.st_mode)), "not a plain file")
+        raise InputError(f"{where}: not a regular {what} ({kind}); inputs are read from regular files only")
+    return st
+
 
 def read_bytes(path) -> bytes:
-    """The bytes of a file, or an `InputError` naming it."""
+    """The bytes of a regular file, or an `InputError` naming it."""
     where = os.fspath(path)
+    check_regular_file(where, missing="")
     try:
         with open(where, "rb") as f:
             return f.read()
@@ -29,9 +55,12 @@ def read_json(path, what: str = "a JSON file", *, expect: type | None = None):
     (e.g. dict) the top-level value must be of that type.
     """
     where = os.fspath(path)
+    size = check_regular_file(where).st_size
+    limits.check_json_size(size, where)  # before reading: the size cap, and the parse's memory in the budget
     try:
-        with open(where, encoding="utf-8") as f:
-            text = f.read()
+        with open(where, "rb") as f:
+            raw = f.read(size + 1)  # a file that grew since the stat is checked again below
+        text = raw.decode("utf-8-sig")
     except FileNotFoundError:
         raise InputError(f"{where}: file not found") from None
     except (OSError, UnicodeDecodeError) as e:

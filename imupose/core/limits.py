@@ -6,6 +6,7 @@ has one environment variable (read at call time, so a test or a shell can raise 
 
   IMUPOSE_MEMORY_BUDGET        bytes one input may make imupose allocate (default 4G; suffixes K, M, G, T)
   IMUPOSE_JSON_MAX_DEPTH       nesting depth of any JSON input (default 64)
+  IMUPOSE_JSON_MAX_SIZE        bytes of one JSON input: a file or one stream line (default 64M)
   IMUPOSE_ARCHIVE_MEMBER_MAX   decompressed bytes of one archive member or motion file (default 256M)
   IMUPOSE_ARCHIVE_TOTAL_MAX    decompressed bytes of all members of one archive (default 64G)
   IMUPOSE_MAX_UPSAMPLE         largest resampling factor (target fps / source fps, default 100)
@@ -26,6 +27,7 @@ _SUFFIX = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
 _DEFAULTS = {
     "IMUPOSE_MEMORY_BUDGET": "4G",
     "IMUPOSE_JSON_MAX_DEPTH": "64",
+    "IMUPOSE_JSON_MAX_SIZE": "64M",
     "IMUPOSE_ARCHIVE_MEMBER_MAX": "256M",
     "IMUPOSE_ARCHIVE_TOTAL_MAX": "64G",
     "IMUPOSE_MAX_UPSAMPLE": "100",
@@ -105,31 +107,63 @@ def json_max_depth() -> int:
     return int(limit("IMUPOSE_JSON_MAX_DEPTH"))
 
 
+# Peak memory of parsing JSON, in multiples of its size: the text, its decoded str and the Python objects (a list
+# of small numbers or empty containers takes up to ~20 bytes per character).
+JSON_PARSE_FACTOR = 24
+_JSON_CHUNK = 1 << 18  # characters scanned at a time by `json_depth` (~75 bytes of numpy temporaries each)
+
+
+def check_json_size(nbytes: float, where: str) -> None:
+    """Refuses a JSON input of `nbytes` over IMUPOSE_JSON_MAX_SIZE, or whose parse would not fit the memory budget.
+    Called with a file's size before it is read.
+
+    Raises:
+      InputError: naming `where`, the size and the limit.
+    """
+    cap = limit("IMUPOSE_JSON_MAX_SIZE")
+    if nbytes > cap:
+        raise InputError(f"{where}: JSON of {_human(nbytes)}, over the limit of {_human(cap)} for one JSON input "
+                         f"(raise it with IMUPOSE_JSON_MAX_SIZE)")
+    check_bytes(JSON_PARSE_FACTOR * float(nbytes), where, f"parsing {_human(nbytes)} of JSON")
+
+
 def json_depth(text: str | bytes) -> int:
-    """The deepest nesting of arrays/objects in JSON text (brackets inside strings are not counted)."""
-    raw = text.encode("utf-8", "surrogatepass") if isinstance(text, str) else bytes(text)
-    if b"[" not in raw and b"{" not in raw:
+    """The deepest nesting of arrays/objects in JSON text (brackets inside strings are not counted).
+
+    Scans `_JSON_CHUNK` characters at a time with the string state carried over, so its memory is ~20 MiB
+    whatever the size of the text (it was ~55 bytes per character when done in one piece)."""
+    if isinstance(text, str):
+        if "[" not in text and "{" not in text:
+            return 0
+    elif b"[" not in text and b"{" not in text:
         return 0
-    b = np.frombuffer(raw, np.uint8)
-    # Characters inside strings: a quote not preceded by an odd run of backslashes toggles the state.
-    quote = b == ord('"')
-    if quote.any():
-        bs = (b == ord("\\")).astype(np.int64)
-        # run length of backslashes ending just before each position
+    deepest = depth = 0
+    inside, escaped = False, False  # inside a string; the previous character was an odd backslash
+    for start in range(0, len(text), _JSON_CHUNK):
+        piece = text[start:start + _JSON_CHUNK]
+        raw = piece.encode("utf-8", "surrogatepass") if isinstance(piece, str) else bytes(piece)
+        b = np.frombuffer(raw, np.uint8)
+        bs = b == ord("\\")
+        # run length of backslashes ending just before each position, the carried-over run counted at the start
         idx = np.arange(b.size)
-        last_non = np.maximum.accumulate(np.where(bs == 0, idx, -1))
+        last_non = np.maximum.accumulate(np.where(bs, -1, idx))
         run_before = np.empty(b.size, np.int64)
-        run_before[0] = 0
-        run_before[1:] = idx[:-1] - last_non[:-1]
-        real = quote & (run_before % 2 == 0)
-        inside = (np.cumsum(real) - real) % 2 == 1
-    else:
-        inside = np.zeros(b.size, bool)
-    step = np.zeros(b.size, np.int64)
-    step[(b == ord("[")) | (b == ord("{"))] = 1
-    step[(b == ord("]")) | (b == ord("}"))] = -1
-    step[inside] = 0
-    return int(np.max(np.cumsum(step), initial=0))
+        run_before[0] = 1 if escaped else 0
+        run_before[1:] = idx[:-1] - last_non[:-1] + np.where(last_non[:-1] < 0, 1 if escaped else 0, 0)
+        real = (b == ord('"')) & (run_before % 2 == 0)
+        toggles = np.cumsum(real)
+        inside_here = ((toggles - real) % 2 == 1) ^ inside
+        step = np.zeros(b.size, np.int64)
+        step[(b == ord("[")) | (b == ord("{"))] = 1
+        step[(b == ord("]")) | (b == ord("}"))] = -1
+        step[inside_here] = 0
+        level = depth + np.cumsum(step)
+        deepest = max(deepest, int(np.max(level, initial=depth)))
+        depth = int(level[-1]) if level.size else depth
+        inside = bool(inside ^ (int(toggles[-1]) % 2 == 1)) if b.size else inside
+        run_end = (b.size - 1 - int(last_non[-1])) + (1 if escaped and last_non[-1] < 0 else 0) if b.size else 0
+        escaped = run_end % 2 == 1
+    return deepest
 
 
 def loads_json(text: str | bytes, where: str, what: str = "a JSON file", *, allow_nan: bool = True):
@@ -138,6 +172,7 @@ def loads_json(text: str | bytes, where: str, what: str = "a JSON file", *, allo
     Raises:
       InputError: too deep, not JSON (or NaN/Infinity constants when not `allow_nan`), naming `where`.
     """
+    check_json_size(len(text), where)
     depth, cap = json_depth(text), json_max_depth()
     if depth > cap:
         raise InputError(f"{where}: JSON nested {depth} levels deep, over the limit of {cap} (raise it with "

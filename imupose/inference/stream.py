@@ -260,6 +260,7 @@ def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.
     where = f"line {lineno}"
     present = np.ones(NUM_SENSORS, bool)
     if text.startswith("{"):
+        limits.check_json_size(len(text), where)
         depth, cap = limits.json_depth(text), limits.json_max_depth()
         if depth > cap:
             raise InputError(f"{where}: JSON nested {depth} levels deep, over the limit of {cap} (raise it with "
@@ -400,7 +401,7 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
                 root, t_read = pending.pop(r.frame_index, (np.eye(3, dtype=np.float32), time.perf_counter()))
                 on_result(r, root, time.perf_counter() - t_read)
 
-    for lineno, line in enumerate(infile, 1):
+    for lineno, line in _bounded_lines(infile):
         text = line.strip()
         if not text or text.startswith("#"):
             continue
@@ -417,6 +418,22 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
     return {"frames": pred.frames_received, "poses": written, "windows": pred.windows_run,
             "stride": pred.stride,
             "compute_s_mean": pred.compute_s_total / max(pred.windows_run, 1), "compute_s_max": pred.compute_s_max}
+
+
+def _bounded_lines(infile):
+    """(line number, line) of a text stream, each line read with at most IMUPOSE_JSON_MAX_SIZE characters: a
+    line that does not end within it (a stream without newlines, /dev/zero) is refused, not read whole."""
+    cap = int(limits.limit("IMUPOSE_JSON_MAX_SIZE"))
+    lineno = 0
+    while True:
+        line = infile.readline(cap + 1)
+        if not line:
+            return
+        lineno += 1
+        if len(line) > cap:
+            raise InputError(f"line {lineno}: longer than {cap} characters, over the limit for one line "
+                             f"(IMUPOSE_JSON_MAX_SIZE; a frame's line is a few KB)")
+        yield lineno, line
 
 
 def _load_calibration(calibration):

@@ -18,7 +18,7 @@ import tarfile
 import zipfile
 from collections.abc import Iterator
 
-from imupose.core import errors, limits
+from imupose.core import errors, fileio, limits
 
 PARSE_FACTOR = 5  # peak memory of parsing a member, in multiples of its size (text, tokens, arrays)
 
@@ -81,6 +81,41 @@ def _size_problem(size: int, total: int) -> str | None:
     return None
 
 
+TAR_HEADER_MAX = 1 << 20  # bytes of one PAX extended header or GNU long name / long link (real ones: under 1 KiB)
+
+
+class _CappedTarInfo(tarfile.TarInfo):
+    """`tarfile.TarInfo` whose PAX and GNU long-name headers are read only up to TAR_HEADER_MAX bytes.
+
+    tarfile reads such a header's whole declared size into memory (a 7 MB tar.gz can declare 1.5 GB). An oversized
+    one is skipped unread (the stream is advanced past it), and the member it belongs to is marked
+    `imupose_skipped` so that `_iter_tar` lists it as skipped instead of reading it under a wrong name."""
+
+    imupose_skipped: str | None = None
+
+    def _skip_oversized(self, tarfile_, kind: str):
+        fileobj = tarfile_.fileobj
+        fileobj.seek(fileobj.tell() + self._block(self.size))  # forward seek of a stream: reads, keeps nothing
+        try:
+            nxt = self.fromtarfile(tarfile_)
+        except tarfile.HeaderError as e:
+            raise tarfile.SubsequentHeaderError(str(e)) from None
+        nxt.offset = self.offset
+        nxt.imupose_skipped = (f"its {kind} header is {self.size} bytes, over the limit of {TAR_HEADER_MAX} "
+                               f"(crafted or corrupt archive)")
+        return nxt
+
+    def _proc_gnulong(self, tarfile_):
+        if self.size > TAR_HEADER_MAX:
+            return self._skip_oversized(tarfile_, "GNU long name")
+        return super()._proc_gnulong(tarfile_)
+
+    def _proc_pax(self, tarfile_):
+        if self.size > TAR_HEADER_MAX:
+            return self._skip_oversized(tarfile_, "PAX extended")
+        return super()._proc_pax(tarfile_)
+
+
 def _tar_kind(ti: tarfile.TarInfo) -> str:
     return ("symlink" if ti.issym() else "hard link" if ti.islnk() else "FIFO" if ti.isfifo()
             else "device" if ti.isdev() else "special member")
@@ -90,8 +125,11 @@ def _iter_tar(path: str) -> Iterator[Member | Skipped]:
     total = 0
     try:
         # "r|*": streaming mode, one pass over the (possibly compressed) stream, no seeking.
-        with tarfile.open(path, mode="r|*") as tf:
+        with tarfile.open(path, mode="r|*", tarinfo=_CappedTarInfo) as tf:
             for ti in tf:
+                if getattr(ti, "imupose_skipped", None):
+                    yield Skipped(f"{path}:{ti.name}", f"not read: {ti.imupose_skipped}")
+                    continue
                 if ti.isdir():
                     continue
                 if not ti.isfile():
@@ -179,6 +217,8 @@ def list_sources(sources) -> list[str]:
             out += found
         elif os.path.isfile(src):
             out.append(src)
+        elif os.path.exists(src):  # a FIFO or device: refused by name, never opened
+            fileio.check_regular_file(src)
         else:
             raise errors.InputError(f"{src}: no such file or directory")
     return out
@@ -187,6 +227,12 @@ def list_sources(sources) -> list[str]:
 def iter_members(sources) -> Iterator[Member | Skipped]:
     """Yields every motion file (BVH/npz) in `sources` (paths, directories, archives)."""
     for path in list_sources(sources):
+        if not os.path.isfile(path):  # a FIFO or device found in a directory: opening it could block forever
+            try:
+                fileio.check_regular_file(path)
+            except errors.InputError as e:
+                yield Skipped(path, str(e).removeprefix(f"{path}: "))
+            continue
         if is_archive(path):
             yield from (_iter_zip(path) if path.lower().endswith(".zip") else _iter_tar(path))
         elif is_motion(path):

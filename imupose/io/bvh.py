@@ -16,6 +16,8 @@ _ROT_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
 _POS_CHANNELS = ("Xposition", "Yposition", "Zposition")
 MAX_CHANNELS_PER_JOINT = 6
 MAX_FRAME_TIME = 1.0  # seconds: a BVH slower than 1 frame per second is not motion capture
+MAX_JOINTS = 1000  # joints (ROOT, JOINT) in a HIERARCHY: a humanoid with fingers and face has a few hundred
+_ROW_CHUNK = 1 << 20  # characters of the MOTION section checked at a time by `_check_rows`
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +123,7 @@ def _num(tok: str, name: str, what: str) -> float:
 
 def _parse_hierarchy(tokens: list[str], name: str) -> BVHSkeleton:
     names, parents, offsets, channels = [], [], [], []
+    seen: set[str] = set()  # the names, for a duplicate check in constant time (linear parsing)
     end_sites: dict[int, np.ndarray] = {}
     stack: list[int] = []  # joint index per open brace (-2 for an End Site)
     pos = 0
@@ -138,8 +141,9 @@ def _parse_hierarchy(tokens: list[str], name: str) -> BVHSkeleton:
             if t == "ROOT" and names:
                 raise _err(name, "malformed BVH: more than one ROOT is not supported")
             jname = tokens[pos + 1]
-            if jname in names:
+            if jname in seen:
                 raise _err(name, f"malformed BVH: duplicate joint name {jname!r}")
+            seen.add(jname)
             parent = stack[-1] if stack else -1
             if t == "JOINT" and parent < 0:
                 raise _err(name, f"malformed BVH: JOINT {jname!r} outside a parent joint")
@@ -220,18 +224,23 @@ def parse_bvh(data: bytes | str, name: str = "<bvh>") -> BVHData:
         with `name`.
     """
     if isinstance(data, bytes):
+        data = data.removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte order mark (Windows editors write one)
         try:
             text = data.decode("utf-8")
         except UnicodeDecodeError:
             text = data.decode("latin-1")
     else:
-        text = data
+        text = data.removeprefix("\ufeff")
     head, sep, motion = text.partition("MOTION")
     if not sep:
         raise _err(name, "malformed BVH: no MOTION section (truncated or not a BVH file)")
     htok = head.split()
     if not htok or htok[0] != "HIERARCHY":
         raise _err(name, "malformed BVH: file does not start with HIERARCHY")
+    joints = htok.count("ROOT") + htok.count("JOINT")  # counted first: the cap holds before anything is built
+    if joints > MAX_JOINTS:
+        raise _err(name, f"malformed BVH: {joints} joints in HIERARCHY, over the limit of {MAX_JOINTS} (a humanoid "
+                         f"skeleton has far fewer)")
     sk = _parse_hierarchy(htok[1:], name)
     m = re.match(r"\s*Frames:\s*(\S+)\s*Frame\s+Time:\s*(\S+)", motion)
     if not m:
@@ -280,7 +289,55 @@ def parse_bvh(data: bytes | str, name: str = "<bvh>") -> BVHData:
     if not np.all(np.isfinite(vals)):
         bad = int(np.argmax(~np.isfinite(vals))) // max(C, 1)
         raise _err(name, f"NaN or infinite motion values (first at frame {bad})")
+    bad_row = _check_rows(body, C)
+    if bad_row is not None:
+        frame, line, count = bad_row
+        line += text[: len(text) - len(body)].count("\n")  # the line number in the file
+        raise _err(name, f"malformed BVH: line {line + 1} (frame {frame}) has {count} values, expected {C} (one "
+                         f"frame per line, one value per channel)")
     return BVHData(skeleton=sk, frame_time=frame_time, values=vals.reshape(num_frames, C), name=name)
+
+
+def _check_rows(body: str, C: int) -> tuple[int, int, int] | None:
+    """(frame, line, count) of the first non-blank line of the MOTION values that does not hold exactly C values,
+    or None. `line` counts from 0 at the start of `body`; \\n, \\r and \\r\\n all end a line.
+
+    Values that add up to Frames x channels but sit on lines of other lengths (a value moved to the next line,
+    one value per line) are a damaged file, not one frame per line. Scanned in chunks of `_ROW_CHUNK` characters
+    with the token and line state carried over, so memory stays small for any file size."""
+    frame = line = 0  # non-blank lines and lines before the current one
+    count = 0  # values so far on the current line
+    prev_ws = True  # the character before the chunk was whitespace
+    for start in range(0, len(body), _ROW_CHUNK):
+        b = np.frombuffer(body[start:start + _ROW_CHUNK].encode("utf-8", "surrogatepass"), np.uint8)
+        ws = (b == 32) | ((b >= 9) & (b <= 13))
+        nl = b == 10
+        nl[:-1] |= (b[:-1] == 13) & (b[1:] != 10)  # a lone \r (old Mac files); \r\n is one line end
+        nl[-1:] |= b[-1:] == 13
+        before = np.empty_like(ws)
+        before[0] = prev_ws
+        before[1:] = ws[:-1]
+        starts = np.flatnonzero(~ws & before)
+        ends = np.flatnonzero(nl)
+        # values per line of this chunk: line k holds the starts between the (k-1)th and kth line end
+        per_line = np.diff(np.searchsorted(starts, ends), prepend=0)
+        if per_line.size:
+            per_line[0] += count
+            full = per_line  # every line that ends in this chunk
+            nonblank = np.flatnonzero(full)
+            wrong = nonblank[full[nonblank] != C]
+            if wrong.size:
+                k = int(wrong[0])
+                return frame + int(np.count_nonzero(full[:k])), line + k, int(full[k])
+            frame += nonblank.size
+            line += per_line.size
+            count = int(starts.size - np.searchsorted(starts, ends[-1]))
+        else:
+            count += int(starts.size)
+        prev_ws = bool(ws[-1]) if ws.size else prev_ws
+    if count and count != C:
+        return frame, line, count
+    return None
 
 
 def read_bvh(path: str | os.PathLike) -> BVHData:

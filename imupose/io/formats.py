@@ -6,6 +6,7 @@ import os
 import pathlib
 import warnings
 
+from imupose.core import fileio
 from imupose.core.errors import InputError
 from imupose.io import dip, mvnx, recording, sensormap, transpose, xsens_mt
 
@@ -53,7 +54,7 @@ def read_recording(path, format: str = "auto", *, sensor_map=None, fps: float | 
     for p in paths:
         if not os.path.exists(p):
             raise InputError(f"{p}: file not found")
-        if os.path.isfile(p) and os.path.getsize(p) == 0:
+        if not os.path.isdir(p) and fileio.check_regular_file(p).st_size == 0:  # FIFOs and devices are refused
             raise InputError(f"{p}: empty file")
     if fmt == "auto":
         fmt = detect_format(paths[0])

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import warnings
 import xml.etree.ElementTree as ET
 
@@ -66,6 +67,27 @@ def _int_attr(el, key: str, where: str, default=None):
         raise InputError(f"{where}: <{_local(el.tag)} {key}={v!r}> is not an integer") from None
 
 
+MAX_ATTRIBUTES = 256  # attributes of one XML element (MVNX elements have under 10; expat slows down past 10^5)
+
+
+def _most_attributes(data: bytes) -> int:
+    """An upper bound on the attributes of any one element: the most '=' between two '<' (every attribute has
+    one, and a '<' cannot appear inside an attribute value). Counted before parsing, since expat reads all of an
+    element's attributes before any handler could count them. Counted on bytes for UTF-8 and single-byte
+    encodings (their bytes below 0x80 are ASCII characters), on 16-bit code units for UTF-16."""
+    if data[:2] in (b"\xff\xfe", b"<\x00"):
+        b = np.frombuffer(data[: len(data) // 2 * 2], "<u2")
+    elif data[:2] in (b"\xfe\xff", b"\x00<"):
+        b = np.frombuffer(data[: len(data) // 2 * 2], ">u2")
+    else:
+        b = np.frombuffer(data, np.uint8)
+    eq = np.flatnonzero(b == ord("="))
+    if eq.size <= MAX_ATTRIBUTES:
+        return int(eq.size)
+    lt = np.flatnonzero(b == ord("<"))
+    return int(np.bincount(np.searchsorted(lt, eq)).max())
+
+
 def parse_mvnx(source) -> dict:
     """Parses an MVNX file into arrays (no mapping to positions).
 
@@ -88,6 +110,10 @@ def parse_mvnx(source) -> dict:
             data = f.read()
     if not data.strip():
         raise InputError(f"{where}: empty file")
+    attrs = _most_attributes(data)
+    if attrs > MAX_ATTRIBUTES:
+        raise InputError(f"{where}: an XML element has about {attrs} attributes, over the limit of {MAX_ATTRIBUTES} "
+                         f"(MVNX elements have a few; crafted or corrupt file)")
     subject = None
     segments: list[str] = []
     sensors: list[str] = []
@@ -151,6 +177,13 @@ def parse_mvnx(source) -> dict:
         raise InputError(f"{where}: XML DTDs and entity declarations are not allowed in MVNX files ({e})") from None
     except LookupError as e:  # an unknown encoding in the XML declaration
         raise InputError(f"{where}: not readable XML ({e})") from None
+    except ValueError as e:  # expat: "multi-byte encodings are not supported" (shift_jis, euc-jp, gbk, big5, ...)
+        if "encoding" not in str(e):
+            raise
+        m = re.match(rb"""\s*<\?xml[^>]*?encoding\s*=\s*["']([A-Za-z0-9._-]{1,40})["']""", data[:400])
+        enc = m.group(1).decode("ascii") if m else "of this file"
+        raise InputError(f"{where}: the XML encoding {enc} is not supported (multi-byte encodings other than "
+                         f"UTF-8 and UTF-16 cannot be read); save the file as UTF-8") from None
     except RecursionError:
         raise InputError(f"{where}: XML nested too deeply") from None
     if root_tag is None:

@@ -44,12 +44,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import pathlib
 import warnings
 
 import numpy as np
 
-from imupose.core import npz
+from imupose.core import fileio, limits, npz
 from imupose.core.smpl import NUM_SENSORS, SENSOR_NAMES
 from imupose.geometry import rotations_np
 from imupose.core.errors import InputError
@@ -58,6 +57,7 @@ ACC_FRAMES = ("world", "inertial", "sensor")
 
 ORTHO_WARN = 1e-4  # float32 round-off of stored matrices stays well below this
 ORTHO_MAX = 5e-2  # ~3 degrees of shear: beyond this the data is not a rotation
+VALIDATE_FACTOR = 8  # peak memory of checking a recording's orientations, in multiples of their float32 size
 QUAT_NORM_WARN = 1e-3
 QUAT_NORM_MAX = 5e-2
 
@@ -115,6 +115,8 @@ class Recording:
         if ori.shape[0] == 0:
             raise InputError(f"{where}: no frames")
         t = ori.shape[0]
+        # before the checks below allocate: validating takes about VALIDATE_FACTOR x the orientations' float32 size
+        limits.check_bytes(VALIDATE_FACTOR * 4.0 * ori.size, where, f"checking the orientations of {t} frames")
         _check_finite(ori, where, "orientations")
         set_("ori", validate_rotations(ori, where).astype(np.float32))
         for key in ("acc", "gyro", "mag"):
@@ -365,11 +367,16 @@ def write_npz(path, rec: Recording) -> None:
 _VEC = {"acc": "a", "gyro": "g", "mag": "m"}
 
 
+CSV_PARSE_FACTOR = 10  # peak memory of parsing a CSV, in multiples of its size (the text, a str per cell, arrays)
+
+
 def read_csv(path, fps: float | None = None) -> Recording:
     """Reads the plain CSV layout (see the module docstring)."""
     where = str(path)
+    size = fileio.check_regular_file(where).st_size  # a FIFO or /dev/zero is refused, not read without end
+    limits.check_bytes(CSV_PARSE_FACTOR * float(size), where, f"parsing a CSV of {size} bytes")
     try:
-        text = pathlib.Path(path).read_text(encoding="utf-8")
+        text = fileio.read_bytes(where).decode("utf-8-sig")  # a UTF-8 byte order mark is not part of the header
     except UnicodeDecodeError:
         raise InputError(f"{where}: not a UTF-8 text file") from None
     meta, rows = {}, []

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import builtins
 import collections
+import functools
 import io
 import pickle
 import struct
@@ -38,6 +39,7 @@ from imupose.core.errors import InputError
 _np_reconstruct = np.ndarray.__reduce__(np.zeros(1))[0]
 _np_scalar = np.float64(0).__reduce__()[0]
 _np_frombuffer = np.zeros(2).__reduce_ex__(5)[0]
+PICKLE_FACTOR = 3  # peak memory of unpickling, in multiples of the pickle's size
 _PLAIN_KINDS = "biufcSU"  # no pointers inside: bool, int, uint, float, complex, fixed-width bytes/str
 
 
@@ -211,7 +213,8 @@ def load(fileobj, *, where: str = "pickle", encoding: str = "latin1"):
     """
     try:
         data = fileobj.read()
-        limits.check_bytes(len(data), where, "the pickle")
+        # the file's bytes, the unpickler's copies of its byte strings, and the arrays built from them
+        limits.check_bytes(PICKLE_FACTOR * len(data), where, f"unpickling {len(data)} bytes")
         return RestrictedUnpickler(io.BytesIO(data), encoding=encoding).load()
     except pickle.UnpicklingError as e:
         raise InputError(f"{where}: unsafe or invalid pickle ({str(e)[:300]})") from None
@@ -245,7 +248,10 @@ class _StorageType:
 
 
 def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=False, backward_hooks=None,
-                       metadata=None):
+                       metadata=None, *, budget=None):
+    """A contiguous copy of the strided view; `budget(nbytes, what)` is called before it is allocated (the
+    unpickler's running total for the whole file, so that a stride-0 tensor of a few bytes of storage, or many
+    tensors, are counted as what they materialise)."""
     if not isinstance(storage, np.ndarray):
         raise pickle.UnpicklingError("tensor storage is not an array")
     size, stride = tuple(int(s) for s in size), tuple(int(s) for s in stride)
@@ -254,7 +260,10 @@ def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=Fals
     offset = int(storage_offset)
     if any(s == 0 for s in size):
         return np.zeros(size, storage.dtype)
-    if float(np.prod([float(s) for s in size])) * storage.dtype.itemsize > limits.memory_budget():
+    nbytes = float(np.prod([float(s) for s in size])) * storage.dtype.itemsize
+    if budget is not None:
+        budget(nbytes, f"a tensor of size {size}")
+    elif nbytes > limits.memory_budget():
         raise pickle.UnpicklingError(f"tensor of size {size} is over the memory budget (IMUPOSE_MEMORY_BUDGET)")
     last = offset + sum((n - 1) * s for n, s in zip(size, stride))
     if offset < 0 or last >= storage.size:
@@ -272,10 +281,25 @@ class _TorchUnpickler(RestrictedUnpickler):
         **{("torch", n): _StorageType(d) for n, d in _TORCH_DTYPES.items()},
     })
 
-    def __init__(self, file, zf: zipfile.ZipFile, prefix: str, byteorder: str):
+    def __init__(self, file, zf: zipfile.ZipFile, prefix: str, byteorder: str, where: str, already: float = 0.0):
         super().__init__(file, encoding="utf-8")
         self._zf, self._prefix, self._order = zf, prefix, "<" if byteorder == "little" else ">"
         self._cache: dict[str, np.ndarray] = {}
+        self._where = where
+        self._total = float(already)  # bytes this file has made us allocate so far (data.pkl, storages, tensors)
+
+    def _budget(self, nbytes: float, what: str) -> None:
+        """Adds `nbytes` (about to be allocated for `what`) to the file's total; over the memory budget it is an
+        `InputError` naming the file, before the allocation."""
+        limits.check_bytes(self._total + nbytes, self._where,
+                           f"{what} (with the {self._total:.0f} bytes of this file's other tensors and storages)"
+                           if self._total else what)
+        self._total += nbytes
+
+    def find_class(self, module, name):
+        if (str(module), str(name)) == ("torch._utils", "_rebuild_tensor_v2"):
+            return functools.partial(_rebuild_tensor_v2, budget=self._budget)
+        return super().find_class(module, name)
 
     def persistent_load(self, pid):
         if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
@@ -287,14 +311,20 @@ class _TorchUnpickler(RestrictedUnpickler):
         if key not in self._cache:
             name = f"{self._prefix}data/{key}"
             try:
-                limits.check_bytes(self._zf.getinfo(name).file_size, name, "a tensor storage")
-                raw = self._zf.read(name)
+                size = self._zf.getinfo(name).file_size
             except KeyError:
                 raise pickle.UnpicklingError(f"missing storage entry {name}") from None
             dtype = stype.dtype.newbyteorder(self._order) if stype.dtype.itemsize > 1 else stype.dtype
+            if size < int(numel) * dtype.itemsize:
+                raise pickle.UnpicklingError(f"storage {name} is truncated")
+            # the entry's bytes while they are read, then the native-order copy kept
+            self._budget(size + int(numel) * dtype.itemsize, f"tensor storage {name}")
+            raw = self._zf.read(name)
             if len(raw) < int(numel) * dtype.itemsize:
                 raise pickle.UnpicklingError(f"storage {name} is truncated")
             self._cache[key] = np.frombuffer(raw, dtype, count=int(numel)).astype(stype.dtype.newbyteorder("="))
+            del raw
+            self._total -= size
         return self._cache[key]
 
 
@@ -317,6 +347,10 @@ def load_torch_zip(path):
         raise InputError(f"{where}: not a torch zip file ({e}; legacy pre-1.6 torch files are not supported: "
                          f"re-save with torch >= 1.6 or convert to .npz)") from None
     with zf:
+        encrypted = [zi.filename for zi in zf.infolist() if zi.flag_bits & 0x1]
+        if encrypted:
+            raise InputError(f"{where}: encrypted torch file (zip entry {encrypted[0][:100]!r} is encrypted; "
+                             f"imupose reads only unencrypted files: save it again without encryption)")
         pkls = [n for n in zf.namelist() if n.endswith("data.pkl") and n.count("/") == 1]
         if not pkls:
             raise InputError(f"{where}: torch zip without a <name>/data.pkl entry")
@@ -327,9 +361,10 @@ def load_torch_zip(path):
                 if zf.getinfo(prefix + "byteorder").file_size > 16:
                     raise InputError(f"{where}: corrupt torch file (byteorder entry too large)")
                 order = zf.read(prefix + "byteorder").decode().strip()
-            limits.check_bytes(zf.getinfo(pkls[0]).file_size, where, "the torch file's data.pkl")
+            pkl_size = zf.getinfo(pkls[0]).file_size
+            limits.check_bytes(pkl_size, where, "the torch file's data.pkl")
             data = zf.read(pkls[0])
-            return _TorchUnpickler(io.BytesIO(data), zf, prefix, order).load()
+            return _TorchUnpickler(io.BytesIO(data), zf, prefix, order, where, already=pkl_size).load()
         except InputError:
             raise
         except pickle.UnpicklingError as e:

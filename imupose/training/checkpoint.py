@@ -463,6 +463,7 @@ def _load_npz(d: pathlib.Path) -> LoadedModel:
         flat = npz.load_npz(d / "params.npz")
     except OSError as e:
         raise InputError(f"{d / 'params.npz'}: cannot read the weights ({type(e).__name__}: {e})") from None
+    _check_flat_params(flat, d / "params.npz")
     params = _unflatten({k: jnp.asarray(v, jnp.float32) for k, v in flat.items()})
     expected = jax.eval_shape(lambda k: model.init(k, cfg.model, impl=_impl_of(params)), jax.random.key(0))
     got = jax.tree.map(lambda a: a.shape, params)
@@ -490,6 +491,27 @@ def _flatten(tree, prefix: str = "") -> dict:
         else:
             out[key] = v
     return out
+
+
+def _check_flat_params(flat: dict, where) -> None:
+    """Refuses a params.npz whose members are not real floating-point arrays (complex parts would be dropped,
+    strings cannot be weights) or whose names do not form a tree ('X' beside 'X/kernel', empty path parts).
+
+    Raises:
+      InputError: naming the file and the member.
+    """
+    keys = set(flat)
+    for k, v in flat.items():
+        if np.asarray(v).dtype.kind != "f":
+            raise InputError(f"{where}: member {k[:100]!r} has dtype {np.asarray(v).dtype}; the weights must be real "
+                             f"floating-point arrays (corrupt or not an imupose params.npz)")
+        parts = k.split("/")
+        if "" in parts:
+            raise InputError(f"{where}: member name {k[:100]!r} has an empty path part (corrupt params.npz)")
+        for i in range(1, len(parts)):
+            if "/".join(parts[:i]) in keys:
+                raise InputError(f"{where}: members {'/'.join(parts[:i])[:100]!r} and {k[:100]!r} are both present "
+                                 f"(a weight cannot also be a group of weights: corrupt params.npz)")
 
 
 def _unflatten(flat: dict) -> dict:
