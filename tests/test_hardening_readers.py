@@ -77,23 +77,35 @@ def _many_joints(n: int, deep: bool) -> str:
     return "\n".join(parts + ["MOTION", "Frames: 1", "Frame Time: 0.0333", " ".join(["0"] * (3 * n))]) + "\n"
 
 
+def test_bvh_joint_cap_counts_tokens_not_names():
+    names = _many_joints(600, deep=False).replace("JOINT j", "JOINT JOINT_ROOT_j").replace("ROOT j0", "ROOT ROOT_0")
+    assert len(bvh.parse_bvh(names).skeleton.names) == 600  # joint names holding ROOT / JOINT do not count
+    with pytest.raises(InputError, match="more than 1000 joints"):
+        bvh.parse_bvh(_many_joints(1001, deep=True))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("deep", [False, True])
-def test_bvh_joint_count_capped_and_parsing_linear(deep):
+def test_bvh_joint_count_capped_and_parsing_linear(deep, monkeypatch):
     ok = bvh.parse_bvh(_many_joints(bvh.MAX_JOINTS, deep))  # at the cap: parsed, quickly
     assert len(ok.skeleton.names) == bvh.MAX_JOINTS
     t0 = time.monotonic()
-    with pytest.raises(InputError, match=r"x\.bvh: malformed BVH: 100000 joints in HIERARCHY, over the limit of 1000"):
+    with pytest.raises(InputError, match=r"x\.bvh: malformed BVH: more than 1000 joints in HIERARCHY, over the limit"):
         bvh.parse_bvh(_many_joints(100_000, deep), "x.bvh")
     assert time.monotonic() - t0 < 5.0
-    # linear below the cap too: 1000 joints take about as long per joint as 100
+    # linear: with the cap raised, 8000 joints take about as long per joint as 500 (quadratic: 16x; the parser
+    # before this fix: 7x); the fastest of several runs, so that a busy machine does not decide
+    monkeypatch.setattr(bvh, "MAX_JOINTS", 10_000)
     times = []
-    for n in (100, 1000):
+    for n in (500, 8000):
         text = _many_joints(n, deep)
-        t0 = time.perf_counter()
+        runs = []
         for _ in range(3):
+            t0 = time.perf_counter()
             bvh.parse_bvh(text)
-        times.append((time.perf_counter() - t0) / n)
-    assert times[1] < 4 * times[0] + 1e-5, times
+            runs.append(time.perf_counter() - t0)
+        times.append(min(runs) / n)
+    assert times[1] < 3 * times[0], times
 
 
 def test_bvh_bom_and_line_endings_accepted():
@@ -507,6 +519,23 @@ def test_viewer_websocket_origin_check():
             assert _handshake(port, origin).startswith("HTTP/1.1 403"), origin
         for origin in (f"http://127.0.0.1:{port}", f"http://localhost:{port}", None):
             assert _handshake(port, origin).startswith("HTTP/1.1 101"), origin
+    finally:
+        v.stop()
+
+
+@needs_viser
+def test_viewer_wait_ends_when_the_server_thread_dies():
+    from imupose.apps import view
+
+    v = view.Viewer(0)
+    try:
+        ws = v.server._websock_server
+        ws._background_event_loop.call_soon_threadsafe(ws._stop_event.set)  # the server thread ends on its own
+        ws._server_thread.join(10)
+        t0 = time.monotonic()
+        with pytest.raises(InputError, match="the viewer's server stopped"):
+            view.wait_for_signal(check=v.check_alive)
+        assert time.monotonic() - t0 < 5.0
     finally:
         v.stop()
 

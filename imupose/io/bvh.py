@@ -17,6 +17,7 @@ _POS_CHANNELS = ("Xposition", "Yposition", "Zposition")
 MAX_CHANNELS_PER_JOINT = 6
 MAX_FRAME_TIME = 1.0  # seconds: a BVH slower than 1 frame per second is not motion capture
 MAX_JOINTS = 1000  # joints (ROOT, JOINT) in a HIERARCHY: a humanoid with fingers and face has a few hundred
+_JOINT_TOKEN = re.compile(r"(?<!\S)(?:ROOT|JOINT)(?!\S)")
 _ROW_CHUNK = 1 << 20  # characters of the MOTION section checked at a time by `_check_rows`
 
 
@@ -234,13 +235,17 @@ def parse_bvh(data: bytes | str, name: str = "<bvh>") -> BVHData:
     head, sep, motion = text.partition("MOTION")
     if not sep:
         raise _err(name, "malformed BVH: no MOTION section (truncated or not a BVH file)")
+    # Counted on the text before it is split into tokens, and only up to the cap: it holds before anything is built
+    # for the joints.
+    joints = 0
+    for _ in _JOINT_TOKEN.finditer(head):
+        joints += 1
+        if joints > MAX_JOINTS:
+            raise _err(name, f"malformed BVH: more than {MAX_JOINTS} joints in HIERARCHY, over the limit (a humanoid "
+                             f"skeleton has far fewer)")
     htok = head.split()
     if not htok or htok[0] != "HIERARCHY":
         raise _err(name, "malformed BVH: file does not start with HIERARCHY")
-    joints = htok.count("ROOT") + htok.count("JOINT")  # counted first: the cap holds before anything is built
-    if joints > MAX_JOINTS:
-        raise _err(name, f"malformed BVH: {joints} joints in HIERARCHY, over the limit of {MAX_JOINTS} (a humanoid "
-                         f"skeleton has far fewer)")
     sk = _parse_hierarchy(htok[1:], name)
     m = re.match(r"\s*Frames:\s*(\S+)\s*Frame\s+Time:\s*(\S+)", motion)
     if not m:
