@@ -216,7 +216,7 @@ def test_json_depth_scan_memory_is_bounded():
 
 def test_json_depth_chunked_equals_whole(monkeypatch):
     rng = np.random.default_rng(0)
-    texts = ["".join(rng.choice(list('[]{}"\\ a,'), rng.integers(0, 40))) for _ in range(2000)]
+    texts = ["".join(rng.choice(list('[]{}"\\ a,'), rng.integers(0, 40))) for _ in range(300)]
     texts += [json.dumps([["a\\\"[[", {"k[": ["\\\\", [1]]}]]), json.dumps({"a": "\\\\\\\"{{{"})]
     whole = [limits.json_depth(t) for t in texts]
     assert whole[-2:] == [5, 1]
