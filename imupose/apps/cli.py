@@ -108,7 +108,7 @@ def _cmd_prepare(a):
 
     summary = bank.prepare(
         a.sources, a.out, fps=a.fps, skeleton=a.skeleton, split=a.split, seed=a.seed,
-        workers=a.workers, progress=not a.json,
+        workers=a.workers, progress=not a.json, splits_from=a.splits_from,
     )
     for s in summary.get("skipped", []):  # every ignored input is named on stderr, not only in the summary
         print(f"imupose prepare: warning: skipped {s['file']}: {s['reason']}", file=sys.stderr)
@@ -136,8 +136,9 @@ def _cmd_train(a):
 
     result = train.run_training(cfg, workdir=a.workdir, data=a.data, init_from=a.init_from,
                                 continue_from=a.continue_from)
-    print(f"training finished: best step {result['best_step']}, val loss {result['best_val_loss']:.4f}; "
-          f"checkpoints in {result['workdir']}")
+    on = "val MPJAE" if result.get("select_on") == "val_mpjae" else "val loss"
+    print(f"training finished: best step {result['best_step']} (on {on}: {result['best_score']:.4g}), val loss there "
+          f"{result['best_val_loss']:.4f}; checkpoints in {result['workdir']}")
 
 
 def _cmd_evaluate(a):
@@ -148,6 +149,7 @@ def _cmd_evaluate(a):
         mc_samples=a.mc_samples, fps=a.fps, perturb=a.perturb, json_out=a.json, plots=a.plots,
         seed=a.seed, novelty_alpha=a.novelty_alpha, window_seconds=a.window_seconds, stride=a.stride, smooth=a.smooth,
         sigma_calibration=a.sigma_calibration, precision=a.precision, scale_objective=a.scale_objective,
+        strict=a.strict,
     )
 
 
@@ -158,8 +160,16 @@ def _cmd_predict(a):
         checkpoint=a.checkpoint, input=a.input, format=a.format, out=a.out, mode=a.mode,
         window=a.window, mc_samples=a.mc_samples, stream=a.stream, calibration=a.calibration,
         sensor_map=a.sensor_map, seed=a.seed, stride=a.stride, window_seconds=a.window_seconds, fps=a.fps,
-        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision,
+        smooth=a.smooth, view=a.view, port=a.port, precision=a.precision, vmc=a.vmc,
     )
+
+
+def _cmd_doctor(a):
+    from imupose.apps import doctor  # lazy: CLI start-up imports no JAX
+
+    return doctor.run_doctor(a.recording, format=a.format, sensor_map=a.sensor_map, calibration=a.calibration,
+                             fps=a.fps, fixes=a.fix, write_fixed=a.write_fixed, json_out=a.json,
+                             checkpoint=None if a.no_model else a.checkpoint)
 
 
 def _cmd_view(a):
@@ -224,6 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--skeleton", default="auto", help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file")
     s.add_argument("--split", type=_split, default=(70.0, 20.0, 10.0), help="train,val,test percentages")
     s.add_argument("--seed", type=int, default=0, help="split seed")
+    s.add_argument("--splits-from", default="default", metavar="BANK|FILE|default|none",
+                   help="clips keep the split recorded in this bank or splits file (new clips get the per-name rule, "
+                        "which never moves a clip when others are added); 'default': the shipped models' training "
+                        "bank (Bandai ds1+ds2) at the default split and seed; 'none': the rule only")
     s.add_argument("--workers", type=int, default=0, help="parser processes (0 = one per core)")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
     s.set_defaults(func=_cmd_prepare)
@@ -281,6 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how the fitted sigma scales are chosen: coverage (68.27%% of the val errors within 1 "
                         "sigma) or nll (Gaussian NLL, which over-covers when errors are heavy-tailed)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
+    s.add_argument("--strict", action="store_true",
+                   help="refuse when a clip of the split is among those the model trained or selected on (its "
+                        "clips.json), or when the model has no such record (default: warn)")
     s.set_defaults(func=_cmd_evaluate)
 
     s = sub.add_parser("predict", parents=[common], help="pose + sigma from a sensor recording", description="pose + sigma from a sensor recording", formatter_class=_Formatter)
@@ -310,8 +327,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--view", action="store_true",
                    help="--stream: also show the poses live in the browser viewer (needs the [view] extra)")
     s.add_argument("--port", type=int, default=0, help="--view: viewer port on 127.0.0.1 (default 0: a free port)")
+    s.add_argument("--vmc", nargs="?", const="127.0.0.1:39539", default=None, metavar="HOST:PORT",
+                   help="--stream: also send every pose over the VMC protocol (OSC/UDP) to VSeeFace, Warudo, EVMC4U "
+                        "or VMC4B (needs the [vmc] extra; HOST:PORT default 127.0.0.1:39539; default: off)")
     s.add_argument("--precision", default=None, choices=["float32", "bfloat16"], help=_PRECISION_HELP)
     s.set_defaults(func=_cmd_predict)
+
+    s = sub.add_parser("doctor", parents=[common], help="what is wrong with a recording, and the fix (exit 3: problems found)", description="what is wrong with a recording, and the fix (exit 3: problems found)", formatter_class=_Formatter)
+    s.add_argument("recording", help="recording file, any format predict reads")
+    s.add_argument("--format", default="auto", help="auto|transpose|dip|totalcapture|mvnx|xsens|npz|csv")
+    s.add_argument("--sensor-map", default=None, help="sensor id -> body position map (JSON file or a=b,...), for mvnx and xsens files "
+                        "(default: the file's own labels)")
+    s.add_argument("--calibration", default=None, help="calibration JSON from `imupose calibrate` (default: none; the body-frame checks of raw recordings need one)")
+    s.add_argument("--fps", type=float, default=None, help="sample rate in Hz where the format has none (default: the file's)")
+    s.add_argument("--fix", action="append", default=[], metavar="NAME",
+                   help="apply a fix a report named before checking (repeatable, in order; e.g. xyzw, transpose, "
+                        "up+z, mirror-x, swap-forearms, swap-head-pelvis, acc-g, interpolate-held)")
+    s.add_argument("--write-fixed", default=None, metavar="OUT.npz",
+                   help="write the recording after --fix as npz (the plain layout `imupose predict` reads; default: none)")
+    s.add_argument("--checkpoint", default="paper6", help="model whose input distance is supporting evidence")
+    s.add_argument("--no-model", action="store_true", help="physical checks only (no model is loaded)")
+    s.add_argument("--json", action="store_true", help="print the report as JSON")
+    s.set_defaults(func=_cmd_doctor)
 
     s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH", description="the pose in 3D in the browser: a prediction, AMASS npz or BVH", formatter_class=_Formatter)
     s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz or a .bvh")
@@ -346,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.formatwarning = lambda message, *_a, **_k: f"imupose {args.command}: warning: {message}\n"
     try:
         check_numbers(args)
-        args.func(args)
+        status = args.func(args)
     except KeyboardInterrupt as e:
         # Ctrl-C (or SIGTERM during training, see train.Interrupted): exit 128 + signal number, as a shell does.
         if args.debug:
@@ -370,7 +407,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     finally:
         warnings.formatwarning = old_format
-    return 0
+    # A command's own status passes through (`doctor`: 3 = problems found); the others return data or None.
+    return status if isinstance(status, int) and not isinstance(status, bool) else 0
 
 
 if __name__ == "__main__":
