@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imupose.core import configs
+from imupose.core import configs, fileio
 from imupose.apps import hugepages
 from imupose.data import bank
 from imupose.inference import mc_dropout as infer, stream
@@ -435,9 +435,7 @@ def run_bench(json_out=None, quick: bool = False) -> dict:
     r = bench(quick, log=lambda s: print(f"bench: {s} ...", file=sys.stderr, flush=True))
     print(format_table(r))
     if json_out:
-        path = pathlib.Path(json_out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(r, indent=1, sort_keys=True) + "\n")
+        path = fileio.write_text_atomic(json_out, json.dumps(r, indent=1, sort_keys=True) + "\n")
         print(f"wrote {path}")
     return r
 

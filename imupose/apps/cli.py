@@ -21,14 +21,15 @@ def _window(text: str) -> tuple[int, int]:
     return past, future
 
 
+WINDOW_SECONDS_MAX = 1000.0  # seconds on either side of an online window (then also at most WINDOW_MAX frames)
+
+
 def _window_seconds(text: str) -> tuple[float, float]:
     try:
         past, future = (float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"--window-seconds: expected PAST,FUTURE (e.g. 2.17,0.5), got {text!r}")
-    if not (past >= 0 and future >= 0):
-        raise argparse.ArgumentTypeError(f"--window-seconds: durations must be >= 0, got {text!r}")
-    return past, future
+    return past, future  # the range: check_numbers (one line, exit 2)
 
 
 _WINDOW_HELP = ("online window PAST,FUTURE in frames at the model's rate (default: 2.17 s and 0.5 s, "
@@ -48,14 +49,17 @@ def _fps_or_source(text: str):
         raise argparse.ArgumentTypeError(f"--fps: expected a rate in Hz or 'source', got {text!r}") from None
 
 
+SPLIT_MAX = 100.0  # each weight of --split (percentages; they need not add up to 100)
+
+
 def _split(text: str) -> tuple[float, float, float]:
     try:
         parts = tuple(float(v) for v in text.split(","))
     except ValueError:
         parts = ()
-    if len(parts) != 3 or any(p < 0 for p in parts) or sum(parts) <= 0:
+    if len(parts) != 3:
         raise argparse.ArgumentTypeError(f"--split: expected TRAIN,VAL,TEST (e.g. 70,20,10), got {text!r}")
-    return parts
+    return parts  # the range: check_numbers (one line, exit 2)
 
 
 # Ranges of numeric options, checked before a command runs (one line, exit 2; docs/errors_and_recovery.md):
@@ -84,7 +88,19 @@ def check_numbers(a: argparse.Namespace) -> None:
         if isinstance(v, float) and not math.isfinite(v):
             raise InputError(f"{opt}: must be a finite number, got {v}")
         if (v < lo if incl else v <= lo) or v > hi:
-            raise InputError(f"{opt}: must be {'>=' if incl else '>'} {lo:g} and <= {hi:g}, got {v:g}")
+            def num(x):  # integers in full (2147483647, not 2.14748e+09), floats short
+                return str(x) if isinstance(x, int) else f"{x:g}"
+
+            shown = num(v) if len(num(v)) <= 40 else num(v)[:40] + "..."
+            raise InputError(f"{opt}: must be {'>=' if incl else '>'} {num(lo)} and <= {num(hi)}, got {shown}")
+    ws = getattr(a, "window_seconds", None)
+    if ws is not None and not all(0 <= w <= WINDOW_SECONDS_MAX for w in ws):  # NaN and inf fail too
+        raise InputError(f"--window-seconds: each side must be a finite number of seconds >= 0 and <= "
+                         f"{WINDOW_SECONDS_MAX:g}, got {ws[0]:g},{ws[1]:g}")
+    split = getattr(a, "split", None)
+    if isinstance(split, tuple) and (not all(0 <= w <= SPLIT_MAX for w in split) or sum(split) <= 0):
+        raise InputError(f"--split: each weight must be a finite number >= 0 and <= {SPLIT_MAX:g}, not all 0 "
+                         f"(e.g. 70,20,10), got {','.join(f'{w:g}' for w in split)}")
     window = getattr(a, "window", None)
     if window is not None and max(window) > WINDOW_MAX:
         raise InputError(f"--window: each side must be <= {WINDOW_MAX} frames, got {window[0]},{window[1]}")
@@ -131,6 +147,8 @@ def _cmd_info(a):
 def _cmd_train(a):
     from imupose.core import configs  # lazy: CLI start-up imports no JAX
 
+    if not str(a.workdir).strip():
+        raise InputError("--workdir: empty; give a folder for the checkpoints (default: runs/train)")
     cfg = configs.get_config(a.config, a.set)  # validate overrides before the heavy imports
     from imupose.training import train  # lazy: CLI start-up imports no JAX
 

@@ -300,6 +300,8 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         raise InputError("--out: give an output file (.npz, .json or .bvh)")
     if pathlib.Path(out).suffix.lower() not in OUTPUT_SUFFIXES:
         raise InputError(f"--out {out}: unknown output type; use .npz, .json or .bvh")
+    # Before any work: never a device node or FIFO, never one of the inputs (also through links).
+    fileio.check_output(out, inputs=(input, calibration, sensor_map), what="--out")
     infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
     if mode == "offline" and (window is not None or window_seconds is not None):
         warnings.warn("--window ignored: offline mode runs the whole recording as one window (use --mode online)")

@@ -207,13 +207,14 @@ _RANGES = {
     "input_dim": (1, 4096, True), "output_dim": (1, 4096, True), "aux_dim": (0, 4096, True),
     "dense": (1, 16384, True), "hidden": (1, 8192, True), "num_layers": (1, 16, True),
     "dropout": (0.0, 0.99, True), "sigma_floor": (0.0, 10.0, False),
-    "fps": (0.0, 10000.0, False), "window": (1, 1_000_000, True), "window_s": (0.0, 100_000.0, True), "min_length": (0, 1_000_000, True),
+    "fps": (1.0, 10000.0, True), "window": (1, 1_000_000, True), "window_s": (0.0, 100_000.0, True), "min_length": (0, 1_000_000, True),
     "batch_size": (1, 65536, True), "learning_rate": (0.0, 100.0, True), "decay_rate": (0.0, None, False),
     "decay_steps": (1, None, True), "clip_norm": (0.0, None, False), "max_epochs": (0, None, True),
     "max_steps": (0, None, True), "max_minutes": (0.0, None, True), "patience": (1, None, True),
     "eval_every": (0, None, True), "aux_weight": (0.0, None, True), "seed": (0, INT_MAX, True),
     "impulse_prob": (0.0, 1.0, True), "mirror_prob": (0.0, 1.0, True), "time_warp": (0.0, 0.9, True),
-    "posture_deg": (0.0, 45.0, True),
+    "posture_deg": (0.0, 45.0, True), "noise_deg": (0.0, 90.0, True), "impulse_deg": (0.0, 180.0, True),
+    "drift_deg_per_s": (0.0, 360.0, True), "mounting_deg": (0.0, 180.0, True),
 }
 _CHOICES = {"input_kind": ("paper6", "zhou6", "pitchroll3", "rotmat9"),
             "output_kind": ("expmap", "zhou6", "rotmat9"), "matmul_dtype": ("float32", "bfloat16")}
@@ -363,8 +364,11 @@ def check_memory(cfg: Config, where: str, *, frames: float | None = None, sequen
     limits.check_bytes(4.0 * 4 * param_count(m), where, f"a model of {param_count(m):,} parameters (dense "
                                                         f"{m.dense}, hidden {m.hidden}, {m.num_layers} layers)")
     if frames is None:
-        limits.check_bytes(activation_bytes(m, cfg.data.window, cfg.train.batch_size, training=True), where,
-                           f"a training batch of {cfg.train.batch_size} x {cfg.data.window} frames")
+        window = window_frames(cfg.data)  # data.window, or data.window_s at data.fps
+        limits.check_bytes(activation_bytes(m, window, cfg.train.batch_size, training=True), where,
+                           f"a training batch of {cfg.train.batch_size} x {window} frames (data.window_s "
+                           f"{cfg.data.window_s:g} s at data.fps {cfg.data.fps:g})" if cfg.data.window_s > 0 else
+                           f"a training batch of {cfg.train.batch_size} x {window} frames")
     else:
         limits.check_bytes(activation_bytes(m, frames, sequences or 1), where,
                            f"inference on {sequences or 1:g} x {frames:g} frames")

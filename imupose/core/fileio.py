@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import stat
 import tempfile
 from collections.abc import Callable
 
@@ -77,15 +78,56 @@ def current_umask() -> int:
     return mask
 
 
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_output(path, *, inputs=(), what: str = "") -> None:
+    """Refuses to write `path` when it exists and is not a regular file (a device node, FIFO, socket or
+    directory, also behind a symlink), or when it is one of `inputs` (the same file, also through a symlink or a
+    hard link). A missing path is fine: outputs go to regular files or new paths only.
+
+    `what` (e.g. "--out") starts the message when given. Raises:
+      InputError: naming the path and why.
+    """
+    where = os.fspath(path)
+    head = f"{what} {where}" if what else where
+    try:
+        st = os.stat(where)
+    except (FileNotFoundError, NotADirectoryError):
+        return
+    except OSError as e:
+        raise InputError(f"{head}: cannot write there ({e.strerror or e})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{head}: exists and is {_kind(st.st_mode)}, not a regular file; refusing to replace "
+                         f"it (write to a regular file or a new path)")
+    for src in inputs:
+        if src is None or os.fspath(src) in ("", "-"):
+            continue
+        try:
+            same = os.path.samefile(where, os.fspath(src))
+        except OSError:
+            continue
+        if same:
+            raise InputError(f"{head}: is the input {os.fspath(src)} (the same file); writing it would replace "
+                             f"the input: choose another output path")
+
+
 def atomic_write(path, write: Callable[[str], None]) -> pathlib.Path:
     """Calls write(tmp) for a fresh temporary path in `path`'s folder, then renames it over `path`.
 
     The folder is created when missing. Readers see the old file or the whole new one, never a part; on any error
     the temporary file is removed and the error propagates. The temporary name keeps the suffix (.npz, .json, ...)
     for writers that dispatch on it. The file gets the mode a plain `open` would give it (0666 less the umask:
-    0644 under umask 022, 0600 under 077), not the temporary file's 0600. Returns `path` as a `pathlib.Path`.
+    0644 under umask 022, 0600 under 077), not the temporary file's 0600. An existing `path` that is not a regular
+    file is refused first (`check_output`). Returns `path` as a `pathlib.Path`.
     """
     path = pathlib.Path(path)
+    check_output(path)  # never replace a device node, FIFO or directory by a regular file
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
     os.close(fd)

@@ -32,13 +32,50 @@ def sha256(path: pathlib.Path) -> str:
     return h.hexdigest()
 
 
-def write_model_manifest(root) -> pathlib.Path:
-    """Records size and sha256 of the `MODEL_FILES` present in `root`; returns the record's path."""
+def write_model_manifest(root, *, also: dict | None = None) -> pathlib.Path:
+    """Records size and sha256 of the `MODEL_FILES` present in `root`; returns the record's path.
+
+    `also` ({rel: {"size", "sha256"}}, for `replace_recorded`) makes the record accept that content of `rel` as
+    well as the current one (or its absence): the record of a replacement in progress.
+    """
     root = pathlib.Path(root)
     files = {rel: {"size": (root / rel).stat().st_size, "sha256": sha256(root / rel)}
              for rel in MODEL_FILES if (root / rel).is_file()}
+    for rel, new in (also or {}).items():
+        files[rel] = {"any_of": [files.get(rel, {"missing": True}), new]}
     return fileio.write_text_atomic(root / MODEL_MANIFEST,
                                     json.dumps({"format": FORMAT, "files": files}, indent=1, sort_keys=True) + "\n")
+
+
+def replace_recorded(root, path, text: str) -> pathlib.Path:
+    """Writes `text` to `path` (a `MODEL_FILES` file of model directory `root`) and updates `root`'s record so that
+    a kill at any moment leaves the old pair or the new pair, never a file its record refuses: the record first
+    accepts the old and the new content, then the file is replaced (atomically), then the record names only the
+    new one. Without a record (older directories), only the file is written. Returns `path`.
+    """
+    root, path = pathlib.Path(root), pathlib.Path(path)
+    rel = path.relative_to(root).as_posix() if path.is_relative_to(root) else None
+    if rel in MODEL_FILES and (root / MODEL_MANIFEST).is_file():
+        data = text.encode("utf-8")
+        write_model_manifest(root, also={rel: {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}})
+    fileio.write_text_atomic(path, text)
+    write_model_manifest(root)
+    return path
+
+
+def _matches(f: pathlib.Path, info: dict) -> bool:
+    """Whether `f` is what the record entry `info` allows (a size and checksum; during a `replace_recorded`,
+    {"any_of": [...]} of those or {"missing": true})."""
+    options = info.get("any_of") if isinstance(info.get("any_of"), list) else [info]
+    for opt in options:
+        if not isinstance(opt, dict):
+            continue
+        if opt.get("missing") is True:
+            if not f.is_file():
+                return True
+        elif f.is_file() and f.stat().st_size == opt.get("size") and sha256(f) == opt.get("sha256"):
+            return True
+    return False
 
 
 def verify_model_files(root) -> None:
@@ -66,8 +103,9 @@ def verify_model_files(root) -> None:
             continue
         if not isinstance(info, dict):
             raise InputError(f"{m}: unreadable record for {rel}")
+        if _matches(f, info):
+            continue
         if not f.is_file():
             raise InputError(f"{f}: missing (recorded in {MODEL_MANIFEST}); {hint}")
-        if f.stat().st_size != info.get("size") or sha256(f) != info.get("sha256"):
-            raise InputError(f"{f}: does not match its record in {MODEL_MANIFEST} (edited, truncated or corrupt); "
-                             f"{hint}")
+        raise InputError(f"{f}: does not match its record in {MODEL_MANIFEST} (edited, truncated or corrupt); "
+                         f"{hint}")

@@ -195,6 +195,8 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     if not paths:
         raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
     skel = mocap.check_skeleton(skeleton)
+    # First: a replacement of this bank that was killed half-way is undone (the old bank moved back).
+    _remove_stale_temporaries(os.path.dirname(os.path.abspath(out)) or ".")
     key = _cache_key(paths, fps, skeleton, split, seed)
     meta_path = os.path.join(out, "meta.json")
     if os.path.isfile(meta_path):
@@ -218,9 +220,18 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         with open(os.path.join(tmp, "meta.json"), "w") as f:
             f.write(fileio.dumps_json(meta, indent=1))
         if os.path.isdir(out):
+            # Two renames: the old bank aside, the new one in. OLD_TARGET names where the old one belongs, so a kill
+            # between them is recovered by the next prepare (`_remove_stale_temporaries` moves it back).
             old = tempfile.mkdtemp(prefix=f".bank-old-{os.getpid()}-", dir=parent)
+            with open(os.path.join(old, OLD_TARGET), "w", encoding="utf-8") as f:
+                f.write(os.path.basename(os.path.abspath(out)))
             os.rename(out, os.path.join(old, "bank"))
-            os.rename(tmp, out)
+            try:
+                os.rename(tmp, out)
+            except BaseException:
+                os.rename(os.path.join(old, "bank"), out)  # put the old bank back
+                shutil.rmtree(old, ignore_errors=True)
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, out)
@@ -248,10 +259,45 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+OLD_TARGET = "target"  # in a .bank-old-* folder: the name of the bank folder its bank/ came from
+
+
+def _recover_old(path: str, parent: str) -> bool:
+    """For a stale `.bank-old-*` folder: moves its bank back to where it came from when that place is empty (a
+    kill between the two renames of a replacement) and returns True when the folder may go (nothing in it is
+    the last copy of a bank); else False (it is kept, with a warning)."""
+    held = os.path.join(path, "bank")
+    if not os.path.isdir(held):
+        return True  # killed before the first rename: the bank never moved
+    try:
+        with open(os.path.join(path, OLD_TARGET), encoding="utf-8") as f:
+            name = f.read(4096).strip()
+    except OSError:
+        name = ""
+    if not name or os.sep in name or name in (".", ".."):
+        warnings.warn(f"{path}: kept the bank of an interrupted `imupose prepare` (it does not say where it belongs; "
+                      f"move {held} back by hand)", stacklevel=4)
+        return False
+    target = os.path.join(parent, name)
+    if os.path.isfile(os.path.join(target, "meta.json")):
+        return True  # the replacement finished: the new bank is in place, the old one is obsolete
+    if os.path.lexists(target):
+        if not (os.path.isdir(target) and not os.path.islink(target) and not os.listdir(target)):
+            warnings.warn(f"{path}: kept the bank of an interrupted `imupose prepare` ({target} is occupied; "
+                          f"move {held} back by hand)", stacklevel=4)
+            return False
+        os.rmdir(target)
+    os.rename(held, target)
+    warnings.warn(f"{target}: restored the bank that an interrupted `imupose prepare` was replacing", stacklevel=4)
+    return True
+
+
 def _remove_stale_temporaries(parent: str) -> None:
     """Removes `.bank-tmp-PID-*` / `.bank-old-PID-*` folders in `parent` whose process is no longer running (a
     killed `prepare`), with a warning naming each. Only real directories of that name pattern are touched; ones
-    without a PID (older imupose versions) only when older than `STALE_AGE_S`."""
+    without a PID (older imupose versions) only when older than `STALE_AGE_S`. A `.bank-old-*` folder still
+    holding a bank whose place is empty (killed between the two renames of a replacement) is moved back first
+    (`_recover_old`); its bank is never deleted unless the replacement finished."""
     try:
         entries = list(os.scandir(parent))
     except OSError:
@@ -267,6 +313,8 @@ def _remove_stale_temporaries(parent: str) -> None:
                 stale = time.time() - e.stat(follow_symlinks=False).st_mtime > STALE_AGE_S
             except OSError:
                 stale = False
+        if stale and e.name.startswith(".bank-old-") and not _recover_old(e.path, parent):
+            continue
         if stale:
             shutil.rmtree(e.path, ignore_errors=True)
             warnings.warn(f"{e.path}: removed the temporary folder of an interrupted `imupose prepare`", stacklevel=3)

@@ -8,17 +8,15 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from imupose.core import fileio
 from imupose.geometry import features, skeleton
 
 _MAX_SCATTER = 20000
 
 
 def _save(fig: Figure, path) -> pathlib.Path:
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110)
-    return path
+    return fileio.atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))  # a regular file, never half a PNG
 
 
 def plot_sigma_bands(t, truth, mean, sigma, joint_names, path, ylabel: str = "angle (deg)",

@@ -47,8 +47,8 @@ def load_model(path_or_name, *, precision: str | None = None) -> LoadedModel:
     data = checkpoint.read_calibration(None if f is None else pathlib.Path(f))
     try:
         nov = novelty.InputNovelty.from_dict(data["novelty"]) if data.get("novelty") else None
-    except (KeyError, TypeError, ValueError) as e:
-        raise InputError(f"{f}: unreadable novelty calibration ({type(e).__name__}: {e})") from None
+    except (KeyError, TypeError, ValueError, OverflowError) as e:  # OverflowError: an integer too large for a float
+        raise InputError(f"{f}: unreadable novelty calibration ({type(e).__name__}: {str(e)[:100]})") from None
     if nov is not None:
         arrays = (nov.mean, nov.precision, nov.median, nov.alpha)
         if not all(np.all(np.isfinite(np.asarray(a, np.float64))) for a in arrays) or not (

@@ -138,6 +138,11 @@ class StreamingPredictor:
         infer.check_mc_samples(mc_samples, key, what="mc_samples")
         self.past, self.future, self.stride, self.mc_samples = int(past), int(future), stride, int(mc_samples)
         self.window_length = self.past + self.stride + self.future
+        # One window of window_length frames x M samples runs at a time: refused before XLA allocates it.
+        configs.check_memory(self.config, f"--window {self.past},{self.future} with --mc-samples {self.mc_samples} "
+                                          f"(a stream window of {self.window_length} frames; a shorter window or "
+                                          f"fewer samples need less)", frames=self.window_length,
+                             sequences=self.mc_samples)
         self.use_acc = self.config.data.use_acc
         self._key = jax.random.key(0) if key is None else key
         self._fn, self._counter = _window_fn(self.config, self.window_length, self.stride, self.mc_samples)
@@ -316,8 +321,8 @@ def _is_float(s: str) -> bool:
 def _numbers(value, shape: tuple[int, ...], where: str, name: str) -> np.ndarray:
     try:
         a = np.asarray(value, np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: {name} must be numbers of shape {shape}") from None
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
+        raise InputError(f"{where}: {name} must be finite numbers of shape {shape}") from None
     if a.shape != shape and a.size == math.prod(shape):
         a = a.reshape(shape)  # flat lists are fine too
     if a.shape != shape:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from imupose.core import limits
+from imupose.core.errors import InputError
 from imupose.geometry import rate, rotations
 from imupose.inference import rates, stream
 from imupose.inference.confidence import confidence
@@ -35,6 +37,13 @@ class ResampledStream:
                  key: jax.Array | None = None):
         if not fps > 0:
             raise ValueError(f"fps must be > 0, got {fps}")
+        # Each input frame becomes model_fps / fps model frames (each a push, a window every `stride`): bounded
+        # like any upsampling (IMUPOSE_MAX_UPSAMPLE), so a tiny rate cannot turn one line into hours of compute.
+        ratio, cap = rates.model_fps(model) / float(fps), limits.limit("IMUPOSE_MAX_UPSAMPLE")
+        if ratio > cap:
+            raise InputError(f"--fps {fps:g}: the model runs at {rates.model_fps(model):g} Hz, so each input line "
+                             f"would become {ratio:.3g} model frames, over the limit of {cap:g} (raise it with "
+                             f"IMUPOSE_MAX_UPSAMPLE)")
         self.inner = stream.StreamingPredictor(model, past=past, future=future, stride=stride,
                                                mc_samples=mc_samples, key=key)
         self.fps, self.model_fps = float(fps), rates.model_fps(model)

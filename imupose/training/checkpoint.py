@@ -322,20 +322,31 @@ def read_calibration(f: pathlib.Path | None) -> dict:
     return {} if f is None else fileio.read_json(f, "a calibration JSON file", expect=dict)
 
 
+# The sigma scale a calibration.json may hold: outside it every sigma underflows to 0 or overflows to inf (null in
+# the outputs) in float32, and no fit on real errors gives such a value.
+SIGMA_SCALE_RANGE = (1e-4, 1e4)
+
+
 def _calibration(*dirs: pathlib.Path) -> dict:
     """{"sigma_scale": s, "joint_angle_std": (15, k) | None, "calibration_file": path | None} from the first
     calibration.json among `dirs`."""
     f = calibration_file(*dirs)
     data = read_calibration(f)
+    raw = data.get("sigma_scale", 1.0)
     try:
-        scale = float(data.get("sigma_scale", 1.0))
-    except (TypeError, ValueError):
-        raise InputError(f"{f}: sigma_scale is not a number ({data.get('sigma_scale')!r:.40})") from None
+        scale = float(raw) if not isinstance(raw, (bool, str)) else math.nan
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
+        scale = math.nan
+    lo, hi = SIGMA_SCALE_RANGE
+    if not (lo <= scale <= hi):  # NaN fails too
+        shown = repr(raw)
+        raise InputError(f"{f}: sigma_scale must be a number from {lo:g} to {hi:g} (a fitted scale is about 0.3 to "
+                         f"10), got {shown[:40] + '...' if len(shown) > 40 else shown}")
     std = data.get("joint_angle_std")
     if std is not None:
         try:
             std = np.asarray(std, np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             std = np.full(1, np.nan)
         if std.ndim != 2 or std.shape[0] != 15 or not np.all(np.isfinite(std)) or np.any(std < 0):
             raise InputError(f"{f}: joint_angle_std must be (15, k) finite non-negative radians")
@@ -382,8 +393,9 @@ def _checked_values(loaded: LoadedModel) -> LoadedModel:
             name = "/".join(str(getattr(k, "key", k)) for k in path)
             raise InputError(f"{where}: the weights hold NaN or inf values ({name}); the model is corrupt")
     s = loaded.meta.get("sigma_scale")
-    if not (isinstance(s, float) and math.isfinite(s) and s > 0):
-        raise InputError(f"{where}: calibration sigma_scale must be a positive finite number, got {s}")
+    lo, hi = SIGMA_SCALE_RANGE
+    if not (isinstance(s, float) and lo <= s <= hi):
+        raise InputError(f"{where}: calibration sigma_scale must be a number from {lo:g} to {hi:g}, got {s}")
     return loaded
 
 
@@ -516,8 +528,7 @@ def save_joint_angle_std(path_or_name, std) -> pathlib.Path:
     data["joint_angle_std"] = std.round(6).tolist()
     keys = sorted(data, key=lambda k: (k != "sigma_scale", k))
     body = ",\n".join(f"  {json.dumps(k)}: {fileio.dumps_json(data[k])}" for k in keys)
-    fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
-    manifest.write_model_manifest(d)
+    manifest.replace_recorded(d, f, "{\n" + body + "\n}\n")  # a kill leaves the old or the new pair
     return f
 
 
@@ -529,8 +540,9 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     it was fitted with.
     """
     s = float(s)
-    if not (math.isfinite(s) and s > 0):
-        raise ValueError(f"sigma scale must be a positive finite number, got {s}")
+    if not (SIGMA_SCALE_RANGE[0] <= s <= SIGMA_SCALE_RANGE[1]):
+        raise ValueError(f"sigma scale must be a number from {SIGMA_SCALE_RANGE[0]:g} to {SIGMA_SCALE_RANGE[1]:g}, "
+                         f"got {s}")
     d = resolve(path_or_name)
     if d.name.isdigit() and (d.parent / "config.json").is_file():  # a step dir: WORKDIR/ckpt/<step>
         d = d.parent
@@ -545,10 +557,11 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     # One line per key: the novelty statistics (a D x D matrix) stay on one line instead of D*D.
     keys = sorted(data, key=lambda k: (k != "sigma_scale", k))  # the scale first, for a reader
     body = ",\n".join(f"  {json.dumps(k)}: {fileio.dumps_json(data[k])}" for k in keys)
-    fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
     root = d.parent if d.name == CKPT_SUBDIR and not (d / "params.npz").is_file() else d
     if (root / manifest.MODEL_MANIFEST).is_file() or (root / "params.npz").is_file() or (root / CKPT_SUBDIR).is_dir():
-        manifest.write_model_manifest(root)
+        manifest.replace_recorded(root, f, "{\n" + body + "\n}\n")  # a kill leaves the old or the new pair
+    else:
+        fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
     return f
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import pathlib
 from typing import NamedTuple
 
@@ -9,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from imupose.core import fileio
 from imupose.core.errors import InputError
 from imupose.training import checkpoint
 
@@ -62,6 +64,37 @@ def with_schedule_step(opt_state, step: int):
     return jax.tree.map(set_count, opt_state, is_leaf=lambda s: isinstance(s, optax.ScaleByScheduleState))
 
 
+STEP_MAX = 2**31 - 1  # the step counter is a 32-bit JAX integer
+
+
+def recorded_step(value, where) -> int:
+    """The step recorded in exported weights' meta.json (None: 0), checked: a whole number 0 to 2^31-1.
+
+    Raises:
+      InputError: naming `where` and the value (a string, a fraction, a negative or huge number, NaN).
+    """
+    if value is None:
+        return 0
+    ok = isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+        ok, value = True, int(value)
+    if not ok or not 0 <= value <= STEP_MAX:
+        shown = repr(value)
+        raise InputError(f"{where}: \"step\" must be a whole number from 0 to {STEP_MAX}, got "
+                         f"{shown[:40] + '...' if len(shown) > 40 else shown}")
+    return int(value)
+
+
+def check_source(source) -> pathlib.Path:
+    """The model directory of `source` (`checkpoint.resolve`), with the step recorded in exported weights'
+    meta.json checked (`recorded_step`): what can be refused before anything is written to the new workdir."""
+    p = checkpoint.resolve(source)
+    meta = p / "meta.json"
+    if (p / "params.npz").is_file() and meta.is_file():
+        recorded_step(fileio.read_json(meta, "a model metadata JSON file", expect=dict).get("step"), meta)
+    return p
+
+
 def continue_state(state_like, source) -> Continued:
     """The TrainState a run continues from, `state_like` (a fresh state of the same model) filled from `source`.
 
@@ -73,7 +106,8 @@ def continue_state(state_like, source) -> Continued:
     learning-rate schedule resume there, with fresh Adam moments.
 
     Raises:
-      InputError: `source` is not a model, or its layer sizes differ from `state_like`'s.
+      InputError: `source` is not a model, its layer sizes differ from `state_like`'s, or its recorded step is
+        not a whole number from 0 to 2^31-1 (`recorded_step`).
     """
     p = checkpoint.resolve(source)
     root = p.parent if p.name == checkpoint.CKPT_SUBDIR else p
@@ -88,7 +122,7 @@ def continue_state(state_like, source) -> Continued:
     have = jax.tree.map(jnp.shape, loaded.params)
     if jax.tree.structure(want) != jax.tree.structure(have) or want != have:
         raise InputError(f"--continue-from {source}: its model ({loaded.config.name}) has different layer sizes")
-    step = int(loaded.meta.get("step") or 0)
+    step = recorded_step(loaded.meta.get("step"), pathlib.Path(loaded.meta.get("path", p)) / "meta.json")
     params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), loaded.params)
     state = state_like.replace(params=params, step=jnp.asarray(step, jnp.asarray(state_like.step).dtype),
                                opt_state=with_schedule_step(state_like.opt_state, step))

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import pathlib
 import shutil
 import signal
@@ -351,16 +352,42 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None, contin
         if init_from is not None:
             checkpoint.load_weights(init_from)
         if continue_from is not None:
-            checkpoint.resolve(continue_from)
+            continuation.check_source(continue_from)
     source = data_lib.make_source(cfg, data)
     workdir = pathlib.Path(workdir)
     created = not workdir.exists()
     workdir.mkdir(parents=True, exist_ok=True)
+    before = set(os.listdir(workdir))
     try:
         # One training per workdir (a second one refuses, naming the first one's process id).
         with workdir_lock.hold(workdir) if jax.process_index() == 0 else contextlib.nullcontext():
-            return train_and_evaluate(cfg, workdir, source, init_from=init_from, continue_from=continue_from)
+            try:
+                return train_and_evaluate(cfg, workdir, source, init_from=init_from, continue_from=continue_from)
+            except BaseException:
+                if not _has_checkpoint(workdir):  # under the lock: only this run's files are removed (its lock too)
+                    _remove_new_entries(workdir, before)
+                raise
     except BaseException:
         if created and [p.name for p in workdir.iterdir()] in ([], [workdir_lock.LOCK_NAME]):
-            shutil.rmtree(workdir, ignore_errors=True)  # a run that failed before writing leaves nothing
+            shutil.rmtree(workdir, ignore_errors=True)  # a run that failed before its first checkpoint leaves nothing
         raise
+
+
+def _remove_new_entries(workdir: pathlib.Path, keep: set[str]) -> None:
+    """Removes what a failed run wrote into `workdir` (metrics.jsonl, an empty ckpt/, ...): every entry not in
+    `keep`, the names that were there before it started."""
+    for name in sorted(set(os.listdir(workdir)) - keep):
+        q = workdir / name
+        if q.is_dir() and not q.is_symlink():
+            shutil.rmtree(q, ignore_errors=True)
+        else:
+            q.unlink(missing_ok=True)
+
+
+def _has_checkpoint(workdir: pathlib.Path) -> bool:
+    """Whether `workdir` holds a saved checkpoint step (anything in ckpt/ named by a number, or moved aside)."""
+    d = checkpoint.ckpt_dir(workdir)
+    try:
+        return any(c.name.split("-")[-1].isdigit() or c.name.startswith("corrupt-") for c in d.iterdir())
+    except OSError:
+        return False

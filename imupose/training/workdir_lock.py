@@ -9,10 +9,12 @@ running is stale: it is taken over with a warning naming the dead process.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import pathlib
 import socket
+import stat
 import time
 import warnings
 
@@ -40,17 +42,52 @@ def _holder(f) -> dict:
         return {}
 
 
+def _open_lock(path: pathlib.Path) -> int:
+    """A descriptor of the lock file, created with O_EXCL|O_NOFOLLOW when missing; an existing one is opened with
+    O_NOFOLLOW and must be a regular file with one link. A symlink (or hard link) planted there is refused, so
+    the lock never writes through it into another file.
+
+    Raises:
+      InputError: the path is a symlink, not a regular file, has other links, or cannot be opened.
+    """
+    flags = os.O_RDWR | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    refuse = f"{path}: the training lock is {{}}; refusing to write through it (remove it and run again)"
+    for _ in range(3):  # a lock file removed between the two opens: try again
+        try:
+            return os.open(path, flags | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:
+            pass
+        try:
+            fd = os.open(path, flags | getattr(os, "O_NONBLOCK", 0))
+        except FileNotFoundError:
+            continue
+        except OSError as e:
+            if e.errno == errno.ELOOP or path.is_symlink():
+                raise InputError(refuse.format("a symbolic link")) from None
+            raise InputError(f"{path}: cannot open the training lock ({e.strerror or e})") from None
+        st = os.fstat(fd)
+        problem = ("not a regular file" if not stat.S_ISREG(st.st_mode) else
+                   f"a file with {st.st_nlink} hard links" if st.st_nlink != 1 else None)
+        if problem is None:
+            os.set_blocking(fd, True)
+            return fd
+        os.close(fd)
+        raise InputError(refuse.format(problem))
+    raise InputError(f"{path}: cannot create the training lock (it keeps disappearing)")
+
+
 @contextlib.contextmanager
 def hold(workdir):
     """Holds the training lock of `workdir` (created if missing) for the `with` block.
 
     Raises:
-      InputError: another running process holds it (the message names its process id and host).
+      InputError: another running process holds it (the message names its process id and host); the lock path
+        is a symlink, a hard link or not a regular file (`_open_lock`).
     """
     import fcntl
 
     path = pathlib.Path(workdir) / LOCK_NAME
-    f = open(path, "a+", encoding="utf-8")  # noqa: SIM115 - held for the block
+    f = os.fdopen(_open_lock(path), "r+", encoding="utf-8")
     try:
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
