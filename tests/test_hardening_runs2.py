@@ -15,8 +15,8 @@ import warnings
 import jax
 import numpy as np
 import pytest
-
 from helpers.models import write_untrained_model
+
 from imupose.apps import cli
 from imupose.core import configs, fileio, manifest
 from imupose.core.errors import InputError
@@ -104,19 +104,16 @@ def test_lock_never_written_through_a_link(capsys, tmp_path):
     w = tmp_path / "w"
     w.mkdir()
     (w / workdir_lock.LOCK_NAME).symlink_to(precious)
-    with pytest.raises(InputError, match="symbolic link"):
-        with workdir_lock.hold(w):
-            pass
+    with pytest.raises(InputError, match="symbolic link"), workdir_lock.hold(w):
+        pass
     (w / workdir_lock.LOCK_NAME).unlink()
     os.link(precious, w / workdir_lock.LOCK_NAME)  # a hard link would be truncated just the same
-    with pytest.raises(InputError, match="hard links"):
-        with workdir_lock.hold(w):
-            pass
+    with pytest.raises(InputError, match="hard links"), workdir_lock.hold(w):
+        pass
     (w / workdir_lock.LOCK_NAME).unlink()
     (w / workdir_lock.LOCK_NAME).symlink_to(tmp_path / "dangling")  # O_EXCL|O_NOFOLLOW: not created through it
-    with pytest.raises(InputError, match="symbolic link"):
-        with workdir_lock.hold(w):
-            pass
+    with pytest.raises(InputError, match="symbolic link"), workdir_lock.hold(w):
+        pass
     assert not (tmp_path / "dangling").exists()
     (w / workdir_lock.LOCK_NAME).unlink()
     (w / workdir_lock.LOCK_NAME).symlink_to(precious)
@@ -142,6 +139,8 @@ def test_output_that_is_the_input_refused(capsys, work, tmp_path):
     for out in (rec, tmp_path / "link.npz", tmp_path / "hard.npz", tmp_path / "." / "a.npz"):
         _refused(capsys, base + ["--input", rec, "--out", out], "--out", "the same file", cmd="predict")
     _refused(capsys, base + ["--input", tmp_path / "link.npz", "--out", rec], "the same file")
+    _refused(capsys, ["calibrate", "--input", rec, "--out", tmp_path / "link.npz"], "--out", "the same file",
+             cmd="calibrate")
     assert rec.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz", "hard.npz", "link.npz"]
 

@@ -595,7 +595,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
     if fps is not None and not (math.isfinite(fps) and fps > 0):
         raise InputError(f"--fps: must be a positive number, got {fps}")
-    if json_out:  # before any work: a regular file or a new path, never a device node or the bank itself
+    if json_out:  # before any work: a regular file or a new path, never a device node or a FIFO
         fileio.check_output(json_out, what="--json")
     if sigma_calibration not in SIGMA_CALIBRATIONS:
         raise InputError(f"--sigma-calibration: expected one of {', '.join(SIGMA_CALIBRATIONS)}, "

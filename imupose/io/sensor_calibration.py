@@ -428,6 +428,7 @@ def run_calibrate(input, format="auto", out=None, pose="ipose", seconds=1.0, sen
     folder = os.path.dirname(os.path.abspath(os.fspath(out)))
     if not os.path.isdir(folder):
         raise InputError(f"--out: folder {folder} does not exist")
+    fileio.check_output(out, inputs=(input, sensor_map), what="--out")  # a regular file or new path, not an input
     fmt = (format or "auto").lower()
     if fmt == "auto" and os.path.exists(str(input)):
         fmt = formats.detect_format(input)
