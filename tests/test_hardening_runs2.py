@@ -9,6 +9,9 @@ import json
 import os
 import pathlib
 import shutil
+import signal
+import subprocess
+import sys
 import time
 import warnings
 
@@ -214,6 +217,40 @@ def test_prepare_replacement_killed_between_renames_recovered(tmp_path):
         bank.prepare([src], out, fps=30.0, workers=1, progress=False, seed=2, split=(34, 33, 33))
     assert (tmp_path / f".bank-old-{DEAD_PID}-y" / "bank").is_dir()
     assert (tmp_path / f".bank-old-{DEAD_PID}-z" / "bank").is_dir()
+
+
+_KILL_BETWEEN_RENAMES = r"""
+import os, signal, sys
+from imupose.data import bank
+real = os.rename
+def rename(a, b):
+    real(a, b)
+    if os.path.basename(os.path.dirname(b)).startswith(".bank-old-"):  # the old bank moved aside: SIGKILL now
+        os.kill(os.getpid(), signal.SIGKILL)
+os.rename = rename
+bank.prepare([sys.argv[1]], sys.argv[2], fps=30.0, workers=1, progress=False, seed=5, split=(34, 33, 33))
+"""
+
+
+def test_prepare_really_killed_between_renames_recovered(tmp_path):
+    """The same with a real SIGKILL in a child `prepare`, then a failing one: the old bank is back."""
+    from helpers.cli_child import child_env
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for i, kind in enumerate(("walk", "wave")):
+        bvh.write_smpl_bvh(synth.generate(i, kind, 1.0, 30.0), src / f"{kind}.bvh")
+    out = tmp_path / "bank"
+    _bank(src, out, seed=0)
+    meta = (out / "meta.json").read_text()
+    p = subprocess.run([sys.executable, "-c", _KILL_BETWEEN_RENAMES, str(src), str(out)], env=child_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
+    assert not out.exists() and any(n.name.startswith(".bank-old-") for n in tmp_path.iterdir())
+    with pytest.warns(UserWarning, match="restored the bank"), pytest.raises(InputError):
+        bank.prepare([tmp_path / "missing.bvh"], out, fps=30.0, workers=1, progress=False)
+    assert (out / "meta.json").read_text() == meta
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bank", "src"]
 
 
 def test_calibration_and_its_record_replaced_as_a_pair(work, tmp_path, monkeypatch):

@@ -191,12 +191,13 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         raise errors.InputError(f"--fps: must be > 0 and <= 10000 or 'source', got {fps}")
     _split_weights(split)
     out = os.fspath(out)
+    if os.path.isdir(os.path.dirname(os.path.abspath(out))):
+        # First: a replacement of this bank that was killed half-way is undone (the old bank moved back).
+        _remove_stale_temporaries(os.path.dirname(os.path.abspath(out)))
     paths = archives.list_sources(sources)
     if not paths:
         raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
     skel = mocap.check_skeleton(skeleton)
-    # First: a replacement of this bank that was killed half-way is undone (the old bank moved back).
-    _remove_stale_temporaries(os.path.dirname(os.path.abspath(out)) or ".")
     key = _cache_key(paths, fps, skeleton, split, seed)
     meta_path = os.path.join(out, "meta.json")
     if os.path.isfile(meta_path):
