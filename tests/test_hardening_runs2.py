@@ -144,6 +144,8 @@ def test_output_that_is_the_input_refused(capsys, work, tmp_path):
     _refused(capsys, base + ["--input", tmp_path / "link.npz", "--out", rec], "the same file")
     _refused(capsys, ["calibrate", "--input", rec, "--out", tmp_path / "link.npz"], "--out", "the same file",
              cmd="calibrate")
+    _refused(capsys, ["doctor", rec, "--no-model", "--write-fixed", tmp_path / "hard.npz"], "--write-fixed",
+             "the same file", cmd="doctor")
     assert rec.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz", "hard.npz", "link.npz"]
 
@@ -244,7 +246,7 @@ def test_prepare_really_killed_between_renames_recovered(tmp_path):
     _bank(src, out, seed=0)
     meta = (out / "meta.json").read_text()
     p = subprocess.run([sys.executable, "-c", _KILL_BETWEEN_RENAMES, str(src), str(out)], env=child_env(),
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=120, check=False)
     assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
     assert not out.exists() and any(n.name.startswith(".bank-old-") for n in tmp_path.iterdir())
     with pytest.warns(UserWarning, match="restored the bank"), pytest.raises(InputError):

@@ -198,6 +198,8 @@ def run_doctor(input, format="auto", sensor_map=None, calibration=None, fps=None
             raise InputError(f"--fix: unknown fix {name!r}; choose from {', '.join(sorted(conventions.FIXES))}")
     if write_fixed is not None and pathlib.Path(write_fixed).suffix.lower() != ".npz":
         raise InputError(f"--write-fixed {write_fixed}: must be an .npz file")
+    if write_fixed is not None:  # never one of the inputs (also through links), never a device node or FIFO
+        fileio.check_output(write_fixed, inputs=(input, calibration, sensor_map), what="--write-fixed")
     rec, notes = read(input, format, sensor_map, calibration, fps)
     rec = _apply(rec, fixes)
     findings = notes + conventions.examine(rec)
