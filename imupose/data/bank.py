@@ -39,7 +39,7 @@ from imupose.data import splits as splits_lib
 from imupose.data.batch import RawBatch
 from imupose.data.splits import SPLITS, assign_splits, split_key  # noqa: F401 (re-exported)
 from imupose.geometry import rotations_np
-from imupose.io import archives, mocap
+from imupose.io import archives, mocap, retarget_check
 from imupose.io.motion import Motion
 
 FORMAT_VERSION = 1
@@ -56,15 +56,19 @@ def _max_angles(q: np.ndarray) -> np.ndarray:
 
 
 def _work(args):
-    name, data, skeleton, fps = args
+    name, data, skeleton, fps, *more = args  # + (companion, on_check_fail) from `_results`
+    companion, on_check_fail = (list(more) + [None, "auto"][len(more):])[:2]
     try:
-        q, trans, src_fps, skel = mocap.convert(name, data, skeleton, fps)
+        q, trans, src_fps, skel, check = mocap.convert_checked(name, data, skeleton, fps, companion)
+        if check is not None and not check.ok and retarget_check.skips(on_check_fail, skel):
+            return name, check.reason(), None
         q = q.astype(np.float32)
-        return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q))
+        return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q),
+                            None if check is None else check.summary())
     except errors.InputError as e:
         msg = str(e)
         prefix = f"{name}: "
-        return name, (msg[len(prefix):] if msg.startswith(prefix) else msg), None
+        return name, (msg.removeprefix(prefix)), None
     except Exception as e:  # a bug or an odd file: skip it with the reason, never crash the run
         return name, f"{type(e).__name__}: {e}", None
 
@@ -126,7 +130,7 @@ def source_label(name: str) -> str:
     return os.path.basename(os.path.dirname(name)) or "."
 
 
-def _cache_key(paths: list[str], fps, skeleton, split, seed, recorded=None) -> str:
+def _cache_key(paths: list[str], fps, skeleton, split, seed, recorded=None, on_check_fail="auto") -> str:
     h = hashlib.sha256()
     files = []
     for p in paths:
@@ -142,6 +146,8 @@ def _cache_key(paths: list[str], fps, skeleton, split, seed, recorded=None) -> s
                 "split": [float(x) for x in split], "seed": int(seed), "flag": FLAG_ANGLE_DEG}
     if recorded:  # banks built before recorded splits keep their key when nothing was recorded
         settings["recorded_splits"] = hashlib.sha256(json.dumps(recorded, sort_keys=True).encode()).hexdigest()
+    if on_check_fail != "auto":  # the default leaves the keys of existing banks as they were
+        settings["on_check_fail"] = on_check_fail
     h.update(json.dumps(settings, sort_keys=True).encode())
     return h.hexdigest()
 
@@ -155,7 +161,7 @@ def _progress(total_hint: int | None, enabled: bool):
 
 
 def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70, 20, 10), seed: int = 0,
-            workers: int = 0, progress: bool = True, splits_from=DEFAULT_SPLITS) -> dict:
+            workers: int = 0, progress: bool = True, splits_from=DEFAULT_SPLITS, on_check_fail: str = "auto") -> dict:
     """Reads mocap files, retargets to SMPL-24, resamples to `fps` and writes a bank to `out`.
 
     Args:
@@ -172,6 +178,10 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         the default record). New clips get the per-name rule, which never moves a clip when others are added.
       workers: parser processes; 0 = one per CPU, 1 = in this process.
       progress: show a progress bar on a terminal.
+      on_check_fail: what to do with a file that fails the retargeting self-check (`io.retarget_check`): "skip",
+        "keep", or "auto" (skip it when its joint map was detected by structure or given by the user, keep it
+        when a built-in map retargeted it, so the banks of built-in skeletons stay as they were); either way it is
+        reported (meta.json "retarget_check"). Skipping happens before the split is assigned.
 
     Returns:
       {"sequences", "frames", "fps", "split": {"train", "val", "test"}, "skipped": [{"file",
@@ -194,7 +204,9 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     if not paths:
         raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
     skel = mocap.check_skeleton(skeleton)
-    key = _cache_key(paths, fps, skeleton, split, seed, recorded)
+    if on_check_fail not in retarget_check.POLICIES:
+        raise errors.InputError(f"--on-check-fail: one of {', '.join(retarget_check.POLICIES)}, got {on_check_fail!r}")
+    key = _cache_key(paths, fps, skeleton, split, seed, recorded, on_check_fail)
     meta_path = os.path.join(out, "meta.json")
     if os.path.isfile(meta_path):
         try:
@@ -210,7 +222,7 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     _remove_stale_temporaries(parent)
     tmp = tempfile.mkdtemp(prefix=f".bank-tmp-{os.getpid()}-", dir=parent)
     try:
-        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded)
+        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded, on_check_fail)
         meta["settings"]["splits_from"] = str(os.fspath(splits_from)) if splits_from is not None else "none"
         meta["cache_key"] = key
         meta["settings"]["skeleton"] = (os.fspath(skeleton) if isinstance(skeleton, (str, os.PathLike))
@@ -238,6 +250,10 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary = Bank(out).summary()
+    kept = meta["retarget_check"]["failed_kept"]
+    if progress and kept:
+        print(f"imupose prepare: warning: {len(kept)} sequence(s) failed the retargeting self-check and were kept "
+              f"(listed in {meta_path})", file=sys.stderr)
     if progress and meta["flagged"]:
         print(f"imupose prepare: {len(meta['flagged'])} sequence(s) have a joint rotated beyond "
               f"{FLAG_ANGLE_DEG:.0f} deg (listed in {meta_path})", file=sys.stderr)
@@ -331,7 +347,7 @@ def _replaceable(out: str) -> bool:
         return False
 
 
-def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
+def _results(members, skel, fps, workers: int, on_check_fail: str = "auto") -> Iterator[tuple]:
     """Yields (name, reason|None, payload|None) in input order, parsing in a process pool."""
     if workers == 0:
         workers = os.cpu_count() or 1
@@ -340,7 +356,7 @@ def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
             if isinstance(m, archives.Skipped):
                 yield m.name, m.reason, None
             else:
-                yield _work((m.name, m.data, skel, fps))
+                yield _work((m.name, m.data, skel, fps, m.companion, on_check_fail))
         return
     # 'spawn': the caller may have initialised JAX (threads), which must never be forked.
     ctx = multiprocessing.get_context("spawn")
@@ -351,7 +367,7 @@ def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
             if isinstance(m, archives.Skipped):
                 pending.append(m)
             else:
-                pending.append(pool.apply_async(_work, ((m.name, m.data, skel, fps),)))
+                pending.append(pool.apply_async(_work, ((m.name, m.data, skel, fps, m.companion, on_check_fail),)))
             while len(pending) > max_inflight or (pending and isinstance(pending[0], archives.Skipped)):
                 yield _resolve(pending.popleft())
         while pending:
@@ -364,24 +380,26 @@ def _resolve(item):
     return item.get()
 
 
-def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded=None) -> dict:
+def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded=None, on_check_fail="auto") -> dict:
     qw = _NpyAppender(os.path.join(tmp, "quat.npy"), np.float32, (24, 4))
     tw = _NpyAppender(os.path.join(tmp, "trans.npy"), np.float32, (3,))
     seqs, skipped, index, maxang = [], [], [], []
     bar = _progress(None, progress)
     try:
-        for name, reason, payload in _results(archives.iter_members(paths), skel, fps, workers):
+        for name, reason, payload in _results(archives.iter_members(paths), skel, fps, workers, on_check_fail):
             if bar is not None:
                 bar.update(1)
             if payload is None:
                 skipped.append({"file": name, "reason": reason})
                 continue
-            q, trans, src_fps, skel_name, ang = payload
+            q, trans, src_fps, skel_name, ang, check = payload
             index.append((qw.rows, q.shape[0]))
             qw.append(q)
             tw.append(trans)
             maxang.append(ang)
             seqs.append({"name": name, "source": source_label(name), "source_fps": src_fps, "skeleton": skel_name})
+            if check is not None:
+                seqs[-1]["retarget_check"] = check
     finally:
         if bar is not None:
             bar.close()
@@ -417,7 +435,18 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded=
         "sequences": seqs, "skipped": skipped,
         "joint_max_angle_deg": {n: round(float(a), 2) for n, a in zip(smpl.JOINT_NAMES, ang.max(axis=0))},
         "flag_threshold_deg": FLAG_ANGLE_DEG, "flagged": flagged,
+        "retarget_check": _check_report(seqs, skipped, on_check_fail),
     }
+
+
+def _check_report(seqs, skipped, on_check_fail) -> dict:
+    """The self-check's per-file outcome for meta.json (the per-sequence details sit in "sequences")."""
+    return {"on_fail": on_check_fail, "position_tol": retarget_check.POSITION_TOL,
+            "hinge_tol": retarget_check.HINGE_TOL,
+            "checked": sum("retarget_check" in s for s in seqs),
+            "failed_kept": [s["name"] for s in seqs if not s.get("retarget_check", {}).get("ok", True)],
+            "failed_skipped": [s["file"] for s in skipped
+                               if str(s["reason"]).startswith("retarget self-check failed")]}
 
 
 # --- reading banks -----------------------------------------------------------------------------
