@@ -286,7 +286,7 @@ def write_prediction(pred: PosePrediction, out, *, info: dict | None = None) -> 
 def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="offline", window=None,
                 mc_samples=None, stream=False, calibration=None, sensor_map=None, seed=0,
                 stride=None, *, window_seconds=None, fps=None, view=False, port=0,
-                smooth=False, precision=None, on_error="skip", replay=None,
+                smooth=False, precision=None, vmc=None, on_error="skip", replay=None,
                 replay_speed=1.0) -> PosePrediction | dict:
     """`imupose predict`: reads a recording, predicts pose with uncertainty, writes `out`.
 
@@ -299,10 +299,11 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
     `precision` overrides the model's matmul precision (`loading.load_model`; "bfloat16" is faster on CPUs with bf16
     matrix units). With `smooth` (files only), the offline result is smoothed (`smooth_prediction`). With `view` (stream only),
     the poses are also drawn live in the browser viewer (`imupose.apps.view`, on
-    127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM. `on_error` ("skip" or "stop")
-    is what the stream does with a bad line (`stream.run_stream`). `replay` streams a recording file (read as for
-    `input`, `format`, `sensor_map`, `calibration`) through the same streaming path, one frame every 1 / (its fps x
-    `replay_speed`) seconds (0: as fast as possible), for testing and demos.
+    127.0.0.1:`port`), which stays up after the stream ends until SIGINT/SIGTERM. With `vmc` ("HOST:PORT", stream
+    only) every pose is also sent over the VMC protocol (`imupose.apps.vmc`, needs python-osc). `on_error` ("skip"
+    or "stop") is what the stream does with a bad line (`stream.run_stream`). `replay` streams a recording file
+    (read as for `input`, `format`, `sensor_map`, `calibration`) through the same streaming path, and so to every
+    sink, one frame every 1 / (its fps x `replay_speed`) seconds (0: as fast as possible), for testing and demos.
     """
     if smooth and (stream or replay is not None):
         raise InputError("--smooth: offline only (the smoother needs the whole recording); not with --stream")
@@ -310,11 +311,13 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         raise InputError("--view: only with --stream (for a file, run `imupose view OUT.npz` on the output)")
     if replay is not None:
         stream = True
+    if vmc is not None and not stream:
+        raise InputError("--vmc: only with --stream (live output)")
     if stream:
         return _run_stream(checkpoint, input, window, 4 if mc_samples is None else mc_samples, seed,
                            calibration, stride, window_seconds, fps, view=view, port=port, precision=precision,
                            on_error=on_error, replay=replay, replay_speed=replay_speed, format=format,
-                           sensor_map=sensor_map)
+                           sensor_map=sensor_map, sinks=_sinks(vmc))
     mc_samples = 20 if mc_samples is None else mc_samples
     if input is None or input == "-":
         raise InputError("--input: a recording file is required")
@@ -322,6 +325,8 @@ def run_predict(checkpoint="paper6", input=None, format="auto", out=None, mode="
         raise InputError("--out: give an output file (.npz, .json or .bvh)")
     if pathlib.Path(out).suffix.lower() not in OUTPUT_SUFFIXES:
         raise InputError(f"--out {out}: unknown output type; use .npz, .json or .bvh")
+    # Before any work: never a device node or FIFO, never one of the inputs (also through links).
+    fileio.check_output(out, inputs=(input, calibration, sensor_map), what="--out")
     infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
     if mode == "offline" and (window is not None or window_seconds is not None):
         warnings.warn("--window ignored: offline mode runs the whole recording as one window (use --mode online)")
@@ -420,9 +425,31 @@ def _text_input(path):
     return open(p, encoding="utf-8")
 
 
+def _sinks(vmc) -> list:
+    """The live outputs a stream sends every pose to, besides stdout: `on_result(result, root, latency_s)` callables
+    (`--vmc`: `imupose.apps.vmc.VmcSender`)."""
+    if vmc is None:
+        return []
+    from imupose.apps import vmc as vmc_lib  # lazy: python-osc loads only with --vmc
+
+    return [vmc_lib.VmcSender(vmc)]
+
+
+def _fan_out(sinks: list):
+    """One `on_result` callable for several sinks (None for none)."""
+    sinks = [s for s in sinks if s is not None]
+    if len(sinks) <= 1:
+        return sinks[0] if sinks else None
+
+    def on_result(result, root, latency_s):
+        for s in sinks:
+            s(result, root, latency_s)
+    return on_result
+
+
 def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride, window_seconds=None,
                 fps=None, view=False, port=0, precision=None, on_error="skip", replay=None, replay_speed=1.0,
-                format="auto", sensor_map=None) -> dict:
+                format="auto", sensor_map=None, sinks=()) -> dict:
     import sys
 
     infer.check_mc_samples(mc_samples, what="--mc-samples", keyed=False)
@@ -454,7 +481,8 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
         pred = stream_rates.make_stream(loaded, fps=fps, past=window[0], future=window[1], stride=stride,
                                         mc_samples=mc_samples, key=jax.random.key(seed))
         settings = dict(outfile=sys.stdout, mc_samples=mc_samples, seed=seed, calibration=calibration,
-                        predictor=pred, on_result=None if viewer is None else viewer.live_pose, on_error=on_error)
+                        predictor=pred, on_error=on_error,
+                        on_result=_fan_out([None if viewer is None else viewer.live_pose, *sinks]))
         if viewer is not None:
             viewer.live_start(float(fps or rates.model_fps(loaded)))
             print(f"imupose predict --stream: live view at {viewer.url}", file=sys.stderr, flush=True)
@@ -480,7 +508,7 @@ def _run_stream(checkpoint, input, window, mc_samples, seed, calibration, stride
         if viewer is not None:
             print("imupose predict --stream: stream ended; the viewer stays up (Ctrl-C to stop)", file=sys.stderr,
                   flush=True)
-            view_lib.wait_for_signal()
+            view_lib.wait_for_signal(check=viewer.check_alive)
     finally:
         if src is not None:
             src.close()

@@ -35,13 +35,14 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 
 from imupose.core import errors, fileio, limits, smpl
+from imupose.data import splits as splits_lib
 from imupose.data.batch import RawBatch
+from imupose.data.splits import SPLITS, assign_splits, split_key  # noqa: F401 (re-exported)
 from imupose.geometry import rotations_np
-from imupose.io import archives, mocap
+from imupose.io import archives, mocap, retarget_check
 from imupose.io.motion import Motion
 
 FORMAT_VERSION = 1
-SPLITS = ("train", "val", "test")
 FLAG_ANGLE_DEG = 150.0  # exp-map outputs want joint angles well inside +-180 deg (Appendix B)
 
 
@@ -55,15 +56,19 @@ def _max_angles(q: np.ndarray) -> np.ndarray:
 
 
 def _work(args):
-    name, data, skeleton, fps = args
+    name, data, skeleton, fps, *more = args  # + (companion, on_check_fail) from `_results`
+    companion, on_check_fail = (list(more) + [None, "auto"][len(more):])[:2]
     try:
-        q, trans, src_fps, skel = mocap.convert(name, data, skeleton, fps)
+        q, trans, src_fps, skel, check = mocap.convert_checked(name, data, skeleton, fps, companion)
+        if check is not None and not check.ok and retarget_check.skips(on_check_fail, skel):
+            return name, check.reason(), None
         q = q.astype(np.float32)
-        return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q))
+        return name, None, (q, trans.astype(np.float32), src_fps, skel, _max_angles(q),
+                            None if check is None else check.summary())
     except errors.InputError as e:
         msg = str(e)
         prefix = f"{name}: "
-        return name, (msg[len(prefix):] if msg.startswith(prefix) else msg), None
+        return name, (msg.removeprefix(prefix)), None
     except Exception as e:  # a bug or an odd file: skip it with the reason, never crash the run
         return name, f"{type(e).__name__}: {e}", None
 
@@ -102,41 +107,30 @@ class _NpyAppender:
 # --- prepare -----------------------------------------------------------------------------------
 
 
-def _split_weights(split) -> np.ndarray:
-    w = np.asarray(split, np.float64)
-    if w.shape != (3,) or np.any(w < 0) or w.sum() <= 0:
-        raise errors.InputError(f"split must be three non-negative weights, got {split!r}")
-    return w / w.sum()
+DEFAULT_SPLITS = "default"
 
 
-def assign_splits(names: Sequence[str], split=(70, 20, 10), seed: int = 0) -> np.ndarray:
-    """(S,) int8 split ids (0 train, 1 val, 2 test), by sequence.
-
-    Sequences are ordered by a seeded hash of their names and cut in proportion, so the result
-    depends only on (names, seed, split) and a sequence keeps its split when others are added.
-    """
-    w = _split_weights(split)
-    S = len(names)
-    keys = [hashlib.sha1(f"{seed}\0{n}".encode()).hexdigest() for n in names]
-    order = sorted(range(S), key=lambda i: keys[i])
-    n_train = int(round(S * w[0]))
-    n_val = int(round(S * (w[0] + w[1]))) - n_train
-    out = np.full(S, 2, np.int8)
-    for r, i in enumerate(order):
-        out[i] = 0 if r < n_train else (1 if r < n_train + n_val else 2)
-    return out
+def _recorded_splits(splits_from, split, seed) -> dict[str, str]:
+    """{split key: split} that `prepare` keeps (see its `splits_from`)."""
+    if splits_from is None or (isinstance(splits_from, str) and splits_from.lower() == "none"):
+        return {}
+    default = (np.allclose(splits_lib.split_weights(split), splits_lib.split_weights(splits_lib.DEFAULT_WEIGHTS))
+               and int(seed) == 0)
+    rec = splits_lib.shipped_splits() if default else {}
+    if not (isinstance(splits_from, str) and splits_from == DEFAULT_SPLITS):
+        rec.update(splits_lib.read_splits(splits_from))
+    return rec
 
 
-def split_key(name: str) -> str:
-    """The part of a sequence name that decides its split: the member path inside an archive, or
-    the file's base name, so moving the data elsewhere keeps the split."""
-    head, sep, tail = name.rpartition(":")
+def source_label(name: str) -> str:
+    """A sequence's source, from its bank name: the archive's file name, else the folder holding the file."""
+    head, sep, _ = name.rpartition(":")
     if sep and archives.is_archive(head):
-        return tail
-    return os.path.basename(name)
+        return os.path.basename(head)
+    return os.path.basename(os.path.dirname(name)) or "."
 
 
-def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
+def _cache_key(paths: list[str], fps, skeleton, split, seed, recorded=None, on_check_fail="auto") -> str:
     h = hashlib.sha256()
     files = []
     for p in paths:
@@ -150,6 +144,10 @@ def _cache_key(paths: list[str], fps, skeleton, split, seed) -> str:
             skel = ["file", hashlib.sha256(f.read()).hexdigest()]
     settings = {"v": FORMAT_VERSION, "files": files, "fps": "source" if fps is None else float(fps), "skeleton": skel,
                 "split": [float(x) for x in split], "seed": int(seed), "flag": FLAG_ANGLE_DEG}
+    if recorded:  # banks built before recorded splits keep their key when nothing was recorded
+        settings["recorded_splits"] = hashlib.sha256(json.dumps(recorded, sort_keys=True).encode()).hexdigest()
+    if on_check_fail != "auto":  # the default leaves the keys of existing banks as they were
+        settings["on_check_fail"] = on_check_fail
     h.update(json.dumps(settings, sort_keys=True).encode())
     return h.hexdigest()
 
@@ -163,7 +161,7 @@ def _progress(total_hint: int | None, enabled: bool):
 
 
 def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70, 20, 10), seed: int = 0,
-            workers: int = 0, progress: bool = True) -> dict:
+            workers: int = 0, progress: bool = True, splits_from=DEFAULT_SPLITS, on_check_fail: str = "auto") -> dict:
     """Reads mocap files, retargets to SMPL-24, resamples to `fps` and writes a bank to `out`.
 
     Args:
@@ -173,10 +171,17 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         capture rate; 30 Hz for the Bandai sets), which all files must then share. The default stays 60 Hz
         so that existing banks and commands keep their meaning.
       skeleton: "auto" | "bandai" | "xsens" | "cmu" | "smpl" | joint map JSON path.
-      split: train/val/test weights (by sequence; see `assign_splits`).
+      split: train/val/test weights (by sequence; see `imupose.data.splits`).
       seed: split seed.
+      splits_from: recorded splits that clips keep (`imupose.data.splits`): "default" (the shipped models' training
+        bank, at the default split and seed; none otherwise), "none", or a bank / splits file (used together with
+        the default record). New clips get the per-name rule, which never moves a clip when others are added.
       workers: parser processes; 0 = one per CPU, 1 = in this process.
       progress: show a progress bar on a terminal.
+      on_check_fail: what to do with a file that fails the retargeting self-check (`io.retarget_check`): "skip",
+        "keep", or "auto" (skip it when its joint map was detected by structure or given by the user, keep it
+        when a built-in map retargeted it, so the banks of built-in skeletons stay as they were); either way it is
+        reported (meta.json "retarget_check"). Skipping happens before the split is assigned.
 
     Returns:
       {"sequences", "frames", "fps", "split": {"train", "val", "test"}, "skipped": [{"file",
@@ -189,13 +194,19 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         fps = None
     elif not (isinstance(fps, (int, float)) and math.isfinite(fps) and 0 < fps <= 10000):
         raise errors.InputError(f"--fps: must be > 0 and <= 10000 or 'source', got {fps}")
-    _split_weights(split)
+    splits_lib.split_weights(split)
+    recorded = _recorded_splits(splits_from, split, seed)
     out = os.fspath(out)
+    if os.path.isdir(os.path.dirname(os.path.abspath(out))):
+        # First: a replacement of this bank that was killed half-way is undone (the old bank moved back).
+        _remove_stale_temporaries(os.path.dirname(os.path.abspath(out)))
     paths = archives.list_sources(sources)
     if not paths:
         raise errors.InputError("no motion files found in " + ", ".join(map(str, sources)))
     skel = mocap.check_skeleton(skeleton)
-    key = _cache_key(paths, fps, skeleton, split, seed)
+    if on_check_fail not in retarget_check.POLICIES:
+        raise errors.InputError(f"--on-check-fail: one of {', '.join(retarget_check.POLICIES)}, got {on_check_fail!r}")
+    key = _cache_key(paths, fps, skeleton, split, seed, recorded, on_check_fail)
     meta_path = os.path.join(out, "meta.json")
     if os.path.isfile(meta_path):
         try:
@@ -211,16 +222,26 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
     _remove_stale_temporaries(parent)
     tmp = tempfile.mkdtemp(prefix=f".bank-tmp-{os.getpid()}-", dir=parent)
     try:
-        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress)
+        meta = _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded, on_check_fail)
+        meta["settings"]["splits_from"] = str(os.fspath(splits_from)) if splits_from is not None else "none"
         meta["cache_key"] = key
         meta["settings"]["skeleton"] = (os.fspath(skeleton) if isinstance(skeleton, (str, os.PathLike))
                                         else getattr(skeleton, "name", str(skeleton)))
         with open(os.path.join(tmp, "meta.json"), "w") as f:
             f.write(fileio.dumps_json(meta, indent=1))
         if os.path.isdir(out):
+            # Two renames: the old bank aside, the new one in. OLD_TARGET names where the old one belongs, so a kill
+            # between them is recovered by the next prepare (`_remove_stale_temporaries` moves it back).
             old = tempfile.mkdtemp(prefix=f".bank-old-{os.getpid()}-", dir=parent)
+            with open(os.path.join(old, OLD_TARGET), "w", encoding="utf-8") as f:
+                f.write(os.path.basename(os.path.abspath(out)))
             os.rename(out, os.path.join(old, "bank"))
-            os.rename(tmp, out)
+            try:
+                os.rename(tmp, out)
+            except BaseException:
+                os.rename(os.path.join(old, "bank"), out)  # put the old bank back
+                shutil.rmtree(old, ignore_errors=True)
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, out)
@@ -229,6 +250,10 @@ def prepare(sources, out, *, fps: float | str = 60.0, skeleton="auto", split=(70
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary = Bank(out).summary()
+    kept = meta["retarget_check"]["failed_kept"]
+    if progress and kept:
+        print(f"imupose prepare: warning: {len(kept)} sequence(s) failed the retargeting self-check and were kept "
+              f"(listed in {meta_path})", file=sys.stderr)
     if progress and meta["flagged"]:
         print(f"imupose prepare: {len(meta['flagged'])} sequence(s) have a joint rotated beyond "
               f"{FLAG_ANGLE_DEG:.0f} deg (listed in {meta_path})", file=sys.stderr)
@@ -248,10 +273,45 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+OLD_TARGET = "target"  # in a .bank-old-* folder: the name of the bank folder its bank/ came from
+
+
+def _recover_old(path: str, parent: str) -> bool:
+    """For a stale `.bank-old-*` folder: moves its bank back to where it came from when that place is empty (a
+    kill between the two renames of a replacement) and returns True when the folder may go (nothing in it is
+    the last copy of a bank); else False (it is kept, with a warning)."""
+    held = os.path.join(path, "bank")
+    if not os.path.isdir(held):
+        return True  # killed before the first rename: the bank never moved
+    try:
+        with open(os.path.join(path, OLD_TARGET), encoding="utf-8") as f:
+            name = f.read(4096).strip()
+    except OSError:
+        name = ""
+    if not name or os.sep in name or name in (".", ".."):
+        warnings.warn(f"{path}: kept the bank of an interrupted `imupose prepare` (it does not say where it belongs; "
+                      f"move {held} back by hand)", stacklevel=4)
+        return False
+    target = os.path.join(parent, name)
+    if os.path.isfile(os.path.join(target, "meta.json")):
+        return True  # the replacement finished: the new bank is in place, the old one is obsolete
+    if os.path.lexists(target):
+        if not (os.path.isdir(target) and not os.path.islink(target) and not os.listdir(target)):
+            warnings.warn(f"{path}: kept the bank of an interrupted `imupose prepare` ({target} is occupied; "
+                          f"move {held} back by hand)", stacklevel=4)
+            return False
+        os.rmdir(target)
+    os.rename(held, target)
+    warnings.warn(f"{target}: restored the bank that an interrupted `imupose prepare` was replacing", stacklevel=4)
+    return True
+
+
 def _remove_stale_temporaries(parent: str) -> None:
     """Removes `.bank-tmp-PID-*` / `.bank-old-PID-*` folders in `parent` whose process is no longer running (a
     killed `prepare`), with a warning naming each. Only real directories of that name pattern are touched; ones
-    without a PID (older imupose versions) only when older than `STALE_AGE_S`."""
+    without a PID (older imupose versions) only when older than `STALE_AGE_S`. A `.bank-old-*` folder still
+    holding a bank whose place is empty (killed between the two renames of a replacement) is moved back first
+    (`_recover_old`); its bank is never deleted unless the replacement finished."""
     try:
         entries = list(os.scandir(parent))
     except OSError:
@@ -267,6 +327,8 @@ def _remove_stale_temporaries(parent: str) -> None:
                 stale = time.time() - e.stat(follow_symlinks=False).st_mtime > STALE_AGE_S
             except OSError:
                 stale = False
+        if stale and e.name.startswith(".bank-old-") and not _recover_old(e.path, parent):
+            continue
         if stale:
             shutil.rmtree(e.path, ignore_errors=True)
             warnings.warn(f"{e.path}: removed the temporary folder of an interrupted `imupose prepare`", stacklevel=3)
@@ -285,7 +347,7 @@ def _replaceable(out: str) -> bool:
         return False
 
 
-def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
+def _results(members, skel, fps, workers: int, on_check_fail: str = "auto") -> Iterator[tuple]:
     """Yields (name, reason|None, payload|None) in input order, parsing in a process pool."""
     if workers == 0:
         workers = os.cpu_count() or 1
@@ -294,7 +356,7 @@ def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
             if isinstance(m, archives.Skipped):
                 yield m.name, m.reason, None
             else:
-                yield _work((m.name, m.data, skel, fps))
+                yield _work((m.name, m.data, skel, fps, m.companion, on_check_fail))
         return
     # 'spawn': the caller may have initialised JAX (threads), which must never be forked.
     ctx = multiprocessing.get_context("spawn")
@@ -305,7 +367,7 @@ def _results(members, skel, fps, workers: int) -> Iterator[tuple]:
             if isinstance(m, archives.Skipped):
                 pending.append(m)
             else:
-                pending.append(pool.apply_async(_work, ((m.name, m.data, skel, fps),)))
+                pending.append(pool.apply_async(_work, ((m.name, m.data, skel, fps, m.companion, on_check_fail),)))
             while len(pending) > max_inflight or (pending and isinstance(pending[0], archives.Skipped)):
                 yield _resolve(pending.popleft())
         while pending:
@@ -318,24 +380,26 @@ def _resolve(item):
     return item.get()
 
 
-def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
+def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress, recorded=None, on_check_fail="auto") -> dict:
     qw = _NpyAppender(os.path.join(tmp, "quat.npy"), np.float32, (24, 4))
     tw = _NpyAppender(os.path.join(tmp, "trans.npy"), np.float32, (3,))
     seqs, skipped, index, maxang = [], [], [], []
     bar = _progress(None, progress)
     try:
-        for name, reason, payload in _results(archives.iter_members(paths), skel, fps, workers):
+        for name, reason, payload in _results(archives.iter_members(paths), skel, fps, workers, on_check_fail):
             if bar is not None:
                 bar.update(1)
             if payload is None:
                 skipped.append({"file": name, "reason": reason})
                 continue
-            q, trans, src_fps, skel_name, ang = payload
+            q, trans, src_fps, skel_name, ang, check = payload
             index.append((qw.rows, q.shape[0]))
             qw.append(q)
             tw.append(trans)
             maxang.append(ang)
-            seqs.append({"name": name, "source_fps": src_fps, "skeleton": skel_name})
+            seqs.append({"name": name, "source": source_label(name), "source_fps": src_fps, "skeleton": skel_name})
+            if check is not None:
+                seqs[-1]["retarget_check"] = check
     finally:
         if bar is not None:
             bar.close()
@@ -352,7 +416,7 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
                                     "Hz); give one with --fps")
         fps = rates[0]
     names = [s["name"] for s in seqs]
-    split_ids = assign_splits([split_key(n) for n in names], split, seed)
+    split_ids, n_recorded = splits_lib.resolve_splits(names, split, seed, recorded)
     np.save(os.path.join(tmp, "index.npy"), np.asarray(index, np.int64).reshape(-1, 2))
     np.save(os.path.join(tmp, "split.npy"), split_ids)
     ang = np.stack(maxang).astype(np.float32)
@@ -367,11 +431,22 @@ def _write_bank(tmp, paths, fps, skel, split, seed, workers, progress) -> dict:
     return {
         "format": "imupose-bank", "version": FORMAT_VERSION, "fps": float(fps),
         "settings": {"split": [float(x) for x in split], "seed": int(seed), "fps": float(fps),
-                     "sources": [os.path.abspath(p) for p in paths]},
+                     "sources": [os.path.abspath(p) for p in paths], "recorded_splits_used": n_recorded},
         "sequences": seqs, "skipped": skipped,
         "joint_max_angle_deg": {n: round(float(a), 2) for n, a in zip(smpl.JOINT_NAMES, ang.max(axis=0))},
         "flag_threshold_deg": FLAG_ANGLE_DEG, "flagged": flagged,
+        "retarget_check": _check_report(seqs, skipped, on_check_fail),
     }
+
+
+def _check_report(seqs, skipped, on_check_fail) -> dict:
+    """The self-check's per-file outcome for meta.json (the per-sequence details sit in "sequences")."""
+    return {"on_fail": on_check_fail, "position_tol": retarget_check.POSITION_TOL,
+            "hinge_tol": retarget_check.HINGE_TOL,
+            "checked": sum("retarget_check" in s for s in seqs),
+            "failed_kept": [s["name"] for s in seqs if not s.get("retarget_check", {}).get("ok", True)],
+            "failed_skipped": [s["file"] for s in skipped
+                               if str(s["reason"]).startswith("retarget self-check failed")]}
 
 
 # --- reading banks -----------------------------------------------------------------------------
@@ -499,7 +574,7 @@ class MemoryBank(_BankBase):
         if len(set(self.names)) != len(self.names):
             self.names = [f"{i}:{n}" for i, n in enumerate(self.names)]
         self.lengths = np.array([m.num_frames for m in self.motions], np.int64)
-        self.split_ids = assign_splits(self.names, split, seed)
+        self.split_ids = splits_lib.cut_splits(self.names, split, seed)
         self.skipped = []
 
     def frames(self, i, start=0, stop=None):

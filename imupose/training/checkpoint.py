@@ -23,6 +23,7 @@ from imupose.core import configs, fileio, limits, manifest, npz
 from imupose.core.errors import InputError
 from imupose.core.version import __version__
 from imupose.network import model
+from imupose.training import clip_record
 from imupose.training import state as state_lib
 
 # Layout of a training workdir:
@@ -60,19 +61,20 @@ class LoadedModel(NamedTuple):
     meta: dict
 
 
-def _val_loss(m) -> float:
-    return m["val_loss"]
+def _score(m) -> float:
+    """The selection measure a step was saved with (`train.select_on`); val_loss for steps saved before it."""
+    return m.get("score", m["val_loss"])
 
 
 def manager_options(*, read_only: bool = False) -> ocp.CheckpointManagerOptions:
-    """Options of the conventions' recipe: best_fn on val_loss, LatestN(1) united with BestN(1)."""
+    """Options of the conventions' recipe: best_fn on the selection score, LatestN(1) united with BestN(1)."""
     policy = ocp.checkpoint_managers.AnyPreservationPolicy([
         ocp.checkpoint_managers.LatestN(1),
-        ocp.checkpoint_managers.BestN(get_metric_fn=_val_loss, reverse=True, n=1),
+        ocp.checkpoint_managers.BestN(get_metric_fn=_score, reverse=True, n=1),
     ])
     extra = {"save_interval_steps": 0, "create": False} if read_only else {}
     return ocp.CheckpointManagerOptions(
-        best_fn=_val_loss, best_mode="min", preservation_policy=policy, read_only=read_only, **extra,
+        best_fn=_score, best_mode="min", preservation_policy=policy, read_only=read_only, **extra,
     )
 
 
@@ -161,14 +163,17 @@ def finite_or_big(v: float) -> float:
     return v if math.isfinite(v) else 1e30
 
 
-def save(mngr: ocp.CheckpointManager, step: int, state, meta: dict, val_loss: float) -> None:
+def save(mngr: ocp.CheckpointManager, step: int, state, meta: dict, val_loss: float, score: float | None = None,
+         val_mpjae_deg: float | None = None) -> None:
     """Saves the TrainState (a host copy, so donated device buffers can be reused) and the meta JSON, waits
-    for Orbax to commit the step and writes its integrity manifest (`MANIFEST`)."""
+    for Orbax to commit the step and writes its integrity manifest (`MANIFEST`). `score` (lower is better; default
+    val_loss) picks the best step."""
     host_state = jax.device_get(state)
     mngr.save(
         step,
         args=ocp.args.Composite(state=ocp.args.StandardSave(host_state), meta=ocp.args.JsonSave(meta)),
-        metrics={"val_loss": finite_or_big(val_loss)},
+        metrics={"val_loss": finite_or_big(val_loss), "score": finite_or_big(val_loss if score is None else score),
+                 **({} if val_mpjae_deg is None else {"val_mpjae_deg": finite_or_big(val_mpjae_deg)})},
     )
     mngr.wait_until_finished()
     d = step_dir(mngr, step)
@@ -322,20 +327,31 @@ def read_calibration(f: pathlib.Path | None) -> dict:
     return {} if f is None else fileio.read_json(f, "a calibration JSON file", expect=dict)
 
 
+# The sigma scale a calibration.json may hold: outside it every sigma underflows to 0 or overflows to inf (null in
+# the outputs) in float32, and no fit on real errors gives such a value.
+SIGMA_SCALE_RANGE = (1e-4, 1e4)
+
+
 def _calibration(*dirs: pathlib.Path) -> dict:
     """{"sigma_scale": s, "joint_angle_std": (15, k) | None, "calibration_file": path | None} from the first
     calibration.json among `dirs`."""
     f = calibration_file(*dirs)
     data = read_calibration(f)
+    raw = data.get("sigma_scale", 1.0)
     try:
-        scale = float(data.get("sigma_scale", 1.0))
-    except (TypeError, ValueError):
-        raise InputError(f"{f}: sigma_scale is not a number ({data.get('sigma_scale')!r:.40})") from None
+        scale = float(raw) if not isinstance(raw, (bool, str)) else math.nan
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
+        scale = math.nan
+    lo, hi = SIGMA_SCALE_RANGE
+    if not (lo <= scale <= hi):  # NaN fails too
+        shown = repr(raw)
+        raise InputError(f"{f}: sigma_scale must be a number from {lo:g} to {hi:g} (a fitted scale is about 0.3 to "
+                         f"10), got {shown[:40] + '...' if len(shown) > 40 else shown}")
     std = data.get("joint_angle_std")
     if std is not None:
         try:
             std = np.asarray(std, np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             std = np.full(1, np.nan)
         if std.ndim != 2 or std.shape[0] != 15 or not np.all(np.isfinite(std)) or np.any(std < 0):
             raise InputError(f"{f}: joint_angle_std must be (15, k) finite non-negative radians")
@@ -382,8 +398,9 @@ def _checked_values(loaded: LoadedModel) -> LoadedModel:
             name = "/".join(str(getattr(k, "key", k)) for k in path)
             raise InputError(f"{where}: the weights hold NaN or inf values ({name}); the model is corrupt")
     s = loaded.meta.get("sigma_scale")
-    if not (isinstance(s, float) and math.isfinite(s) and s > 0):
-        raise InputError(f"{where}: calibration sigma_scale must be a positive finite number, got {s}")
+    lo, hi = SIGMA_SCALE_RANGE
+    if not (isinstance(s, float) and lo <= s <= hi):
+        raise InputError(f"{where}: calibration sigma_scale must be a number from {lo:g} to {hi:g}, got {s}")
     return loaded
 
 
@@ -463,6 +480,7 @@ def _load_npz(d: pathlib.Path) -> LoadedModel:
         flat = npz.load_npz(d / "params.npz")
     except OSError as e:
         raise InputError(f"{d / 'params.npz'}: cannot read the weights ({type(e).__name__}: {e})") from None
+    _check_flat_params(flat, d / "params.npz")
     params = _unflatten({k: jnp.asarray(v, jnp.float32) for k, v in flat.items()})
     expected = jax.eval_shape(lambda k: model.init(k, cfg.model, impl=_impl_of(params)), jax.random.key(0))
     got = jax.tree.map(lambda a: a.shape, params)
@@ -492,6 +510,27 @@ def _flatten(tree, prefix: str = "") -> dict:
     return out
 
 
+def _check_flat_params(flat: dict, where) -> None:
+    """Refuses a params.npz whose members are not real floating-point arrays (complex parts would be dropped,
+    strings cannot be weights) or whose names do not form a tree ('X' beside 'X/kernel', empty path parts).
+
+    Raises:
+      InputError: naming the file and the member.
+    """
+    keys = set(flat)
+    for k, v in flat.items():
+        if np.asarray(v).dtype.kind != "f":
+            raise InputError(f"{where}: member {k[:100]!r} has dtype {np.asarray(v).dtype}; the weights must be real "
+                             f"floating-point arrays (corrupt or not an imupose params.npz)")
+        parts = k.split("/")
+        if "" in parts:
+            raise InputError(f"{where}: member name {k[:100]!r} has an empty path part (corrupt params.npz)")
+        for i in range(1, len(parts)):
+            if "/".join(parts[:i]) in keys:
+                raise InputError(f"{where}: members {'/'.join(parts[:i])[:100]!r} and {k[:100]!r} are both present "
+                                 f"(a weight cannot also be a group of weights: corrupt params.npz)")
+
+
 def _unflatten(flat: dict) -> dict:
     out: dict = {}
     for key, v in flat.items():
@@ -516,8 +555,7 @@ def save_joint_angle_std(path_or_name, std) -> pathlib.Path:
     data["joint_angle_std"] = std.round(6).tolist()
     keys = sorted(data, key=lambda k: (k != "sigma_scale", k))
     body = ",\n".join(f"  {json.dumps(k)}: {fileio.dumps_json(data[k])}" for k in keys)
-    fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
-    manifest.write_model_manifest(d)
+    manifest.replace_recorded(d, f, "{\n" + body + "\n}\n")  # a kill leaves the old or the new pair
     return f
 
 
@@ -529,8 +567,9 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     it was fitted with.
     """
     s = float(s)
-    if not (math.isfinite(s) and s > 0):
-        raise ValueError(f"sigma scale must be a positive finite number, got {s}")
+    if not (SIGMA_SCALE_RANGE[0] <= s <= SIGMA_SCALE_RANGE[1]):
+        raise ValueError(f"sigma scale must be a number from {SIGMA_SCALE_RANGE[0]:g} to {SIGMA_SCALE_RANGE[1]:g}, "
+                         f"got {s}")
     d = resolve(path_or_name)
     if d.name.isdigit() and (d.parent / "config.json").is_file():  # a step dir: WORKDIR/ckpt/<step>
         d = d.parent
@@ -545,10 +584,11 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     # One line per key: the novelty statistics (a D x D matrix) stay on one line instead of D*D.
     keys = sorted(data, key=lambda k: (k != "sigma_scale", k))  # the scale first, for a reader
     body = ",\n".join(f"  {json.dumps(k)}: {fileio.dumps_json(data[k])}" for k in keys)
-    fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
     root = d.parent if d.name == CKPT_SUBDIR and not (d / "params.npz").is_file() else d
     if (root / manifest.MODEL_MANIFEST).is_file() or (root / "params.npz").is_file() or (root / CKPT_SUBDIR).is_dir():
-        manifest.write_model_manifest(root)
+        manifest.replace_recorded(root, f, "{\n" + body + "\n}\n")  # a kill leaves the old or the new pair
+    else:
+        fileio.write_text_atomic(f, "{\n" + body + "\n}\n")
     return f
 
 
@@ -605,5 +645,8 @@ def export_weights(workdir, out_dir, dtype: str = "float16") -> pathlib.Path:
     src_cal = pathlib.Path(loaded.meta["path"]) / "calibration.json"
     if src_cal.is_file() and src_cal.resolve() != (out / "calibration.json").resolve():
         shutil.copyfile(src_cal, out / "calibration.json")
+    src_clips = pathlib.Path(loaded.meta["path"]) / clip_record.RECORD  # the clips it trained and selected on
+    if src_clips.is_file() and src_clips.resolve() != (out / clip_record.RECORD).resolve():
+        shutil.copyfile(src_clips, out / clip_record.RECORD)
     manifest.write_model_manifest(out)
     return out

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import pathlib
 import shutil
 import signal
@@ -23,7 +24,7 @@ from tqdm import tqdm
 from imupose.core import configs, limits
 from imupose.core.errors import InputError
 from imupose.data import pipeline as data_lib
-from imupose.training import checkpoint, continuation, parallel, workdir_lock
+from imupose.training import checkpoint, clip_record, continuation, parallel, workdir_lock
 from imupose.training import state as state_lib
 from imupose.training import step as step_lib
 
@@ -38,7 +39,8 @@ class _Progress:
 
     epoch: int = 0
     batch_in_epoch: int = 0
-    best_val_loss: float = math.inf
+    best_val_loss: float = math.inf  # the val loss at best_step
+    best_score: float = math.inf  # train.select_on at best_step
     best_step: int = -1
     bad_evals: int = 0
     evals: int = 0
@@ -51,6 +53,7 @@ def _meta(cfg: configs.Config, step: int, p: _Progress, num_batches: int) -> dic
     return {
         "step": step, "epoch": epoch, "batch_in_epoch": b,
         "best_val_loss": checkpoint.finite_or_big(p.best_val_loss), "best_step": p.best_step,
+        "best_score": checkpoint.finite_or_big(p.best_score), "select_on": cfg.train.select_on,
         "bad_evals": p.bad_evals, "evals": p.evals, "config": configs.to_dict(cfg),
         **checkpoint.encoding_info(cfg),
     }
@@ -60,6 +63,7 @@ def _progress_from_meta(meta: dict) -> _Progress:
     return _Progress(
         epoch=int(meta["epoch"]), batch_in_epoch=int(meta["batch_in_epoch"]),
         best_val_loss=float(meta["best_val_loss"]), best_step=int(meta["best_step"]),
+        best_score=float(meta.get("best_score", meta["best_val_loss"])),
         bad_evals=int(meta["bad_evals"]), evals=int(meta.get("evals", 0)),
     )
 
@@ -148,16 +152,27 @@ def _progress_bar(total: int | None, initial: int):
     return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, leave=True)
 
 
-def eval_line(record: dict, best_step: int, max_minutes: float = 0.0) -> str:
+SELECT_ON = {"val_mpjae": "mpjae_deg", "val_loss": "val_loss"}  # train.select_on -> the evaluation's key
+
+
+def selection_score(metrics: dict, select_on: str) -> float:
+    """The value `train.select_on` picks the best step by (lower is better) from one evaluation's metrics."""
+    if select_on not in SELECT_ON:
+        raise InputError(f"train.select_on: choose {' or '.join(SELECT_ON)}, got {select_on!r}")
+    return float(metrics[SELECT_ON[select_on]])
+
+
+def eval_line(record: dict, best_step: int, max_minutes: float = 0.0, select_on: str = "val_mpjae") -> str:
     """One line of progress per evaluation, e.g. "[train] step 1000 (epoch 5) 12.8 of 95 min, 2.43 steps/s:
-    val loss -2.848e+04, val MPJAE 6.80 deg; best step 1000". time_s counts from this run's start, as
-    `train.max_minutes` does."""
+    val loss -2.848e+04, val MPJAE 6.80 deg; best step 1000 (on val MPJAE)". time_s counts from this run's start,
+    as `train.max_minutes` does."""
     minutes = f"{record['time_s'] / 60:.1f}" + (f" of {max_minutes:g}" if max_minutes else "")
     val = f"val loss {record['val_loss']:.4g}"
     if "val_mpjae_deg" in record:
         val += f", val MPJAE {record['val_mpjae_deg']:.2f} deg"
     return (f"[train] step {record['step']} (epoch {record['epoch']}) {minutes} min, "
-            f"{record['steps_per_s']:.2f} steps/s: {val}; best step {best_step}")
+            f"{record['steps_per_s']:.2f} steps/s: {val}; best step {best_step} "
+            f"(on {select_on.replace('val_mpjae', 'val MPJAE').replace('val_loss', 'val loss')})")
 
 
 def _report(bar, line: str) -> None:
@@ -235,6 +250,9 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
         elif init_from is not None:
             state = _init_params_from(state, init_from)
         checkpoint.write_run_files(workdir, cfg)
+        ref = continue_from if continue_from is not None else init_from
+        clip_record.record_training(workdir, getattr(source, "bank", None),
+                                    inherit_from=None if ref is None else checkpoint.resolve(ref))
         step = int(state.step)
         last_saved = latest if latest is not None else -1
         t_start = time.monotonic()
@@ -247,8 +265,9 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
             nonlocal last, last_saved, t_last, step_last
             last = step_lib.evaluate(step_lib.eval_fn(eval_cfg), state.params, val_batches, cfg)
             p.evals += 1
-            if last["val_loss"] < p.best_val_loss:
-                p.best_val_loss, p.best_step, p.bad_evals = last["val_loss"], step, 0
+            score = selection_score(last, tc.select_on)
+            if score < p.best_score:
+                p.best_score, p.best_val_loss, p.best_step, p.bad_evals = score, last["val_loss"], step, 0
             else:
                 p.bad_evals += 1
             now = time.monotonic()
@@ -262,8 +281,9 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
             }
             t_last, step_last = now, step
             mlog.write(record)
-            _report(bar, eval_line(record, p.best_step, tc.max_minutes))
-            checkpoint.save(mngr, step, state, _meta(cfg, step, p, num_batches), last["val_loss"])
+            _report(bar, eval_line(record, p.best_step, tc.max_minutes, tc.select_on))
+            checkpoint.save(mngr, step, state, _meta(cfg, step, p, num_batches), last["val_loss"], score,
+                            last["mpjae_deg"])
             last_saved = step
             return p.bad_evals >= tc.patience
 
@@ -330,7 +350,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
         last = {"val_loss": p.best_val_loss}
     epochs = p.epoch + (1 if p.batch_in_epoch >= num_batches else 0)
     return {
-        "best_step": best_step, "best_val_loss": p.best_val_loss, "workdir": str(workdir), "steps": step,
+        "best_step": best_step, "best_val_loss": p.best_val_loss, "best_score": p.best_score,
+        "select_on": tc.select_on, "workdir": str(workdir), "steps": step,
         "epochs": epochs, "stop_reason": stop, "last": last, "state": state,
     }
 
@@ -351,16 +372,42 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None, contin
         if init_from is not None:
             checkpoint.load_weights(init_from)
         if continue_from is not None:
-            checkpoint.resolve(continue_from)
+            continuation.check_source(continue_from)
     source = data_lib.make_source(cfg, data)
     workdir = pathlib.Path(workdir)
     created = not workdir.exists()
     workdir.mkdir(parents=True, exist_ok=True)
+    before = set(os.listdir(workdir))
     try:
         # One training per workdir (a second one refuses, naming the first one's process id).
         with workdir_lock.hold(workdir) if jax.process_index() == 0 else contextlib.nullcontext():
-            return train_and_evaluate(cfg, workdir, source, init_from=init_from, continue_from=continue_from)
+            try:
+                return train_and_evaluate(cfg, workdir, source, init_from=init_from, continue_from=continue_from)
+            except BaseException:
+                if not _has_checkpoint(workdir):  # under the lock: only this run's files are removed (its lock too)
+                    _remove_new_entries(workdir, before)
+                raise
     except BaseException:
         if created and [p.name for p in workdir.iterdir()] in ([], [workdir_lock.LOCK_NAME]):
-            shutil.rmtree(workdir, ignore_errors=True)  # a run that failed before writing leaves nothing
+            shutil.rmtree(workdir, ignore_errors=True)  # a run that failed before its first checkpoint leaves nothing
         raise
+
+
+def _remove_new_entries(workdir: pathlib.Path, keep: set[str]) -> None:
+    """Removes what a failed run wrote into `workdir` (metrics.jsonl, an empty ckpt/, ...): every entry not in
+    `keep`, the names that were there before it started."""
+    for name in sorted(set(os.listdir(workdir)) - keep):
+        q = workdir / name
+        if q.is_dir() and not q.is_symlink():
+            shutil.rmtree(q, ignore_errors=True)
+        else:
+            q.unlink(missing_ok=True)
+
+
+def _has_checkpoint(workdir: pathlib.Path) -> bool:
+    """Whether `workdir` holds a saved checkpoint step (anything in ckpt/ named by a number, or moved aside)."""
+    d = checkpoint.ckpt_dir(workdir)
+    try:
+        return any(c.name.split("-")[-1].isdigit() or c.name.startswith("corrupt-") for c in d.iterdir())
+    except OSError:
+        return False
