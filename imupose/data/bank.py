@@ -526,14 +526,24 @@ class WindowSampler:
         wrapping around to the epoch's first windows, so all batches have the same shape.
     The number of batches is the same every epoch, and `epoch_batches(epoch, start)` recomputes
     the epoch's plan and skips straight to batch `start` (a resumed run sees identical data).
+
+    `rows` (a slice of range(batch_size), default all) makes this one shard of the stream: every batch holds
+    only those rows of the global batch, and only their frames are read. Shards with disjoint `rows` (one per
+    process of a multi-process run, `sharding.process_rows`) are disjoint and together, row-wise, the stream
+    without `rows`: the plan is computed whole by every shard (cheap: bank lengths and the seed), the frames
+    only for its own rows.
     """
 
     def __init__(self, bank, split: str, window: int, batch_size: int, seed: int = 0,
-                 min_length: int = 0):
+                 min_length: int = 0, rows: slice | None = None):
         if window <= 0 or batch_size <= 0:
             raise ValueError(f"window and batch_size must be positive, got {window}, {batch_size}")
         self.bank, self.window, self.batch_size, self.seed = bank, int(window), int(batch_size), int(seed)
         self.min_length = int(min_length)
+        start, stop, step = (rows or slice(None)).indices(self.batch_size)
+        if step != 1 or stop <= start:
+            raise ValueError(f"rows must be a non-empty contiguous slice of range({batch_size}), got {rows}")
+        self.rows = slice(start, stop)
         idx = bank.split(split) if isinstance(split, str) else [int(i) for i in split]
         self.sequences = [i for i in idx if bank.lengths[i] >= max(self.min_length, 1)]
         self._counts = [int(-(-int(bank.lengths[i]) // self.window)) for i in self.sequences]
@@ -561,12 +571,14 @@ class WindowSampler:
         return wins
 
     def epoch_batches(self, epoch: int, start: int = 0) -> Iterator[RawBatch]:
+        """The epoch's batches from batch `start` on: RawBatch of this shard's rows (all by default)."""
         wins = self.plan(epoch)
         B, W = self.batch_size, self.window
+        lo, hi = self.rows.start, self.rows.stop
         for b in range(start, self.num_batches()):
-            rot = np.broadcast_to(np.eye(3, dtype=np.float32), (B, W, 24, 3, 3)).copy()
-            mask = np.zeros((B, W), np.float32)
-            for r, (i, s, n) in enumerate(wins[b * B:(b + 1) * B]):
+            rot = np.broadcast_to(np.eye(3, dtype=np.float32), (hi - lo, W, 24, 3, 3)).copy()
+            mask = np.zeros((hi - lo, W), np.float32)
+            for r, (i, s, n) in enumerate(wins[b * B + lo:b * B + hi]):
                 rot[r, :n] = self.bank.frames(i, s, s + n)
                 mask[r, :n] = 1.0
             yield RawBatch(rot=rot, mask=mask)

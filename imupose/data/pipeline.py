@@ -13,6 +13,7 @@ import numpy as np
 
 from imupose.simulation import augment, perturb as body_lib, sensors, synth
 from imupose.data import bank as bank_lib
+from imupose.data import sharding
 from imupose.core import configs, shapes
 from imupose.geometry import features, rate, rotations, skeleton
 from imupose.data.batch import Batch, RawBatch
@@ -139,9 +140,13 @@ class DataSource:
         if abs(self.fps - cfg.data.fps) > 1e-6:  # the config's rate is what the model records as its own
             raise InputError(f"the bank is at {self.fps:g} Hz but the config expects data.fps={cfg.data.fps:g}; "
                              f"pass --set data.fps={self.fps:g} (the model records the rate it is trained at)")
+        # Several processes (jax.distributed): each reads and builds only its own rows of every batch, and
+        # `make_batch` assembles the global batch from them; the stream is the one-process stream.
+        B = cfg.train.batch_size
+        self._rows = sharding.process_rows(B) if jax.process_count() > 1 and B % jax.device_count() == 0 else None
         self.sampler = bank_lib.WindowSampler(
-            bank, "train", configs.window_frames(cfg.data), cfg.train.batch_size, seed=cfg.train.seed,
-            min_length=cfg.data.min_length,
+            bank, "train", configs.window_frames(cfg.data), B, seed=cfg.train.seed,
+            min_length=cfg.data.min_length, rows=self._rows,
         )
         if self.sampler.num_batches() == 0:
             raise InputError(
@@ -162,8 +167,18 @@ class DataSource:
         return self.sampler.epoch_batches(epoch, start=start)
 
     def make_batch(self, key: jax.Array, raw: RawBatch, *, augment: bool) -> Batch:
+        """The model batch of `raw` (`train_epoch`'s). Multi-process: `raw` holds this process's rows; the
+        batch is built as one global computation on the rows' devices (each process computing its rows) and
+        returned as global arrays, equal to the one-process batch (the augmentation's random numbers do not
+        depend on the sharding)."""
+        if self._rows is not None:
+            rows = sharding.rows_sharding()
+            rot, mask = sharding.global_rows((raw.rot, raw.mask), self.cfg.train.batch_size, rows)
+            key = sharding.global_copy(key, sharding.replicated(rows.mesh))
+        else:
+            rot, mask = jnp.asarray(raw.rot), jnp.asarray(raw.mask)
         return self._make(
-            key, jnp.asarray(raw.rot), jnp.asarray(raw.mask),
+            key, rot, mask,
             augment_sensors=augment and self._augment_sensors,
             augment_motion=augment and self._augment_motion,
         )

@@ -23,6 +23,7 @@ from imupose.core import configs, fileio, limits, manifest, npz
 from imupose.core.errors import InputError
 from imupose.core.version import __version__
 from imupose.network import model
+from imupose.training import parallel
 from imupose.training import state as state_lib
 
 # Layout of a training workdir:
@@ -97,6 +98,8 @@ def open_manager(workdir, *, read_only: bool = False) -> ocp.CheckpointManager:
     """
     d = ckpt_dir(workdir)
     _check_metrics(d, move_aside=not read_only)
+    if not read_only:
+        parallel.barrier("open-manager")  # multi-process: after process 0 moved damaged steps aside
     return ocp.CheckpointManager(d.absolute(), options=manager_options(read_only=read_only))
 
 
@@ -117,6 +120,8 @@ def _check_metrics(d: pathlib.Path, *, move_aside: bool) -> None:
         if not move_aside:
             raise InputError(f"{f}: damaged checkpoint metrics ({problem}); restore the file or move the step "
                              f"directory {s} away")
+        if jax.process_index() != 0:  # multi-process: process 0 moves it (see open_manager)
+            continue
         dest = _move_aside(s)
         warnings.warn(f"{f}: damaged checkpoint metrics ({problem}); step {s.name} moved to {dest}", stacklevel=3)
 
@@ -248,10 +253,14 @@ def restore_latest(mngr: ocp.CheckpointManager, state_like):
         raise InputError(f"{mngr.directory}: no readable checkpoint to resume from ({detail}); move the damaged "
                          f"step directories away or use a new --workdir")
     if damaged:
+        # Multi-process (a shared file system): every process finds the same damaged steps, process 0 alone
+        # moves them, the others wait for it before reloading.
         notes = []
         for bad, problem in damaged:
-            dest = _move_aside(step_dir(mngr, bad))
+            src = step_dir(mngr, bad)
+            dest = _move_aside(src) if jax.process_index() == 0 else src.with_name(f"corrupt-{src.name}")
             notes.append(f"step {bad} ({problem}) moved to {dest}")
+        parallel.barrier("restore-latest-moved-aside")
         mngr.reload()
         warnings.warn(f"{mngr.directory}: damaged checkpoint(s): {'; '.join(notes)}; resuming from step {s}",
                       stacklevel=2)

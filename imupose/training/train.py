@@ -131,15 +131,19 @@ class _StopSignals:
 
 
 class _MetricsLog:
-    def __init__(self, path: pathlib.Path):
-        self.f = open(path, "a")  # noqa: SIM115 - kept open for the run, closed in train_and_evaluate
+    """metrics.jsonl; None: no file (the processes other than 0 of a multi-process run, which log the same)."""
+
+    def __init__(self, path: pathlib.Path | None):
+        self.f = None if path is None else open(path, "a")  # noqa: SIM115 - closed in train_and_evaluate
 
     def write(self, record: dict) -> None:
-        self.f.write(json.dumps(record, sort_keys=True) + "\n")
-        self.f.flush()
+        if self.f is not None:
+            self.f.write(json.dumps(record, sort_keys=True) + "\n")
+            self.f.flush()
 
     def close(self) -> None:
-        self.f.close()
+        if self.f is not None:
+            self.f.close()
 
 
 def _progress_bar(total: int | None, initial: int):
@@ -212,7 +216,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
     val_batches = source.val_batches()
     _check_resumable(workdir, cfg)  # a different model in WORKDIR fails before anything is written there
     workdir.mkdir(parents=True, exist_ok=True)
-    mlog = _MetricsLog(workdir / "metrics.jsonl")
+    primary = jax.process_index() == 0  # multi-process: process 0 alone writes the run's files (Orbax: all)
+    mlog = _MetricsLog(workdir / "metrics.jsonl" if primary else None)
     p = _Progress()
     last = {}
     with checkpoint.open_manager(workdir) as mngr:
@@ -234,7 +239,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
             mlog.write({"type": "continued", "from": c.path, "kind": c.kind, "step": c.step})
         elif init_from is not None:
             state = _init_params_from(state, init_from)
-        checkpoint.write_run_files(workdir, cfg)
+        if primary:
+            checkpoint.write_run_files(workdir, cfg)
         step = int(state.step)
         last_saved = latest if latest is not None else -1
         t_start = time.monotonic()
@@ -245,7 +251,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
         def do_eval() -> bool:
             """Evaluates, logs, checkpoints; True when early stopping triggers."""
             nonlocal last, last_saved, t_last, step_last
-            last = step_lib.evaluate(step_lib.eval_fn(eval_cfg), state.params, val_batches, cfg)
+            # Every process validates on the whole val set with its own copy of the (replicated) parameters.
+            last = step_lib.evaluate(step_lib.eval_fn(eval_cfg), parallel.host_local(state.params), val_batches, cfg)
             p.evals += 1
             if last["val_loss"] < p.best_val_loss:
                 p.best_val_loss, p.best_step, p.bad_evals = last["val_loss"], step, 0
