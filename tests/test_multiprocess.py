@@ -170,6 +170,7 @@ def _assert_same_losses(a, b, rtol=1e-6):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("multiprocess")  # one after the other: each starts processes of its own
 def test_two_processes_equal_one_process_two_devices_and_checkpoints_move_between_them(tmp_path):
     """The global batch of 4 split 2 + 2 over two processes equals one process sharding it over two devices;
     a two-process workdir resumes in one process and a one-process workdir in two processes, both again equal."""
@@ -218,6 +219,7 @@ _HOLD_COMMIT = textwrap.dedent(
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("multiprocess")  # one after the other: each starts processes of its own
 def test_a_process_killed_during_a_save_leaves_no_step_taken_as_valid(tmp_path):
     work, marker = tmp_path / "run", tmp_path / "saving"
     argv = ["train", *TINY, "--set", "train.max_steps=6", "--workdir", str(work)]
@@ -260,3 +262,57 @@ def test_a_process_killed_during_a_save_leaves_no_step_taken_as_valid(tmp_path):
 
     assert checkpoint.verify_step(work / "ckpt" / "6") is None
     assert (work / "ckpt" / "6" / checkpoint.MANIFEST).is_file()
+
+
+def _numbers(tree, path=""):
+    """{path: value} of every number in a JSON result (timings and paths left out)."""
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() if key not in ("predict_seconds",)
+                for k, v in _numbers(sub, f"{path}/{key}").items()}
+    if isinstance(tree, list):
+        return {k: v for i, sub in enumerate(tree) for k, v in _numbers(sub, f"{path}/{i}").items()}
+    return {path: float(tree)} if isinstance(tree, (int, float)) and not isinstance(tree, bool) else {}
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("multiprocess")  # one after the other: each starts processes of its own
+def test_evaluate_on_two_processes_gives_the_one_process_metrics_and_process_0_writes(tmp_path):
+    from helpers.banks import write_content_bank
+    from helpers.models import write_untrained_model
+
+    from imupose.core import configs
+
+    bank = write_content_bank(tmp_path / "data")
+    cfg = configs.get_config("tiny", ["data.fps=30"])
+    dirs = {name: tmp_path / name for name in ("one", "p0", "p1")}
+    for d in dirs.values():  # each run in its own folder, with relative paths: who wrote what shows
+        (d / "model").mkdir(parents=True)
+        write_untrained_model(d / "model", cfg)
+    argv = ["evaluate", "--checkpoint", "model", "--data", str(bank), "--mc-samples", "2", "--json", "out.json",
+            "--plots", "plots"]
+    r = subprocess.run([sys.executable, "-m", "imupose", *argv], env=_env(), cwd=dirs["one"], capture_output=True,
+                       text=True, timeout=RUN_TIMEOUT_S, check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
+    port = _free_port()
+    procs = []
+    for pid in (0, 1):
+        env = _env(IMUPOSE_DISTRIBUTED="1", IMUPOSE_COORDINATOR=f"127.0.0.1:{port}", IMUPOSE_NUM_PROCESSES="2",
+                   IMUPOSE_PROCESS_ID=str(pid), IMUPOSE_HEARTBEAT_TIMEOUT=str(HEARTBEAT_S))
+        procs.append(subprocess.Popen([sys.executable, "-m", "imupose", *argv], env=env, cwd=dirs[f"p{pid}"],
+                                      text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    (rc0, out0, err0), (rc1, out1, err1) = _finish(procs)
+    assert rc0 == 0 and rc1 == 0, err0 + err1
+    assert "MPJAE" in out0 or "mpjae" in out0.lower()
+    assert out1 == ""  # the table once, from process 0
+    for name in ("one", "p0"):
+        assert (dirs[name] / "out.json").is_file() and (dirs[name] / "model" / "calibration.json").is_file()
+        assert any((dirs[name] / "plots").glob("*.png"))
+    assert not (dirs["p1"] / "out.json").exists() and not (dirs["p1"] / "plots").exists()
+    assert not (dirs["p1"] / "model" / "calibration.json").exists()
+    one, two = (json.loads((dirs[n] / "out.json").read_text()) for n in ("one", "p0"))
+    a, b = _numbers(one), _numbers(two)
+    assert a.keys() == b.keys() and len(a) > 20
+    for k in a:
+        assert np.isclose(a[k], b[k], rtol=1e-6, atol=1e-9, equal_nan=True), (k, a[k], b[k])
+    assert json.loads((dirs["one"] / "model" / "calibration.json").read_text()) == json.loads(
+        (dirs["p0"] / "model" / "calibration.json").read_text())

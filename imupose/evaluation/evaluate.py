@@ -23,6 +23,7 @@ from imupose.geometry import features, rate, rotations, skeleton
 from imupose.inference import loading, novelty, rates, smoothing, strided
 from imupose.inference import mc_dropout as infer
 from imupose.training import checkpoint as ckpt_lib
+from imupose.training import parallel
 
 # Joints shown in the sigma-band plot (paper, Figs. 7-10 show limbs and head).
 PLOT_JOINTS = ("left_shoulder", "right_elbow", "left_knee", "head")
@@ -588,7 +589,12 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         it; nothing is stored).
       precision: inference matmul precision (`loading.load_model`); None = the model's own.
       scale_objective: how the fitted scales are chosen, as in `evaluate_model`.
+
+    Several processes (IMUPOSE_DISTRIBUTED=1, docs/scale.md): each evaluates the whole split with the same keys,
+    so all get the one-process metrics; process 0 alone prints them and writes files (calibration, JSON, plots).
     """
+    parallel.maybe_initialize_distributed()
+    primary = jax.process_index() == 0
     ckpt_name = checkpoint
     if data is None:
         raise InputError("--data: a motion bank is required")
@@ -632,7 +638,7 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     scale = res["sigma_scale"]
     saved = None
     clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)
-    if store_scale and fit is not None and clean and not smooth and _is_workdir(ckpt_name):
+    if primary and store_scale and fit is not None and clean and not smooth and _is_workdir(ckpt_name):
         try:  # inference applies the stored calibration: the novelty term with its own jointly fitted scale
             saved = str(ckpt_lib.save_sigma_scale(ckpt_name, fit[0], novelty=fit[1]))
         except OSError as e:
@@ -652,15 +658,15 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
         units={"mpjae": "deg", "jerk": "deg/s^3 (exp-map components)", "nll": "nats per component (radians)",
                "ause": "deg", "sigma": "deg"},
     )
-    if plots:
+    if plots and primary:
         res["plots"] = [str(p) for p in write_plots(plots, seqs, res, output_kind=cfg.data.output_kind,
                                                     fps=res["fps"], sigma_scale=scale)]
     nulls = null_reasons(res)
     if nulls:
         res["nulls"] = nulls
-    if json_out:
+    if json_out and primary:
         fileio.write_text_atomic(json_out, fileio.dumps_json(res, indent=2, sort_keys=True))
-    if not quiet:
+    if not quiet and primary:
         print(format_table(res))
         if saved:
             print(f"sigma scale {scale:.4f} stored in {saved}")
