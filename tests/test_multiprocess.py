@@ -169,6 +169,30 @@ def _assert_same_losses(a, b, rtol=1e-6):
         np.testing.assert_allclose(ra[1:], rb[1:], rtol=rtol)
 
 
+_AGREE = textwrap.dedent(
+    """
+    import os, sys
+    from imupose.training import parallel
+
+    parallel.maybe_initialize_distributed()
+    mine = {"0": [None, None, "max_minutes", None], "1": [None, "interrupted", "max_steps", "early_stopping"]}
+    print([parallel.agreed_stop(r) for r in mine[os.environ["IMUPOSE_PROCESS_ID"]]])
+    """
+)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("multiprocess")  # one after the other: each starts processes of its own
+def test_processes_agree_on_when_to_stop(tmp_path):
+    """A signal reaches one process, a clock runs out on another: all stop at the same step, for the first
+    reason in priority order (else one would wait in the next all-reduce for a peer that saved and left)."""
+    res = _finish(_start_two([], tmp_path, program=("-c", _AGREE)), timeout=120)
+    for rc, o, e in res:
+        assert rc == 0, o + e
+    # (the last line: gloo itself prints "[Gloo] Rank i is connected ..." on stdout when it connects)
+    assert [o.strip().splitlines()[-1] for _, o, _ in res] == ["[None, 'interrupted', 'max_steps', 'early_stopping']"] * 2
+
+
 @pytest.mark.slow
 @pytest.mark.xdist_group("multiprocess")  # one after the other: each starts processes of its own
 def test_two_processes_equal_one_process_two_devices_and_checkpoints_move_between_them(tmp_path):
@@ -302,8 +326,8 @@ def test_evaluate_on_two_processes_gives_the_one_process_metrics_and_process_0_w
                                       text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE))
     (rc0, out0, err0), (rc1, out1, err1) = _finish(procs)
     assert rc0 == 0 and rc1 == 0, err0 + err1
-    assert "MPJAE" in out0 or "mpjae" in out0.lower()
-    assert out1 == ""  # the table once, from process 0
+    assert "MPJAE" in out0
+    assert out1 == ""  # the table once, from process 0 (evaluation runs no collectives: gloo stays quiet)
     for name in ("one", "p0"):
         assert (dirs[name] / "out.json").is_file() and (dirs[name] / "model" / "calibration.json").is_file()
         assert any((dirs[name] / "plots").glob("*.png"))

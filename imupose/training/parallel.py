@@ -9,6 +9,7 @@ import os
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from imupose.core.errors import InputError
@@ -72,6 +73,21 @@ def barrier(name: str) -> None:
     timeout_s = _positive_int("IMUPOSE_INIT_TIMEOUT") if "IMUPOSE_INIT_TIMEOUT" in os.environ else 300
     sync = ocp.multihost.get_barrier_sync_fn()
     sync(key=f"imupose-{name}-{next(_barriers)}", timeout_ms=1000 * timeout_s)
+
+
+# Why a training loop stops, in priority order when processes differ (only a signal or the clock can make them).
+_STOPS = (None, "interrupted", "max_steps", "max_minutes", "early_stopping", "max_epochs")
+
+
+def agreed_stop(reason: str | None) -> str | None:
+    """The reason to stop at this step that every process of a multi-process run takes: the first of `_STOPS`
+    that any process has (a signal reaches each process at its own time, and each has its own clock), so that
+    no process is left waiting in a collective for the others. One tiny all-gather per call, on every process;
+    one process: `reason` itself (no communication)."""
+    if jax.process_count() == 1:
+        return reason
+    codes = np.asarray(multihost_utils.process_allgather(np.int32(_STOPS.index(reason))))
+    return _STOPS[int(codes[codes > 0].min())] if np.any(codes > 0) else None
 
 
 def _positive_int(env: str) -> int:

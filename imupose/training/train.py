@@ -285,6 +285,7 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
                     stop = "early_stopping"
                 elif p.epoch >= tc.max_epochs:
                     stop = "max_epochs"
+                stop = parallel.agreed_stop(stop)  # multi-process: a signal to one stops all at this step
                 if stop:
                     break
                 for raw in source.train_epoch(p.epoch, start=p.batch_in_epoch):
@@ -294,6 +295,7 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
                         stop = "max_steps"
                     elif tc.max_minutes and time.monotonic() - t_start > 60.0 * tc.max_minutes:
                         stop = "max_minutes"
+                    stop = parallel.agreed_stop(stop)  # multi-process: clocks and signals differ per process
                     if stop:
                         break
                     batch = source.make_batch(jax.random.fold_in(data_key, step), raw, augment=True)
@@ -322,8 +324,9 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
                 if last_saved != step:
                     checkpoint.save(mngr, step, state, _meta(cfg, step, p, num_batches), math.inf)
                 mngr.wait_until_finished()
-                mlog.write({"type": "interrupted", "step": step, "signal": signal.Signals(signals.signum).name})
-                raise Interrupted(signals.signum, step, workdir)
+                signum = signal.SIGTERM if signals.signum is None else signals.signum  # None: another process's
+                mlog.write({"type": "interrupted", "step": step, "signal": signal.Signals(signum).name})
+                raise Interrupted(signum, step, workdir)
             if last_saved != step:
                 do_eval()
             mngr.wait_until_finished()
