@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from imupose.data import bank as bank_lib
-from imupose.simulation import synth
+from imupose.io.motion import Motion
 
 # A dead peer must end the run quickly: seconds without a heartbeat before a process counts as dead.
 HEARTBEAT_S = 10
@@ -42,9 +42,16 @@ class _CountingBank:
         return self._bank.frames(i, start, stop)
 
 
+def _motions(n: int) -> list[Motion]:
+    """Clips of 15-130 frames whose every frame differs (random numbers: the sampler only copies them)."""
+    rng = np.random.default_rng(3)
+    return [Motion(rot=rng.standard_normal((int(t), 24, 3, 3)).astype(np.float32), fps=30.0, name=f"clip{i}")
+            for i, t in enumerate(rng.integers(15, 130, size=n))]
+
+
 @pytest.mark.parametrize("num_shards", [2, 4])
 def test_sampler_shards_are_disjoint_and_together_the_stream(num_shards):
-    motions = synth.generate_set(3, 12, 3.0, 30.0)
+    motions = _motions(16)
     window, batch = 40, 8
     whole = bank_lib.WindowSampler(bank_lib.MemoryBank(motions), "train", window, batch, seed=5)
     per = batch // num_shards
@@ -75,7 +82,7 @@ def test_sampler_shards_are_disjoint_and_together_the_stream(num_shards):
 
 
 def test_sampler_rows_must_be_a_contiguous_part_of_the_batch():
-    bank = bank_lib.MemoryBank(synth.generate_set(3, 6, 2.0, 30.0))
+    bank = bank_lib.MemoryBank(_motions(6))
     for rows in (slice(2, 2), slice(0, 8, 2), slice(8, 10)):
         with pytest.raises(ValueError, match="rows"):
             bank_lib.WindowSampler(bank, "train", 30, 8, rows=rows)
