@@ -21,14 +21,15 @@ def _window(text: str) -> tuple[int, int]:
     return past, future
 
 
+WINDOW_SECONDS_MAX = 1000.0  # seconds on either side of an online window (then also at most WINDOW_MAX frames)
+
+
 def _window_seconds(text: str) -> tuple[float, float]:
     try:
         past, future = (float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"--window-seconds: expected PAST,FUTURE (e.g. 2.17,0.5), got {text!r}")
-    if not (past >= 0 and future >= 0):
-        raise argparse.ArgumentTypeError(f"--window-seconds: durations must be >= 0, got {text!r}")
-    return past, future
+    return past, future  # the range: check_numbers (one line, exit 2)
 
 
 _WINDOW_HELP = ("online window PAST,FUTURE in frames at the model's rate (default: 2.17 s and 0.5 s, "
@@ -48,14 +49,17 @@ def _fps_or_source(text: str):
         raise argparse.ArgumentTypeError(f"--fps: expected a rate in Hz or 'source', got {text!r}") from None
 
 
+SPLIT_MAX = 100.0  # each weight of --split (percentages; they need not add up to 100)
+
+
 def _split(text: str) -> tuple[float, float, float]:
     try:
         parts = tuple(float(v) for v in text.split(","))
     except ValueError:
         parts = ()
-    if len(parts) != 3 or any(p < 0 for p in parts) or sum(parts) <= 0:
+    if len(parts) != 3:
         raise argparse.ArgumentTypeError(f"--split: expected TRAIN,VAL,TEST (e.g. 70,20,10), got {text!r}")
-    return parts
+    return parts  # the range: check_numbers (one line, exit 2)
 
 
 # Ranges of numeric options, checked before a command runs (one line, exit 2; docs/errors_and_recovery.md):
@@ -84,7 +88,19 @@ def check_numbers(a: argparse.Namespace) -> None:
         if isinstance(v, float) and not math.isfinite(v):
             raise InputError(f"{opt}: must be a finite number, got {v}")
         if (v < lo if incl else v <= lo) or v > hi:
-            raise InputError(f"{opt}: must be {'>=' if incl else '>'} {lo:g} and <= {hi:g}, got {v:g}")
+            def num(x):  # integers in full (2147483647, not 2.14748e+09), floats short
+                return str(x) if isinstance(x, int) else f"{x:g}"
+
+            shown = num(v) if len(num(v)) <= 40 else num(v)[:40] + "..."
+            raise InputError(f"{opt}: must be {'>=' if incl else '>'} {num(lo)} and <= {num(hi)}, got {shown}")
+    ws = getattr(a, "window_seconds", None)
+    if ws is not None and not all(0 <= w <= WINDOW_SECONDS_MAX for w in ws):  # NaN and inf fail too
+        raise InputError(f"--window-seconds: each side must be a finite number of seconds >= 0 and <= "
+                         f"{WINDOW_SECONDS_MAX:g}, got {ws[0]:g},{ws[1]:g}")
+    split = getattr(a, "split", None)
+    if isinstance(split, tuple) and (not all(0 <= w <= SPLIT_MAX for w in split) or sum(split) <= 0):
+        raise InputError(f"--split: each weight must be a finite number >= 0 and <= {SPLIT_MAX:g}, not all 0 "
+                         f"(e.g. 70,20,10), got {','.join(f'{w:g}' for w in split)}")
     window = getattr(a, "window", None)
     if window is not None and max(window) > WINDOW_MAX:
         raise InputError(f"--window: each side must be <= {WINDOW_MAX} frames, got {window[0]},{window[1]}")
@@ -108,7 +124,7 @@ def _cmd_prepare(a):
 
     summary = bank.prepare(
         a.sources, a.out, fps=a.fps, skeleton=a.skeleton, split=a.split, seed=a.seed,
-        workers=a.workers, progress=not a.json, splits_from=a.splits_from,
+        workers=a.workers, progress=not a.json, splits_from=a.splits_from, on_check_fail=a.on_check_fail,
     )
     for s in summary.get("skipped", []):  # every ignored input is named on stderr, not only in the summary
         print(f"imupose prepare: warning: skipped {s['file']}: {s['reason']}", file=sys.stderr)
@@ -116,6 +132,20 @@ def _cmd_prepare(a):
         _print_json(summary)
     else:
         print(bank.format_summary(summary))
+
+
+def _cmd_inspect(a):
+    from imupose.io import skeleton_report as inspect_lib  # NumPy only
+
+    report = inspect_lib.inspect_file(a.file, skeleton=a.skeleton)
+    if a.write_map:
+        inspect_lib.write_map(report, a.write_map)
+        print(f"imupose inspect: wrote the joint map to {a.write_map} (edit it, then pass --skeleton "
+              f"{a.write_map})", file=sys.stderr)
+    if a.json:
+        _print_json(inspect_lib.as_json(report))
+    else:
+        print(inspect_lib.format_report(report))
 
 
 def _cmd_info(a):
@@ -131,6 +161,8 @@ def _cmd_info(a):
 def _cmd_train(a):
     from imupose.core import configs  # lazy: CLI start-up imports no JAX
 
+    if not str(a.workdir).strip():
+        raise InputError("--workdir: empty; give a folder for the checkpoints (default: runs/train)")
     cfg = configs.get_config(a.config, a.set)  # validate overrides before the heavy imports
     from imupose.training import train  # lazy: CLI start-up imports no JAX
 
@@ -231,7 +263,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fps", type=_fps_or_source, default=60.0,
                    help="target frame rate in Hz, or 'source' to keep the files' capture rate (30 for the Bandai "
                         "sets; all files must share it) (default: %(default)s)")
-    s.add_argument("--skeleton", default="auto", help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file")
+    s.add_argument("--skeleton", default="auto",
+                   help="auto (built-in by joint names, else detected by structure; see `imupose inspect`), "
+                        "bandai|cmu|xsens|smpl, or a joint-map JSON file (default: %(default)s)")
+    s.add_argument("--on-check-fail", default="auto", choices=["auto", "skip", "keep"],
+                   help="a file failing the retargeting self-check: skip it, keep it, or auto: skip it unless a "
+                        "built-in map (bandai|cmu|xsens|smpl) retargeted it; reported in meta.json either way "
+                        "(default: %(default)s)")
     s.add_argument("--split", type=_split, default=(70.0, 20.0, 10.0), help="train,val,test percentages")
     s.add_argument("--seed", type=int, default=0, help="split seed")
     s.add_argument("--splits-from", default="default", metavar="BANK|FILE|default|none",
@@ -241,6 +279,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=0, help="parser processes (0 = one per core)")
     s.add_argument("--json", action="store_true", help="print a JSON summary")
     s.set_defaults(func=_cmd_prepare)
+
+    s = sub.add_parser("inspect", parents=[common], help="the skeleton of a BVH/AMC file: joint map, units, up axis, self-check", description="the skeleton of a BVH/AMC file: joint map, units, up axis, self-check", formatter_class=_Formatter)
+    s.add_argument("file", help="a .bvh file, or an .amc file with its .asf beside it")
+    s.add_argument("--skeleton", default="auto",
+                   help="auto|bandai|cmu|xsens|smpl or a joint-map JSON file (default: %(default)s)")
+    s.add_argument("--write-map", default=None, metavar="MAP.json",
+                   help="write the joint map used to this JSON file, to edit and pass as --skeleton (default: none)")
+    s.add_argument("--json", action="store_true", help="print the report as JSON")
+    s.set_defaults(func=_cmd_inspect)
 
     s = sub.add_parser("info", parents=[common], help="summary of an existing motion bank", description="summary of an existing motion bank", formatter_class=_Formatter)
     s.add_argument("bank", help="motion bank directory (from `imupose prepare`)")
@@ -350,9 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print the report as JSON")
     s.set_defaults(func=_cmd_doctor)
 
-    s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz or BVH", description="the pose in 3D in the browser: a prediction, AMASS npz or BVH", formatter_class=_Formatter)
-    s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz or a .bvh")
-    s.add_argument("--truth", default=None, help="overlay: a .bvh or AMASS .npz file, or a motion bank directory (default: none)")
+    s = sub.add_parser("view", parents=[common], help="the pose in 3D in the browser: a prediction, AMASS npz, BVH or AMC", description="the pose in 3D in the browser: a prediction, AMASS npz, BVH or AMC", formatter_class=_Formatter)
+    s.add_argument("prediction", help="`imupose predict` output (.npz/.json), an AMASS-layout .npz, a .bvh or an .amc (its .asf beside it)")
+    s.add_argument("--truth", default=None, help="overlay: a .bvh, .amc or AMASS .npz file, or a motion bank directory (default: none)")
     s.add_argument("--truth-clip", default=None, help="--truth BANK: clip index or part of its name (default 0)")
     s.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default 0: a free port)")
     s.set_defaults(func=_cmd_view)

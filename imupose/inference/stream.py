@@ -138,6 +138,11 @@ class StreamingPredictor:
         infer.check_mc_samples(mc_samples, key, what="mc_samples")
         self.past, self.future, self.stride, self.mc_samples = int(past), int(future), stride, int(mc_samples)
         self.window_length = self.past + self.stride + self.future
+        # One window of window_length frames x M samples runs at a time: refused before XLA allocates it.
+        configs.check_memory(self.config, f"--window {self.past},{self.future} with --mc-samples {self.mc_samples} "
+                                          f"(a stream window of {self.window_length} frames; a shorter window or "
+                                          f"fewer samples need less)", frames=self.window_length,
+                             sequences=self.mc_samples)
         self.use_acc = self.config.data.use_acc
         self._key = jax.random.key(0) if key is None else key
         self._fn, self._counter = _window_fn(self.config, self.window_length, self.stride, self.mc_samples)
@@ -260,6 +265,7 @@ def _parse_line(text: str, lineno: int, need_acc: bool) -> tuple[np.ndarray, np.
     where = f"line {lineno}"
     present = np.ones(NUM_SENSORS, bool)
     if text.startswith("{"):
+        limits.check_json_size(len(text), where)
         depth, cap = limits.json_depth(text), limits.json_max_depth()
         if depth > cap:
             raise InputError(f"{where}: JSON nested {depth} levels deep, over the limit of {cap} (raise it with "
@@ -316,8 +322,8 @@ def _is_float(s: str) -> bool:
 def _numbers(value, shape: tuple[int, ...], where: str, name: str) -> np.ndarray:
     try:
         a = np.asarray(value, np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: {name} must be numbers of shape {shape}") from None
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
+        raise InputError(f"{where}: {name} must be finite numbers of shape {shape}") from None
     if a.shape != shape and a.size == math.prod(shape):
         a = a.reshape(shape)  # flat lists are fine too
     if a.shape != shape:
@@ -400,7 +406,7 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
                 root, t_read = pending.pop(r.frame_index, (np.eye(3, dtype=np.float32), time.perf_counter()))
                 on_result(r, root, time.perf_counter() - t_read)
 
-    for lineno, line in enumerate(infile, 1):
+    for lineno, line in _bounded_lines(infile):
         text = line.strip()
         if not text or text.startswith("#"):
             continue
@@ -417,6 +423,22 @@ def run_stream(model, *, infile: IO[str], outfile: IO[str], past: int | None = N
     return {"frames": pred.frames_received, "poses": written, "windows": pred.windows_run,
             "stride": pred.stride,
             "compute_s_mean": pred.compute_s_total / max(pred.windows_run, 1), "compute_s_max": pred.compute_s_max}
+
+
+def _bounded_lines(infile):
+    """(line number, line) of a text stream, each line read with at most IMUPOSE_JSON_MAX_SIZE characters: a
+    line that does not end within it (a stream without newlines, /dev/zero) is refused, not read whole."""
+    cap = int(limits.limit("IMUPOSE_JSON_MAX_SIZE"))
+    lineno = 0
+    while True:
+        line = infile.readline(cap + 1)
+        if not line:
+            return
+        lineno += 1
+        if len(line) > cap:
+            raise InputError(f"line {lineno}: longer than {cap} characters, over the limit for one line "
+                             f"(IMUPOSE_JSON_MAX_SIZE; a frame's line is a few KB)")
+        yield lineno, line
 
 
 def _load_calibration(calibration):
