@@ -394,11 +394,13 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None, contin
             try:
                 return train_and_evaluate(cfg, workdir, source, init_from=init_from, continue_from=continue_from)
             except BaseException:
-                if not _has_checkpoint(workdir):  # under the lock: only this run's files are removed (its lock too)
+                # Under the lock (process 0's, which alone cleans up): only this run's files are removed (its lock too).
+                if jax.process_index() == 0 and not _has_checkpoint(workdir):
                     _remove_new_entries(workdir, before)
                 raise
     except BaseException:
-        if created and [p.name for p in workdir.iterdir()] in ([], [workdir_lock.LOCK_NAME]):
+        left = [p.name for p in workdir.iterdir()] if created and jax.process_index() == 0 else None
+        if left in ([], [workdir_lock.LOCK_NAME]):
             shutil.rmtree(workdir, ignore_errors=True)  # a run that failed before its first checkpoint leaves nothing
         raise
 
