@@ -29,26 +29,26 @@ def replicated(mesh: Mesh | None = None) -> NamedSharding:
     return NamedSharding(rows_mesh() if mesh is None else mesh, PartitionSpec())
 
 
-def process_rows(global_rows: int, sharding: NamedSharding | None = None) -> slice:
-    """The rows of a global batch of `global_rows` rows that this process's devices hold under `sharding`
+def process_rows(num_rows: int, sharding: NamedSharding | None = None) -> slice:
+    """The rows of a global batch of `num_rows` rows that this process's devices hold under `sharding`
     (default `rows_sharding()`): one contiguous block, as `jax.make_array_from_process_local_data` expects."""
     sharding = rows_sharding() if sharding is None else sharding
-    starts = sorted({idx[0].start or 0 for idx in sharding.addressable_devices_indices_map((global_rows,)).values()})
-    per_device = global_rows // len(sharding.device_set)
+    starts = sorted({idx[0].start or 0 for idx in sharding.addressable_devices_indices_map((num_rows,)).values()})
+    per_device = num_rows // len(sharding.device_set)
     start, stop = starts[0], starts[-1] + per_device
     if stop - start != per_device * len(starts):
         raise ValueError(f"this process's devices do not hold one contiguous block of rows ({starts})")
     return slice(start, stop)
 
 
-def global_rows(tree, global_rows: int, sharding: NamedSharding | None = None):
-    """A global array of `global_rows` rows per leaf from this process's block of rows (`process_rows`), split
+def global_rows(tree, num_rows: int, sharding: NamedSharding | None = None):
+    """A global array of `num_rows` rows per leaf from this process's block of rows (`process_rows`), split
     as `sharding` (default `rows_sharding()`); one process: the leaves placed as they are."""
     sharding = rows_sharding() if sharding is None else sharding
     if jax.process_count() == 1:
         return jax.device_put(tree, sharding)
     return jax.tree.map(lambda a: jax.make_array_from_process_local_data(
-        sharding, np.asarray(a), (global_rows, *np.shape(a)[1:])), tree)
+        sharding, np.asarray(a), (num_rows, *np.shape(a)[1:])), tree)
 
 
 def global_copy(tree, sharding):
