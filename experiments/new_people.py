@@ -8,7 +8,9 @@ errors, sigmas and input distances in WORKDIR, then compares:
 - `stored`: the model's stored calibration (what `imupose predict` outputs today);
 - `scale`: one scale fitted on the other held-out people, the stored novelty exponent kept;
 - `scale+alpha`: scale and exponent fitted on them;
-- `scale+alpha+joints`: the same with a factor per joint (`evaluation.new_people`).
+- `scale+alpha+joints`: the same with a factor per joint (`evaluation.new_people`);
+- `band`, `band+joints`: the exponent chosen so that the in-domain val clips (ds2) are covered 0.75 at 1 sigma
+  (`new_people.fit(in_domain=...)`), the scale (and joint factors) fitted on the other held-out people.
 
 Each fitted variant is also fitted on all held-out people together (what a shipped model would store) and scored
 on the in-domain clips, and on the other CMU people (e.g. subject 69) when the bank has them.
@@ -30,7 +32,7 @@ from imupose.evaluation import evaluate, new_people
 from imupose.inference import loading, novelty
 from imupose.inference import mc_dropout as infer
 
-VARIANTS = ("stored", "scale", "scale+alpha", "scale+alpha+joints")
+VARIANTS = ("stored", "scale", "scale+alpha", "scale+alpha+joints", "band", "band+joints")
 
 
 def predict_frames(model, bank, indices, mc: int, seed: int) -> tuple:
@@ -60,6 +62,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--workdir", required=True)
     ap.add_argument("--mc-samples", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val-clips", type=int, default=200, help="ds2 val clips for the band variants (evenly spread)")
     a = ap.parse_args(argv)
     work = pathlib.Path(a.workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -81,12 +84,17 @@ def main(argv=None) -> dict:
     ind = data_lib.open_bank(a.in_domain)
     ds2_test = [i for i in ind.split("test") if subsets.dataset_of(ind.names[i]) == "dataset-2"]
     in_dom = cached(work / f"{tag}-ds2-test.npz", lambda: predict_frames(model, ind, ds2_test, a.mc_samples, a.seed))
+    ds2_val = [i for i in ind.split("val") if subsets.dataset_of(ind.names[i]) == "dataset-2"]
+    ds2_val = [ds2_val[k] for k in np.linspace(0, len(ds2_val) - 1, min(a.val_clips, len(ds2_val))).astype(int)]
+    in_val = cached(work / f"{tag}-ds2-val{len(ds2_val)}.npz",
+                    lambda: predict_frames(model, ind, ds2_val, a.mc_samples, a.seed))
     stored = {"scale": float(cal.scale), "alpha": float(cal.novelty.alpha), "joint_scales": None}
     held_frames = {p: frames[p] for p in held}
     pooled = tuple(np.concatenate([f[i] for f in held_frames.values()]) for i in range(3))
     others = [p for p in by_person if p not in held]
     res = {"checkpoint": str(a.checkpoint), "held_out": held, "other_people": others,
-           "clips": {p: len(by_person[p]) for p in by_person}, "ds2_test_clips": len(ds2_test), "variants": {}}
+           "clips": {p: len(by_person[p]) for p in by_person}, "ds2_test_clips": len(ds2_test),
+           "ds2_val_clips": len(ds2_val), "variants": {}}
     for v in VARIANTS:
         if v == "stored":
             cross = {"per_person": {p: {**new_people.scores(f[0], new_people.apply(stored, f[1], f[2])),
@@ -94,9 +102,11 @@ def main(argv=None) -> dict:
                      "pooled": new_people.scores(pooled[0], new_people.apply(stored, pooled[1], pooled[2]))}
             final = stored
         else:
-            per_joint, alpha = v.endswith("+joints"), (None if "alpha" in v else stored["alpha"])
-            cross = new_people.cross_fit(held_frames, per_joint=per_joint, alpha=alpha)
-            final = new_people.fit(*pooled, per_joint=per_joint, alpha=alpha)
+            per_joint = v.endswith("+joints")
+            alpha = None if ("alpha" in v or v.startswith("band")) else stored["alpha"]
+            band = in_val if v.startswith("band") else None
+            cross = new_people.cross_fit(held_frames, per_joint=per_joint, alpha=alpha, in_domain=band)
+            final = new_people.fit(*pooled, per_joint=per_joint, alpha=alpha, in_domain=band)
         row = {"held_out": cross, "calibration": final,
                "in_domain": new_people.scores(in_dom[0], new_people.apply(final, in_dom[1], in_dom[2])),
                "others": {p: new_people.scores(frames[p][0], new_people.apply(final, frames[p][1], frames[p][2]))

@@ -65,7 +65,7 @@ def test_shipped_models_record_their_training_clips():
         r = clip_record.read(bank_lib.os.path.join(bank_lib.os.path.dirname(clip_record.__file__), "..", "weights",
                                                    name))
         used = clip_record.used_keys(r)
-        assert used == {k for k, v in rec.items() if v != "test"}
+        assert used == {k for k, v in rec.items() if v != "test" and "dataset-" in k}  # the Bandai sets only
         assert sum(1 for k, v in rec.items() if v == "test" and "dataset-2_" in k) == 294
 
 

@@ -37,10 +37,29 @@ def _factor(d: np.ndarray, alpha: float) -> np.ndarray:
     return np.maximum(np.asarray(d, np.float64), 1.0)[:, None] ** float(alpha)
 
 
+IN_DOMAIN_TARGET = 0.75  # the in-domain 1-sigma coverage aimed at by `fit(in_domain=...)`: mid-band of 0.65-0.85
+
+
 def fit(err: np.ndarray, sigma: np.ndarray, d: np.ndarray, *, per_joint: bool = True,
-        alpha: float | None = None) -> dict:
+        alpha: float | None = None, in_domain: tuple | None = None,
+        in_domain_target: float = IN_DOMAIN_TARGET) -> dict:
     """{"scale", "alpha", "joint_scales" ((15,) list, or None)} fitted on (N, O) errors and unscaled sigmas and
-    (N,) distances (module docstring); `alpha` fixes the exponent."""
+    (N,) distances of new people (module docstring); `alpha` fixes the exponent.
+
+    in_domain: (err, sigma, d) of in-domain frames held out from training (val clips): the exponent is then the one
+    of `novelty.ALPHA_GRID` at which the calibration, its scale (and joint factors) fitted for the nominal coverage
+    on the new people, covers `in_domain_target` of the in-domain errors, so that sigma is nominal for new people
+    and stays near that coverage (not far above) for the people the model knows. A larger exponent widens sigma
+    more where the input is unfamiliar and less where it is typical.
+    """
+    if in_domain is not None and alpha is None:
+        best = None
+        for a in novelty.ALPHA_GRID[::5]:
+            cal = fit(err, sigma, d, per_joint=per_joint, alpha=float(a))
+            c = metrics.coverage(in_domain[0], apply(cal, in_domain[1], in_domain[2]), 1.0)
+            if best is None or abs(c - in_domain_target) < best[0]:
+                best = (abs(c - in_domain_target), cal)
+        return best[1]
     if alpha is None:
         s, alpha = novelty.fit_calibration(err, sigma, d)
     else:
@@ -72,11 +91,13 @@ def scores(err: np.ndarray, sig: np.ndarray) -> dict:
             "frames": int(len(err))}
 
 
-def cross_fit(people: Mapping[str, tuple], *, per_joint: bool = True, alpha: float | None = None) -> dict:
+def cross_fit(people: Mapping[str, tuple], *, per_joint: bool = True, alpha: float | None = None,
+              in_domain: tuple | None = None) -> dict:
     """Leave-one-person-out: for each person, the calibration fitted on the others, scored on them.
 
     Args:
       people: {person: (err (N, O), unscaled sigma (N, O), d (N,))}, at least two people.
+      per_joint, alpha, in_domain: as in `fit`.
 
     Returns:
       {"per_person": {person: scores and the calibration used}, "pooled": scores over all people's frames, each
@@ -87,7 +108,8 @@ def cross_fit(people: Mapping[str, tuple], *, per_joint: bool = True, alpha: flo
     per, errs, sigs = {}, [], []
     for p, (err, sigma, d) in people.items():
         rest = [people[q] for q in people if q != p]
-        cal = fit(*(np.concatenate([r[i] for r in rest]) for i in range(3)), per_joint=per_joint, alpha=alpha)
+        cal = fit(*(np.concatenate([r[i] for r in rest]) for i in range(3)), per_joint=per_joint, alpha=alpha,
+                  in_domain=in_domain)
         sig = apply(cal, sigma, d)
         per[p] = {**scores(err, sig), "calibration": cal}
         errs.append(err)
