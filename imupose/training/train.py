@@ -135,15 +135,19 @@ class _StopSignals:
 
 
 class _MetricsLog:
-    def __init__(self, path: pathlib.Path):
-        self.f = open(path, "a")  # noqa: SIM115 - kept open for the run, closed in train_and_evaluate
+    """metrics.jsonl; None: no file (the processes other than 0 of a multi-process run, which log the same)."""
+
+    def __init__(self, path: pathlib.Path | None):
+        self.f = None if path is None else open(path, "a")  # noqa: SIM115 - closed in train_and_evaluate
 
     def write(self, record: dict) -> None:
-        self.f.write(json.dumps(record, sort_keys=True) + "\n")
-        self.f.flush()
+        if self.f is not None:
+            self.f.write(json.dumps(record, sort_keys=True) + "\n")
+            self.f.flush()
 
     def close(self) -> None:
-        self.f.close()
+        if self.f is not None:
+            self.f.close()
 
 
 def _progress_bar(total: int | None, initial: int):
@@ -227,7 +231,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
     val_batches = source.val_batches()
     _check_resumable(workdir, cfg)  # a different model in WORKDIR fails before anything is written there
     workdir.mkdir(parents=True, exist_ok=True)
-    mlog = _MetricsLog(workdir / "metrics.jsonl")
+    primary = jax.process_index() == 0  # multi-process: process 0 alone writes the run's files (Orbax: all)
+    mlog = _MetricsLog(workdir / "metrics.jsonl" if primary else None)
     p = _Progress()
     last = {}
     with checkpoint.open_manager(workdir) as mngr:
@@ -249,10 +254,11 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
             mlog.write({"type": "continued", "from": c.path, "kind": c.kind, "step": c.step})
         elif init_from is not None:
             state = _init_params_from(state, init_from)
-        checkpoint.write_run_files(workdir, cfg)
-        ref = continue_from if continue_from is not None else init_from
-        clip_record.record_training(workdir, getattr(source, "bank", None),
-                                    inherit_from=None if ref is None else checkpoint.resolve(ref))
+        if primary:
+            checkpoint.write_run_files(workdir, cfg)
+            ref = continue_from if continue_from is not None else init_from
+            clip_record.record_training(workdir, getattr(source, "bank", None),
+                                        inherit_from=None if ref is None else checkpoint.resolve(ref))
         step = int(state.step)
         last_saved = latest if latest is not None else -1
         t_start = time.monotonic()
@@ -263,7 +269,8 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
         def do_eval() -> bool:
             """Evaluates, logs, checkpoints; True when early stopping triggers."""
             nonlocal last, last_saved, t_last, step_last
-            last = step_lib.evaluate(step_lib.eval_fn(eval_cfg), state.params, val_batches, cfg)
+            # Every process validates on the whole val set with its own copy of the (replicated) parameters.
+            last = step_lib.evaluate(step_lib.eval_fn(eval_cfg), parallel.host_local(state.params), val_batches, cfg)
             p.evals += 1
             score = selection_score(last, tc.select_on)
             if score < p.best_score:
@@ -298,6 +305,7 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
                     stop = "early_stopping"
                 elif p.epoch >= tc.max_epochs:
                     stop = "max_epochs"
+                stop = parallel.agreed_stop(stop)  # multi-process: a signal to one stops all at this step
                 if stop:
                     break
                 for raw in source.train_epoch(p.epoch, start=p.batch_in_epoch):
@@ -307,6 +315,7 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
                         stop = "max_steps"
                     elif tc.max_minutes and time.monotonic() - t_start > 60.0 * tc.max_minutes:
                         stop = "max_minutes"
+                    stop = parallel.agreed_stop(stop)  # multi-process: clocks and signals differ per process
                     if stop:
                         break
                     batch = source.make_batch(jax.random.fold_in(data_key, step), raw, augment=True)
@@ -335,8 +344,9 @@ def train_and_evaluate(cfg: configs.Config, workdir, source, *, init_from=None, 
                 if last_saved != step:
                     checkpoint.save(mngr, step, state, _meta(cfg, step, p, num_batches), math.inf)
                 mngr.wait_until_finished()
-                mlog.write({"type": "interrupted", "step": step, "signal": signal.Signals(signals.signum).name})
-                raise Interrupted(signals.signum, step, workdir)
+                signum = signal.SIGTERM if signals.signum is None else signals.signum  # None: another process's
+                mlog.write({"type": "interrupted", "step": step, "signal": signal.Signals(signum).name})
+                raise Interrupted(signum, step, workdir)
             if last_saved != step:
                 do_eval()
             mngr.wait_until_finished()
@@ -384,11 +394,13 @@ def run_training(cfg: configs.Config, workdir, data=None, init_from=None, contin
             try:
                 return train_and_evaluate(cfg, workdir, source, init_from=init_from, continue_from=continue_from)
             except BaseException:
-                if not _has_checkpoint(workdir):  # under the lock: only this run's files are removed (its lock too)
+                # Under the lock (process 0's, which alone cleans up): only this run's files are removed (its lock too).
+                if jax.process_index() == 0 and not _has_checkpoint(workdir):
                     _remove_new_entries(workdir, before)
                 raise
     except BaseException:
-        if created and [p.name for p in workdir.iterdir()] in ([], [workdir_lock.LOCK_NAME]):
+        left = [p.name for p in workdir.iterdir()] if created and jax.process_index() == 0 else None
+        if left in ([], [workdir_lock.LOCK_NAME]):
             shutil.rmtree(workdir, ignore_errors=True)  # a run that failed before its first checkpoint leaves nothing
         raise
 
