@@ -768,7 +768,8 @@ def run_evaluate(checkpoint=None, data=None, split="test", mode="offline", windo
     scale = res["sigma_scale"]
     saved = None
     clean = perturb == "none" and (fps is None or abs(fps - float(bank.fps)) < 1e-6)
-    if recalibrate and primary and store_scale and fit is not None and clean and not smooth and _is_workdir(ckpt_name):
+    if (recalibrate and primary and store_scale and fit is not None and clean and not smooth
+            and _is_workdir(ckpt_name)):
         try:  # inference applies the stored calibration: the novelty term with its own jointly fitted scale
             saved = str(ckpt_lib.save_sigma_scale(ckpt_name, fit[0], novelty=fit[1]))
         except OSError as e:
