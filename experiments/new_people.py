@@ -63,6 +63,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--mc-samples", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val-clips", type=int, default=200, help="ds2 val clips for the band variants (evenly spread)")
+    ap.add_argument("--store", default=None, choices=VARIANTS[1:], metavar="VARIANT",
+                    help="store this variant's calibration (fitted on all held-out people) in the model's "
+                         "calibration.json: scale, exponent (the model's own input statistics kept), joint factors")
     a = ap.parse_args(argv)
     work = pathlib.Path(a.workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -112,6 +115,16 @@ def main(argv=None) -> dict:
                "others": {p: new_people.scores(frames[p][0], new_people.apply(final, frames[p][1], frames[p][2]))
                           for p in others}}
         res["variants"][v] = row
+    if a.store:
+        import dataclasses
+
+        from imupose.training import checkpoint
+
+        c = res["variants"][a.store]["calibration"]
+        nov = dataclasses.replace(cal.novelty, alpha=np.float32(c["alpha"]))
+        res["stored_to"] = str(checkpoint.save_sigma_scale(model.meta["path"], c["scale"], novelty=nov,
+                                                           joint_scales=c["joint_scales"]))
+        res["stored_variant"] = a.store
     fileio.write_text_atomic(work / "results.json", fileio.dumps_json(res, indent=1))
     table = format_table(res)
     (work / "table.md").write_text(table + "\n")

@@ -253,3 +253,24 @@ def test_stored_novelty_widens_streamed_sigma(tiny, frames):
     assert f.max() > 1.5  # the test is not vacuous
     for t in range(T):
         np.testing.assert_allclose(b[t], f[t] * a[t], rtol=1e-5)
+
+
+def test_stored_joint_scales_widen_each_joints_streamed_sigma(tiny, frames):
+    """Per-joint factors (calibration.json's joint_scales) multiply each joint's streamed sigma, and offline
+    prediction applies the same factors."""
+    cfg, params = tiny
+    T = 20
+    g = np.linspace(0.5, 3.0, 15)
+    plain = checkpoint.LoadedModel(cfg, params, {"sigma_scale": 1.5})
+    joints = checkpoint.LoadedModel(cfg, params, {"sigma_scale": 1.5, "joint_scales": g})
+
+    def sigmas(model):
+        live, tail = _stream(stream.StreamingPredictor(model, past=6, future=3, stride=4, mc_samples=1), frames[:T])
+        return np.stack([r.sigma for r in live + tail])
+
+    a, b = sigmas(plain), sigmas(joints)
+    np.testing.assert_allclose(b, a * g[None, :, None], rtol=1e-5)
+    x = features.model_inputs(jnp.asarray(frames[:T]), cfg.data, cfg.data.fps)[None]
+    off_a = infer.predict_offline(plain, x, num_samples=1).sigma[0]
+    off_b = infer.predict_offline(joints, x, num_samples=1).sigma[0]
+    np.testing.assert_allclose(np.asarray(off_b), np.asarray(off_a) * np.repeat(g, 3), rtol=1e-5)

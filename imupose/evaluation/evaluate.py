@@ -174,12 +174,14 @@ def novelty_metrics(scale: float, nov: novelty.InputNovelty, seqs: Sequences) ->
             **metrics.uncertainty_metrics(err, sig), "model": nov.to_dict()}
 
 
-def _stored_factor(cal, x) -> np.ndarray:
-    """(T, 1) per-frame factor of the stored calibration (scale times the novelty term) for inputs x (T, D)."""
+def _stored_factor(cal, x, num_outputs: int | None = None) -> np.ndarray:
+    """(T, 1) per-frame factor of the stored calibration (scale times the novelty term) for inputs x (T, D), or
+    (T, O) with per-joint factors (`num_outputs` O is then needed)."""
+    g = 1.0 if cal.joint_scales is None else np.asarray(infer.joint_factor(cal.joint_scales, num_outputs), np.float64)
     if cal.novelty is None:
-        return np.full((len(x), 1), float(cal.scale))
+        return np.full((len(x), 1), float(cal.scale)) * g
     d = np.asarray(novelty.distance(cal.novelty, np.asarray(x)), np.float64)
-    return float(cal.scale) * np.asarray(novelty.factor_from_distance(d, cal.novelty.alpha), np.float64)[:, None]
+    return float(cal.scale) * np.asarray(novelty.factor_from_distance(d, cal.novelty.alpha), np.float64)[:, None] * g
 
 
 def smooth_sequences(seqs: Sequences, model, fps: float, accel_psd: float | None = None) -> Sequences:
@@ -190,7 +192,7 @@ def smooth_sequences(seqs: Sequences, model, fps: float, accel_psd: float | None
     cal, psd = infer.calibration_of(model), smoothing.DEFAULT_ACCEL_PSD if accel_psd is None else accel_psd
     out = Sequences(list(seqs.names), [], [], [], [], list(seqs.y), list(seqs.rot), list(seqs.x))
     for mean, sig, epi, ale, x in zip(seqs.mean, seqs.sigma, seqs.sigma_epistemic, seqs.sigma_aleatoric, seqs.x):
-        stored = _stored_factor(cal, x) * np.asarray(sig, np.float64)
+        stored = _stored_factor(cal, x, np.shape(sig)[-1]) * np.asarray(sig, np.float64)
         m, post = smoothing.rts_smooth(mean, stored, fps, accel_psd=psd)
         parts = smoothing.smooth_parts(stored, post, sig, epi, ale)
         out.mean.append(m.astype(np.float32))
@@ -210,8 +212,9 @@ def stored_metrics(seqs: Sequences, model) -> dict:
     cal = infer.calibration_of(model)
     err, sigma = sequence_errors(seqs)
     out = {"scale": float(cal.scale), "novelty": cal.novelty is not None, "alpha": None,
+           "joint_scales": None if cal.joint_scales is None else [float(v) for v in cal.joint_scales],
            "distance_median": None, "distance_p90": None}
-    f = _stored_factor(cal, _cat(seqs.x))
+    f = _stored_factor(cal, _cat(seqs.x), sigma.shape[-1])
     if cal.novelty is not None:
         d = np.asarray(novelty.distance(cal.novelty, _cat(seqs.x)), np.float64)
         out.update(alpha=float(cal.novelty.alpha), distance_median=float(np.median(d)),

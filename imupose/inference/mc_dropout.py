@@ -134,16 +134,28 @@ def model_apply_fn(config: configs.ModelConfig) -> ApplyFn:
 
 
 class SigmaCalibration(NamedTuple):
-    """Stored sigma calibration of a model: scale, and the input-novelty term (None when absent)."""
+    """Stored sigma calibration of a model: scale, the input-novelty term and per-joint factors (None when absent).
+
+    Calibrated sigma of a component of predicted joint j = scale * joint_scales[j] * max(d, 1) ** alpha * sigma.
+    """
 
     scale: float = 1.0
     novelty: Any = None  # novelty.InputNovelty
+    joint_scales: Any = None  # (15,) factors, one per predicted joint
+
+
+def joint_factor(joint_scales, num_outputs: int):
+    """(O,) per-component factors of (15,) per-joint scales (each joint's components share its factor), or 1.0."""
+    if joint_scales is None:
+        return 1.0
+    g = jnp.asarray(joint_scales, jnp.float32)
+    return jnp.repeat(g, num_outputs // g.shape[0])
 
 
 def calibration_of(model) -> SigmaCalibration:
     """The stored calibration of a LoadedModel (meta["sigma_scale"], meta["novelty"]); 1.0 / None otherwise."""
     meta = (getattr(model, "meta", None) or {}) if hasattr(model, "params") else {}
-    return SigmaCalibration(float(meta.get("sigma_scale") or 1.0), meta.get("novelty"))
+    return SigmaCalibration(float(meta.get("sigma_scale") or 1.0), meta.get("novelty"), meta.get("joint_scales"))
 
 
 class ResolvedModel(NamedTuple):
@@ -175,22 +187,28 @@ def resolve(model, sigma_scale: float | None = None) -> ResolvedModel:
     return ResolvedModel(model_apply_fn(mcfg), mcfg.input_dim, params, cal, cfg)
 
 
-def sigma_factor(cal: SigmaCalibration, x) -> tuple[jax.Array, jax.Array | None]:
+def sigma_factor(cal: SigmaCalibration, x, num_outputs: int | None = None) -> tuple[jax.Array, jax.Array | None]:
     """(factor, input distance) of a calibration: calibrated sigma = factor * sigma.
 
     factor is cal.scale, or with a novelty term cal.scale * max(d, 1) ** alpha of shape (..., 1) for (..., D)
-    inputs x; the distance d is (...) or None without a novelty term. Works under jit (traced scale/novelty).
+    inputs x, times the (O,) per-component joint factors when the calibration has them (`num_outputs` O is then
+    required); the distance d is (...) or None without a novelty term. Works under jit (traced scale/novelty).
     """
+    g = 1.0
+    if cal.joint_scales is not None:
+        if num_outputs is None:
+            raise ValueError("sigma_factor: a calibration with joint_scales needs num_outputs")
+        g = joint_factor(cal.joint_scales, num_outputs).reshape((1,) * (jnp.ndim(x) - 1) + (num_outputs,))
     if cal.novelty is None:
-        return cal.scale, None
+        return cal.scale * g, None
     dist = novelty.distance(cal.novelty, x)
-    return cal.scale * novelty.factor_from_distance(dist, cal.novelty.alpha)[..., None], dist
+    return cal.scale * novelty.factor_from_distance(dist, cal.novelty.alpha)[..., None] * g, dist
 
 
 def calibrated_prediction(means, sigmas, cal: SigmaCalibration, x) -> Prediction:
     """Eq. 7-8 and the calibration (`sigma_factor`)."""
     mean, total, epi, ale = combine_mc(means, sigmas)
-    f, dist = sigma_factor(cal, x)
+    f, dist = sigma_factor(cal, x, mean.shape[-1])
     return Prediction(mean, f * total, f * epi, f * ale, total, cal.scale, dist)
 
 

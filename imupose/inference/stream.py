@@ -86,7 +86,7 @@ def _window_fn(cfg: configs.Config, length: int, stride: int, num_samples: int):
     rates = features.rate_slice(data)
     counter = {"traces": 0}
 
-    def fn(params, ori, acc, n_valid, offset, key, scale, nov):
+    def fn(params, ori, acc, n_valid, offset, key, scale, nov, joint_scales=None):
         counter["traces"] += 1  # runs at trace time only
         x = features.model_inputs(ori, data, data.fps, acc=acc)  # (L, D)
         t = jnp.arange(length, dtype=jnp.int32)
@@ -99,7 +99,7 @@ def _window_fn(cfg: configs.Config, length: int, stride: int, num_samples: int):
         mask = (t < n_valid).astype(jnp.float32)[None]
         means, sigmas = infer.mc_dropout_sample(apply_fn, params, x[None], key, num_samples=num_samples, mask=mask)
         mean, sigma, _, _ = infer.combine_mc(means, sigmas)  # (1, L, O), eq. 7-8
-        f, _ = infer.sigma_factor(infer.SigmaCalibration(scale, nov), x)  # scale or (L, 1)
+        f, _ = infer.sigma_factor(infer.SigmaCalibration(scale, nov, joint_scales), x, mean.shape[-1])  # (L, 1|O)
         mean = jax.lax.dynamic_slice_in_dim(mean[0], offset, stride, axis=0)
         sigma = jax.lax.dynamic_slice_in_dim(sigma[0] * f, offset, stride, axis=0)
         pose = rotations.so3_log(features.assemble_pose(mean, data.output_kind))  # (S, 24, 3)
@@ -229,7 +229,8 @@ class StreamingPredictor:
         key = jax.random.fold_in(self._key, self._windows)
         t0 = time.perf_counter()
         pose, sigma = self._fn(self.params, ori, acc, np.int32(n), np.int32(first - start), key,
-                               np.float32(self.calibration.scale), self.calibration.novelty)
+                               np.float32(self.calibration.scale), self.calibration.novelty,
+                               self.calibration.joint_scales)
         pose, sigma = np.asarray(pose), np.asarray(sigma)
         dt = time.perf_counter() - t0
         self.compute_s_total += dt

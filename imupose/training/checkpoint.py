@@ -363,7 +363,26 @@ def _calibration(*dirs: pathlib.Path) -> dict:
             std = np.full(1, np.nan)
         if std.ndim != 2 or std.shape[0] != 15 or not np.all(np.isfinite(std)) or np.any(std < 0):
             raise InputError(f"{f}: joint_angle_std must be (15, k) finite non-negative radians")
-    return {"sigma_scale": scale, "joint_angle_std": std, "calibration_file": None if f is None else str(f)}
+    return {"sigma_scale": scale, "joint_angle_std": std, "joint_scales": _joint_scales(data.get("joint_scales"), f),
+            "calibration_file": None if f is None else str(f)}
+
+
+JOINT_SCALE_RANGE = (1e-2, 1e2)  # per-joint sigma factors (relative to sigma_scale); fitted ones are about 0.5-3
+
+
+def _joint_scales(raw, f) -> np.ndarray | None:
+    """(15,) per-joint sigma factors of calibration.json, or None; `InputError` unless 15 numbers in range."""
+    if raw is None:
+        return None
+    try:
+        g = np.asarray(raw, np.float64) if isinstance(raw, list) and not any(isinstance(v, bool) for v in raw) \
+            else np.full(1, np.nan)
+    except (TypeError, ValueError, OverflowError):
+        g = np.full(1, np.nan)
+    lo, hi = JOINT_SCALE_RANGE
+    if g.shape != (15,) or not np.all((g >= lo) & (g <= hi)):
+        raise InputError(f"{f}: joint_scales must be 15 numbers from {lo:g} to {hi:g} (one per predicted joint)")
+    return g
 
 
 def load_weights(path_or_name) -> LoadedModel:
@@ -567,12 +586,12 @@ def save_joint_angle_std(path_or_name, std) -> pathlib.Path:
     return f
 
 
-def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
+def save_sigma_scale(path_or_name, s: float, novelty=None, joint_scales=None) -> pathlib.Path:
     """Stores a fitted sigma scale in the model directory's calibration.json; returns that file.
 
     `novelty` (an `imupose.inference.novelty.InputNovelty` fitted jointly with `s`; only its `to_dict()` is used)
-    is stored with it; without it a previously stored one is removed, since its exponent belongs to the scale
-    it was fitted with.
+    and `joint_scales` (15 per-joint factors on top of `s`) are stored with it; without them previously stored
+    ones are removed, since they belong to the scale they were fitted with.
     """
     s = float(s)
     if not (SIGMA_SCALE_RANGE[0] <= s <= SIGMA_SCALE_RANGE[1]):
@@ -587,8 +606,11 @@ def save_sigma_scale(path_or_name, s: float, novelty=None) -> pathlib.Path:
     data = fileio.read_json(f, "a calibration JSON file", expect=dict) if f.is_file() else {}
     data["sigma_scale"] = s
     data.pop("novelty", None)
+    data.pop("joint_scales", None)
     if novelty is not None:
         data["novelty"] = novelty.to_dict()
+    if joint_scales is not None:
+        data["joint_scales"] = [float(v) for v in _joint_scales(list(map(float, joint_scales)), "joint_scales")]
     # One line per key: the novelty statistics (a D x D matrix) stay on one line instead of D*D.
     keys = sorted(data, key=lambda k: (k != "sigma_scale", k))  # the scale first, for a reader
     body = ",\n".join(f"  {json.dumps(k)}: {fileio.dumps_json(data[k])}" for k in keys)
