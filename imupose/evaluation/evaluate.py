@@ -447,7 +447,7 @@ def stored_sigmas(seqs: Sequences, model) -> list[np.ndarray]:
     """Each sequence's sigma as `imupose predict` outputs it: the model's stored calibration (scale and, when
     stored, the per-frame input-novelty factor) applied to the unscaled sigma that `Sequences` keeps."""
     cal = infer.calibration_of(model)
-    return [(_stored_factor(cal, x) * np.asarray(sig, np.float64)).astype(np.float32)
+    return [(_stored_factor(cal, x, np.shape(sig)[-1]) * np.asarray(sig, np.float64)).astype(np.float32)
             for sig, x in zip(seqs.sigma, seqs.x)]
 
 
@@ -466,7 +466,8 @@ def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: f
         cal = infer.calibration_of(model)
         shown = seqs._replace(sigma=stored_sigmas(seqs, model))
         what = (f"σ as predict outputs: scale {cal.scale:.2f}"  # short: the title is 5 inches wide
-                + (f" × novelty α {cal.novelty.alpha:.2f}" if cal.novelty is not None else " (stored)"))
+                + (f" × novelty α {cal.novelty.alpha:.2f}" if cal.novelty is not None else " (stored)")
+                + (" × per joint" if cal.joint_scales is not None else ""))
         factor = 1.0
     else:
         shown, factor = seqs, float(sigma_scale)
