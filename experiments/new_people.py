@@ -91,7 +91,8 @@ def main(argv=None) -> dict:
     ds2_val = [ds2_val[k] for k in np.linspace(0, len(ds2_val) - 1, min(a.val_clips, len(ds2_val))).astype(int)]
     in_val = cached(work / f"{tag}-ds2-val{len(ds2_val)}.npz",
                     lambda: predict_frames(model, ind, ds2_val, a.mc_samples, a.seed))
-    stored = {"scale": float(cal.scale), "alpha": float(cal.novelty.alpha), "joint_scales": None}
+    stored = {"scale": float(cal.scale), "alpha": float(cal.novelty.alpha),
+              "joint_scales": None if cal.joint_scales is None else [float(v) for v in cal.joint_scales]}
     held_frames = {p: frames[p] for p in held}
     pooled = tuple(np.concatenate([f[i] for f in held_frames.values()]) for i in range(3))
     others = [p for p in by_person if p not in held]
@@ -125,9 +126,18 @@ def main(argv=None) -> dict:
         res["stored_to"] = str(checkpoint.save_sigma_scale(model.meta["path"], c["scale"], novelty=nov,
                                                            joint_scales=c["joint_scales"]))
         res["stored_variant"] = a.store
-    fileio.write_text_atomic(work / "results.json", fileio.dumps_json(res, indent=1))
+        row = res["variants"][a.store]
+        record = {"format": "imupose-calibration-metrics-v1", "variant": a.store, "calibration": c,
+                  "fitted_on": {p: res["clips"][p] for p in held}, "in_domain_fit": f"{len(ds2_val)} ds2 val clips",
+                  "held_out_leave_one_person_out": row["held_out"], "in_domain_ds2_test": row["in_domain"],
+                  "other_people": row["others"], "ds2_test_clips": len(ds2_test),
+                  "command": "python experiments/new_people.py --checkpoint NAME --bank runs/bank-cmu30 --in-domain "
+                             f"runs/bank-both30 --workdir runs/exp/new-people --store {a.store}"}
+        fileio.write_text_atomic(pathlib.Path(model.meta["path"]) / "calibration_metrics.json",
+                                 fileio.dumps_json(record, indent=1))
+    fileio.write_text_atomic(work / f"results-{tag}.json", fileio.dumps_json(res, indent=1))
     table = format_table(res)
-    (work / "table.md").write_text(table + "\n")
+    (work / f"table-{tag}.md").write_text(table + "\n")
     print(table)
     return res
 

@@ -65,11 +65,23 @@ def test_loads_by_name_and_predicts_finite_pose_and_sigma(name):
     assert nov is not None and nov.mean.shape == (cfg.model.input_dim,) and 0 < float(nov.alpha) < 3
     d = np.asarray(pred.input_distance)
     assert d.shape == batch.mask.shape and np.all(np.isfinite(d)) and np.all(d >= 0)
-    ratio = sigma / (loaded.meta["sigma_scale"] * np.asarray(pred.sigma_unscaled))
+    g = loaded.meta.get("joint_scales")
+    g = 1.0 if g is None else np.repeat(np.asarray(g), cfg.model.output_dim // 15)
+    ratio = sigma / (loaded.meta["sigma_scale"] * g * np.asarray(pred.sigma_unscaled))
     assert np.all(ratio >= 1 - 1e-5)
+    cal_file = checkpoint.WEIGHTS_DIR / name / "calibration_metrics.json"
     metrics = json.loads((checkpoint.WEIGHTS_DIR / name / "test_metrics.json").read_text())["test_offline_mc"]
     coverage = metrics["novelty"]["coverage_1sigma"]
-    if metrics.get("sigma_scale_objective", "nll") == "coverage":
+    if cal_file.is_file():
+        # Issue 32: calibrated for new people (CMU subjects kept out of training), measured leave-one-person-out;
+        # wider on the people the model knows (the ds2 test clips), within the issue's in-domain band.
+        rec = json.loads(cal_file.read_text())
+        held, ind = rec["held_out_leave_one_person_out"]["pooled"], rec["in_domain_ds2_test"]
+        assert rec["calibration"]["scale"] == pytest.approx(loaded.meta["sigma_scale"])
+        np.testing.assert_allclose(rec["calibration"]["joint_scales"], loaded.meta["joint_scales"])
+        assert held["coverage_1sigma"] >= 0.60 and held["worst_joint_coverage"] >= 0.55
+        assert 0.65 <= ind["coverage_1sigma"] <= 0.85 and ind["coverage_2sigma"] >= 0.90
+    elif metrics.get("sigma_scale_objective", "nll") == "coverage":
         # The scale fitted for the nominal 1-sigma coverage on val: the test split lands in issue 18's band.
         assert 0.65 <= coverage <= 0.71, "in-domain calibration kept"
     else:
