@@ -80,7 +80,7 @@ def _evaluate(loaded, bank, *, mode: str, mc: int, seed: int, perturb: str, out:
     res.pop("sigma_unscaled_mean_deg", None)
     res["sigma_scale"], res["novelty_alpha"] = st["scale"], st["alpha"]
     res["sigma_scale_source"] = ("stored calibration: scale and input novelty" if st["novelty"] else
-                                 "stored sigma scale")
+                                 "stored sigma scale") + (", per joint" if st.get("joint_scales") else "")
     return res, seqs
 
 
