@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from helpers.cli_child import assert_refused, listing, run_cli
+from helpers.bvh_text import TWO_JOINTS
 from imupose.core import limits, manifest
 from imupose.core.errors import InputError
 from imupose.data import bank
@@ -22,30 +23,11 @@ from imupose.training import checkpoint
 
 pytestmark = pytest.mark.slow
 
-_HIER = """HIERARCHY
-ROOT Hips
-{{
-  OFFSET 0 0 0
-  CHANNELS {channels}
-  JOINT Chest
-  {{
-    OFFSET 0 10 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {{
-      OFFSET 0 10 0
-    }}
-  }}
-}}
-MOTION
-Frames: {frames}
-Frame Time: {frame_time}
-"""
 
 
 def _bvh(channels="6 Xposition Yposition Zposition Zrotation Xrotation Yrotation", frames=2, frame_time=0.0333,
          rows=None, chest=True) -> str:
-    text = _HIER.format(channels=channels, frames=frames, frame_time=frame_time)
+    text = TWO_JOINTS.format(channels=channels, frames=frames, frame_time=frame_time)
     if not chest:
         text = text.replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 0")
     n = 9 if channels.startswith("6") else 3

@@ -23,6 +23,7 @@ import zipfile
 import numpy as np
 import pytest
 from helpers.cli_child import assert_refused, child_env, listing, run_cli
+from helpers.bvh_text import TWO_JOINTS
 
 from imupose.core import fileio, limits
 from imupose.core.errors import InputError
@@ -45,25 +46,7 @@ needs_viser = pytest.mark.skipif(not _has("viser"), reason="the viewer needs vis
 
 # --- BVH -------------------------------------------------------------------------------------------------------
 
-_TWO = """HIERARCHY
-ROOT Hips
-{
-  OFFSET 0 0 0
-  CHANNELS 3 Zrotation Xrotation Yrotation
-  JOINT Chest
-  {
-    OFFSET 0 10 0
-    CHANNELS 3 Zrotation Xrotation Yrotation
-    End Site
-    {
-      OFFSET 0 10 0
-    }
-  }
-}
-MOTION
-Frames: 3
-Frame Time: 0.0333
-"""
+_TWO = TWO_JOINTS.format(channels="3 Zrotation Xrotation Yrotation", frames=3, frame_time=0.0333)
 _ROWS = ["0 0 0 0 0 0", "1 1 1 1 1 1", "2 2 2 2 2 2"]
 
 
