@@ -549,7 +549,8 @@ def test_view_cli_port_taken_and_server_failure(tmp_path):
         res = run_cli(["view", p, "--port", "65535"], cwd=tmp_path)
     finally:
         s.close()
-    assert_refused(res, "--port 65535", "failed to start", cmd="view")
+    line = assert_refused(res, "--port 65535", cmd="view")
+    assert "in use" in line or "failed to start" in line, line  # the port check (issue 34) or the server thread
 
 
 @pytest.mark.slow

@@ -46,7 +46,9 @@ def _refused(capsys, argv, *needles, cmd=None) -> str:
         rc = cli.main([str(a) for a in argv])
     seconds = time.monotonic() - t0
     out, err = capsys.readouterr()
-    lines = [ln for ln in err.splitlines() if ln.strip() and ": warning: " not in ln]
+    # warnings and the stream's own report lines (its speed and pose count, issue 34) are not errors
+    lines = [ln for ln in err.splitlines()
+             if ln.strip() and ": warning: " not in ln and not ln.startswith("imupose predict --stream: ")]
     assert rc == 2, (argv, rc, err[-2000:])
     assert len(lines) == 1 and " error: " in lines[0], (argv, err)
     assert "Traceback" not in err
@@ -414,8 +416,17 @@ def test_huge_integers_in_stream_lines_refused(capsys, work, tmp_path):
     for name, line in lines.items():
         f = tmp_path / f"{name}.jsonl"
         f.write_text(IDENTITY_LINE + "\n" + line + "\n")
-        _refused(capsys, ["predict", "--checkpoint", work / "model", "--stream", "--input", f, "--mc-samples", "1"],
-                 "line 2", cmd="predict")
+        # --on-error stop: the bad line ends the stream with exit 2 and one error line naming it, after the pose of
+        # line 1 is flushed to stdout (by default the line is reported, skipped, and the stream goes on)
+        capsys.readouterr()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rc = cli.main([str(a) for a in ["predict", "--checkpoint", work / "model", "--stream", "--input", f,
+                                            "--mc-samples", "1", "--on-error", "stop"]])
+        out, err = capsys.readouterr()
+        errors_ = [ln for ln in err.splitlines() if " error: " in ln]
+        assert rc == 2 and len(errors_) == 1 and "line 2" in errors_[0] and "Traceback" not in err, (name, err)
+        assert [json.loads(ln)["frame"] for ln in out.splitlines()] == [0], (name, out[:300])
 
 
 def test_huge_window_seconds_refused(capsys, work, tmp_path):

@@ -320,7 +320,7 @@ def test_evaluate_on_two_processes_gives_the_one_process_metrics_and_process_0_w
         (d / "model").mkdir(parents=True)
         write_untrained_model(d / "model", cfg)
     argv = ["evaluate", "--checkpoint", "model", "--data", str(bank), "--mc-samples", "2", "--json", "out.json",
-            "--plots", "plots"]
+            "--plots", "plots", "--recalibrate"]
     r = subprocess.run([sys.executable, "-m", "imupose", *argv], env=_env(), cwd=dirs["one"], capture_output=True,
                        text=True, timeout=RUN_TIMEOUT_S, check=False)
     assert r.returncode == 0, r.stdout + r.stderr
