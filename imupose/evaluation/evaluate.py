@@ -465,7 +465,7 @@ def write_plots(out_dir, seqs: Sequences, res: dict, *, output_kind: str, fps: f
     if model is not None:
         cal = infer.calibration_of(model)
         shown = seqs._replace(sigma=stored_sigmas(seqs, model))
-        what = (f"σ as predict outputs: {cal.scale:.2f}"  # short: the title is 5 inches wide
+        what = (f"predict's σ: {cal.scale:.2f}"  # short: the title is 5 inches wide
                 + (f" × novelty d^{cal.novelty.alpha:.2f}" if cal.novelty is not None else " (stored)")
                 + (" × joints" if cal.joint_scales is not None else ""))
         factor = 1.0
