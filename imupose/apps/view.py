@@ -423,8 +423,13 @@ class Viewer:
             self._plot.remove()
         self._plot_data = tuple(data)
         self._cursor_at = 0.0
+        # the y range from the finite values: the cursor series is NaN but at one frame, and uPlot's own range of a
+        # series with NaN comes out NaN (no axis, no curves)
+        finite = np.concatenate([np.asarray(a, np.float64)[np.isfinite(a)] for a in data[1:]] or [np.zeros(1)])
+        lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (-1.0, 1.0)
+        pad = max(0.05 * (hi - lo), 0.5)
         self._plot = self.server.gui.add_uplot(tuple(data), tuple(series), title=title, bands=bands, aspect=1.6,
-                                              scales={"x": {"time": False}})
+                                              scales={"x": {"time": False}, "y": {"range": [lo - pad, hi + pad]}})
 
     def _player(self) -> None:
         period = 1.0 / min(max(self.clip.fps, 1.0), MAX_PLAYBACK_FPS)  # at most 1 s between redraws
