@@ -243,18 +243,28 @@ def select(seqs: Sequences, keep) -> Sequences:
     return Sequences(*([lst[i] for i in keep] for lst in seqs))
 
 
+def _metrics_by(seqs: Sequences, model, labels: list[str], order: list[str], *, output_kind: str, fps: float,
+                sigma_scale: float, unscaled: bool, stored: bool) -> dict:
+    """{label: metrics} of the sequences carrying each label of `order` (`labels`: one per sequence), each as
+    `compute_metrics` with `sigma_scale`, plus "stored" (`stored_metrics`, or None when not `stored`) and, with
+    `unscaled`, the uncertainty metrics of the unscaled sigma."""
+    out = {}
+    for lab in order:
+        sub = select(seqs, [i for i, x in enumerate(labels) if x == lab])
+        res = compute_metrics(sub, output_kind=output_kind, fps=fps, sigma_scale=sigma_scale)
+        if unscaled:
+            res["unscaled"] = metrics.uncertainty_metrics(*sequence_errors(sub))
+        res["stored"] = stored_metrics(sub, model) if stored else None
+        out[lab] = res
+    return out
+
+
 def per_dataset_metrics(seqs: Sequences, model, *, output_kind: str, fps: float, sigma_scale: float = 1.0) -> dict:
     """{Bandai set: metrics} of predictions on a bank of several sets (`subsets.datasets_in`, ds2 first), each
     as `compute_metrics` with `sigma_scale`, plus "unscaled" and "stored" (`stored_metrics`: sigma as
     `imupose predict` outputs it); {} when the names carry no set."""
-    out = {}
-    for ds in subsets.datasets_in(seqs.names):
-        sub = select(seqs, [i for i, n in enumerate(seqs.names) if subsets.dataset_of(n) == ds])
-        res = compute_metrics(sub, output_kind=output_kind, fps=fps, sigma_scale=sigma_scale)
-        res["unscaled"] = metrics.uncertainty_metrics(*sequence_errors(sub))
-        res["stored"] = stored_metrics(sub, model)
-        out[ds] = res
-    return out
+    return _metrics_by(seqs, model, [subsets.dataset_of(n) for n in seqs.names], subsets.datasets_in(seqs.names),
+                       output_kind=output_kind, fps=fps, sigma_scale=sigma_scale, unscaled=True, stored=True)
 
 
 def per_source_metrics(seqs: Sequences, model, *, output_kind: str, fps: float, sigma_scale: float = 1.0) -> dict:
@@ -264,13 +274,8 @@ def per_source_metrics(seqs: Sequences, model, *, output_kind: str, fps: float, 
     labels = [bank_lib.source_label(n) for n in seqs.names]
     if len(set(labels)) < 2:
         return {}
-    out = {}
-    for src in sorted(set(labels)):
-        sub = select(seqs, [i for i, lab in enumerate(labels) if lab == src])
-        res = compute_metrics(sub, output_kind=output_kind, fps=fps, sigma_scale=sigma_scale)
-        res["stored"] = None if is_ensemble(model) else stored_metrics(sub, model)
-        out[src] = res
-    return out
+    return _metrics_by(seqs, model, labels, sorted(set(labels)), output_kind=output_kind, fps=fps,
+                       sigma_scale=sigma_scale, unscaled=False, stored=not is_ensemble(model))
 
 
 def null_reasons(res, path: str = "") -> dict:
